@@ -1,0 +1,185 @@
+"""The ``lisc`` command: a thin shell over library calls.
+
+Every failure a user can cause (a bad option, an unreadable or malformed file, a model with
+no stabilising design) ends in one line ``lisc: error: …`` and exit code 2.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+class CLIError(Exception):
+    """A user-facing error: printed as one line."""
+
+
+def _load_params(spec: str, v: float | None):
+    from controllers import PAPER_PARAMS, VMParams
+    if spec == "paper":
+        params = PAPER_PARAMS
+    else:
+        path = Path(spec)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise CLIError(f"--params: no such file: {spec}") from None
+        except json.JSONDecodeError as exc:
+            raise CLIError(f"--params: {spec} is not valid JSON ({exc.msg}, line {exc.lineno})") from None
+        except OSError as exc:
+            raise CLIError(f"--params: cannot read {spec}: {exc.strerror}") from None
+        try:
+            params = VMParams.from_dict(data.get("params", data) if isinstance(data, dict) else data)
+        except ValueError as exc:
+            raise CLIError(f"--params: {exc}") from None
+    if v is not None:
+        try:
+            params = VMParams(**{**params.to_dict(), "v": v})
+        except ValueError as exc:
+            raise CLIError(f"--v: {exc}") from None
+    return params
+
+
+def _fmt(a, nd=3) -> str:
+    import numpy as np
+    return np.array2string(np.asarray(a, dtype=float), precision=nd, suppress_small=True,
+                           separator=", ", max_line_width=200).replace("\n", "")
+
+
+def cmd_design(args) -> int:
+    from controllers import run_design
+    from app.versions import library_versions
+    params = _load_params(args.params, args.v)
+    t0 = time.perf_counter()
+    design = run_design(params, progress=lambda s: print(f"[design] {s} …", file=sys.stderr))
+    total = time.perf_counter() - t0
+    d = design.to_dict()
+    d["library_versions"] = library_versions()
+    d["timings_s"]["total"] = total
+    out = Path(args.out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(d, indent=2))
+    except OSError as exc:
+        raise CLIError(f"--out: cannot write {out}: {exc.strerror}") from None
+    f, n, li = design.fisc, design.npdg, design.lisc
+    rows = [
+        ("params", f"v={params.v} L={params.L} α_e={params.alpha_e} a_e={params.a_e}", ""),
+        ("NC", f"K_NC = {_fmt(design.K_NC)}", f"{d['timings_s']['nc']:.3f} s"),
+        ("1 FISC", f"K_FI = {_fmt(f.K_a)}  J_g {f.J_g0:.4f} → {f.J_g:.4f}  "
+                   f"({f.iterations} SQP it, {f.nash_solves} Nash solves, "
+                   f"{f.equilibrium_jumps} jumps)", f"{d['timings_s']['fisc']:.3f} s"),
+        ("2 NPDG", f"β = {n.beta:.3f}  Δ = {n.delta:g}  gain error {n.gain_error:.1e}  "
+                   f"(f) {'ok' if n.constraint_f_ok else 'VIOLATED'}",
+         f"{d['timings_s']['npdg']:.3f} s"),
+        ("3 coop. state", f"Ξ_a = {_fmt(design.coop.Xi_a.ravel())}  Ξ_h = {_fmt(design.coop.Xi_h)}",
+         f"{d['timings_s']['cooperation']:.3f} s"),
+        ("4 LISC", f"K_LI = {_fmt(li.K_LI, 2)}  mismatch {li.mismatch:.3f} (rel.)",
+         f"{d['timings_s']['lisc']:.3f} s"),
+    ]
+    w = max(len(r[0]) for r in rows)
+    for name, val, tm in rows:
+        print(f"{name:<{w}}  {val}  {tm}")
+    print(f"total {total:.2f} s; wrote {out}")
+    return 0
+
+
+def cmd_paper(args) -> int:
+    from controllers.reproduction import reproduction_rows
+    params = _load_params(args.params, None)
+    rows = reproduction_rows(params, noise_seeds=args.seeds)
+    if args.json:
+        print(json.dumps([r.to_dict() for r in rows], indent=2, default=str))
+        return 0
+    print(f"{'name':<20} {'status':<17} {'max|diff|':>10}  note")
+    for r in rows:
+        diff = "" if r.max_abs_diff is None else f"{r.max_abs_diff:.4f}"
+        print(f"{r.name:<20} {r.status:<17} {diff:>10}  {r.note}")
+        if not args.brief:
+            print(f"{'':<20}   published: {json.dumps(r.published, default=str)}")
+            print(f"{'':<20}   ours:      {json.dumps(r.ours, default=str)}")
+    return 0
+
+
+def cmd_npdg_noise(args) -> int:
+    import numpy as np
+    from controllers import NoiseStudyConfig, PUBLISHED, noise_study, run_design
+    params = _load_params(args.params, None)
+    if args.seeds < 2:
+        raise CLIError("--seeds: at least 2 (a standard deviation needs two)")
+    design = run_design(params, progress=lambda s: print(f"[design] {s} …", file=sys.stderr))
+    cfg = NoiseStudyConfig(seeds=args.seeds)
+    from controllers import system_matrices
+    sys_m = system_matrices(params)
+    t0 = time.perf_counter()
+    rows = noise_study(sys_m, [design.fisc.K_a, design.fisc.K_h],
+                       [design.fisc.P_a, design.fisc.P_h],
+                       [np.array([[design.fisc.R_a[0, 0]]]), design.human.R_hh], config=cfg,
+                       rng=np.random.default_rng(args.seed))
+    el = time.perf_counter() - t0
+    print(f"x0 per run: {list(cfg.x0s)}; horizon {cfg.horizon} s at dt {cfg.dt} s; "
+          f"SNR = 10·log10(mean(s²)/σ²) per channel of x and u; {cfg.seeds} seeds "
+          f"(seed {args.seed}); Δ grid step {cfg.delta_step}")
+    pub = {r[0]: r[1:] for r in PUBLISHED.noise_table}
+    print(f"{'SNR/dB':>6} | {'max σ_d':>17} | {'max‖x_p−x‖':>17} | {'Δ':>13} | paper (σ, ‖Δx‖, Δ)")
+    for r in rows:
+        p = pub.get(int(r.snr_db), ("", "", ""))
+        print(f"{r.snr_db:6.0f} | {r.max_sigma_mean:8.4f} ± {r.max_sigma_sd:6.4f} | "
+              f"{r.max_dx_mean:8.4f} ± {r.max_dx_sd:6.4f} | {r.delta_mean:5.3f} ± {r.delta_sd:5.3f} "
+              f"| {p}" + (f"  ({r.n_failed} infeasible)" if r.n_failed else ""))
+    print(f"{el:.1f} s")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lisc", description="Limited information shared control: "
+                                "design, simulation and user studies.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("design", help="run NC and design steps 1–4, write a design JSON")
+    d.add_argument("--params", default="paper", help="'paper' or a JSON file of VMParams")
+    d.add_argument("--v", type=float, default=None, help="override the velocity (m/s)")
+    d.add_argument("--out", default="design.json")
+    d.set_defaults(fn=cmd_design)
+
+    r = sub.add_parser("paper", help="every printed number of the paper beside ours")
+    r.add_argument("--json", action="store_true")
+    r.add_argument("--brief", action="store_true", help="omit the matrices")
+    r.add_argument("--params", default="paper")
+    r.add_argument("--seeds", type=int, default=20, help="seeds for the noise table")
+    r.set_defaults(fn=cmd_paper)
+
+    n = sub.add_parser("npdg-noise", help="Table res_traj_noise: NPDG identification with noise")
+    n.add_argument("--seeds", type=int, default=20)
+    n.add_argument("--seed", type=int, default=0)
+    n.add_argument("--params", default="paper")
+    n.set_defaults(fn=cmd_npdg_noise)
+
+    from app import cli_ext
+    cli_ext.register(sub)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from controllers import DesignError
+    try:
+        return args.fn(args)
+    except CLIError as exc:
+        print(f"lisc: error: {exc}", file=sys.stderr)
+        return 2
+    except DesignError as exc:
+        print(f"lisc: error: design failed: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("lisc: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,279 @@
+"""Step 4: the limited-information shared controller (paper: "Concept of the Limited
+Information Shared Control", "Design of a LISC", eqs. extended_system_eqaution,
+extended_cost_function, optim_varga_k, newMethodLinController(Integral)).
+
+How the uncontrollable modes are handled (SPEC erratum 4)
+---------------------------------------------------------
+The extended state is ``x_e = [d_v, dθ, u_a, x_κ]`` (5 = n_m + p_a + k). In the design model
+``ẋ_κ = Ξ_a u̇_a`` (the human's ``u̇_h`` is the other player's), so ``z = x_κ − Ξ_a u_a`` is
+constant: two modes at s = 0 that no gain can move, and the CARE of the printed problem has
+no stabilising solution. We change coordinates to ``[x_c, z]`` with ``x_c = [d_v, dθ, u_a]``:
+
+* the LQR (eq. extended_cost_function) is solved on the controllable part ``x_c`` with
+  ``Q_LI = diag(q)``, ``R_LI = 1`` (J is invariant to scaling, so R is fixed);
+* the gain on ``z`` is a feed-forward of the human's contribution, ``K_z`` (1×2), which no
+  Riccati equation determines; it is fitted, together with q, by the nested optimisation
+  eq. optim_varga_k: the LISC closed loop with the human model must reproduce u_a of the FISC
+  closed loop.
+
+In the original coordinates ``K_LI = [K_c[0], K_c[1], K_c[2] − K_z Ξ_a, K_z]``. The mismatch is
+``‖u_a^FI − u_a^LI‖`` in L2 over t ∈ [0, ∞), averaged over x0 ~ N(0, I) with u_a(0) = 0
+(the same x0 distribution as J_g, SPEC erratum 9), computed exactly from a Lyapunov equation.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+
+from ._validation import DesignError, as_matrix, check_shape
+from .model import SystemMatrices
+from .riccati import lqr
+
+__all__ = ["LISCDesign", "extended_system", "lisc_closed_loop", "lisc_mismatch", "design_lisc",
+           "LISCController", "MEASURED_STATES"]
+
+#: Indices of the states LISC may measure: d_v, dθ.
+MEASURED_STATES = (2, 3)
+
+
+def extended_system(sys: SystemMatrices, Xi_a):
+    """``(A_e, B_e)`` of eq. extended_system_eqaution, shapes (5, 5), (5, 1).
+
+    .. math::
+        \\dot x_e = \\begin{bmatrix}A_m & B_{a,m} & 0\\\\0&0&0\\\\0&0&0\\end{bmatrix} x_e
+        + \\begin{bmatrix}0\\\\1\\\\Ξ_a\\end{bmatrix}\\dot u_a
+
+    with ``x_m = [d_v, dθ]``. (A_e, B_e) is not stabilisable (SPEC erratum 4).
+    """
+    Xi_a = as_matrix(Xi_a, "Xi_a")
+    m = list(MEASURED_STATES)
+    k = Xi_a.shape[0]
+    ne = len(m) + 1 + k
+    A_e = np.zeros((ne, ne))
+    A_e[:2, :2] = sys.A[np.ix_(m, m)]
+    A_e[:2, 2:3] = sys.B_a[m]
+    B_e = np.zeros((ne, 1))
+    B_e[2, 0] = 1.0
+    B_e[3:, :] = Xi_a
+    return A_e, B_e
+
+
+def _measurement_map(K_h, Xi_a, Xi_h):
+    """``x_e = C [x; u_a]`` when the human plays ``u_h = −K_h x``; shape (5, 5)."""
+    C = np.zeros((5, 5))
+    C[0, 2] = C[1, 3] = C[2, 4] = 1.0
+    C[3:, :4] = -Xi_h @ K_h
+    C[3:, 4:5] = Xi_a
+    return C
+
+
+def lisc_closed_loop(sys: SystemMatrices, K_LI, K_h, Xi_a, Xi_h) -> np.ndarray:
+    """Closed loop of LISC with a human ``u_h = −K_h x``: ``d/dt [x; u_a] = A_LI [x; u_a]``, (5, 5).
+
+    ``x_κ = Ξ_a u_a + Ξ_h u_h`` is formed from the inputs, ``u̇_a = −K_LI x_e``.
+    """
+    K_LI = as_matrix(K_LI, "K_LI")
+    check_shape(K_LI, (1, 5), "K_LI")
+    A = np.zeros((5, 5))
+    A[:4, :4] = sys.A - sys.B_h @ K_h
+    A[:4, 4:5] = sys.B_a
+    A[4:5, :] = -K_LI @ _measurement_map(K_h, Xi_a, Xi_h)
+    return A
+
+
+def lisc_mismatch(sys: SystemMatrices, K_LI, K_FI, K_h, Xi_a, Xi_h, *, Sigma0=None) -> tuple:
+    """``(relative, absolute)`` L2 mismatch of u_a between the FISC and LISC closed loops.
+
+    .. math::
+        e(t) = u_a^{FI}(t) - u_a^{LI}(t),\\quad
+        \\text{absolute}^2 = \\mathbb{E}_{x_0}\\int_0^\\infty e^2 dt,\\quad
+        \\text{relative} = \\text{absolute} / \\big(\\mathbb{E}\\int (u_a^{FI})^2\\big)^{1/2}
+
+    Both loops start at the same x0 ~ N(0, Sigma0) (default I), LISC with u_a(0) = 0.
+    Returns ``(inf, inf)`` when the LISC loop is not stable.
+    """
+    A_FI = sys.A - sys.B_a @ K_FI - sys.B_h @ K_h
+    A_LI = lisc_closed_loop(sys, K_LI, K_h, Xi_a, Xi_h)
+    if np.linalg.eigvals(A_LI).real.max() >= 0:
+        return float("inf"), float("inf")
+    Abig = scipy.linalg.block_diag(A_FI, A_LI)
+    C = np.hstack([-K_FI, np.zeros((1, 4)), -np.ones((1, 1))])
+    W = scipy.linalg.solve_continuous_lyapunov(Abig.T, -C.T @ C)
+    S0 = np.eye(4) if Sigma0 is None else np.asarray(Sigma0, dtype=float)
+    L = np.linalg.cholesky(S0 + 1e-300 * np.eye(4)) if Sigma0 is not None else np.eye(4)
+    T = np.vstack([L, L, np.zeros((1, 4))])
+    err2 = float(np.trace(T.T @ W @ T))
+    Wfi = scipy.linalg.solve_continuous_lyapunov(A_FI.T, -K_FI.T @ K_FI)
+    ref2 = float(np.trace(L.T @ Wfi @ L))
+    err = np.sqrt(max(err2, 0.0))
+    return err / np.sqrt(ref2), err
+
+
+@dataclasses.dataclass(frozen=True)
+class LISCDesign:
+    """Result of :func:`design_lisc`.
+
+    Attributes
+    ----------
+    K_LI : (1, 5) ndarray, ``u̇_a = −K_LI x_e``, x_e = [d_v, dθ, u_a, x_κ1, x_κ2]
+    Q_LI : (3, 3) ndarray, LQR weight on the controllable part [d_v, dθ, u_a]
+    R_LI : (1, 1) ndarray
+    K_c : (1, 3) ndarray, the LQR gain on the controllable part
+    K_z : (1, 2) ndarray, the fitted gain on z = x_κ − Ξ_a u_a
+    mismatch : float, relative L2 mismatch of u_a to FISC (see :func:`lisc_mismatch`)
+    mismatch_abs : float
+    closed_loop_eigs : (5,) ndarray, LISC with the human model
+    iterations : int
+    optimizer_message : str
+    """
+
+    K_LI: np.ndarray
+    Q_LI: np.ndarray
+    R_LI: np.ndarray
+    K_c: np.ndarray
+    K_z: np.ndarray
+    mismatch: float
+    mismatch_abs: float
+    closed_loop_eigs: np.ndarray
+    iterations: int
+    optimizer_message: str
+
+
+def _assemble(K_c, K_z, Xi_a):
+    return np.hstack([K_c[:, :2], K_c[:, 2:3] - K_z @ Xi_a, K_z])
+
+
+def design_lisc(sys: SystemMatrices, K_FI, K_h, Xi_a, Xi_h, *, q0=(1.0, 1.0, 1.0),
+                K_z0=(0.0, 0.0), omega_max: float = 20.0, k_max: float = 50.0,
+                maxiter: int = 600) -> LISCDesign:
+    """Design K_LI by eq. optim_varga_k on the controllable part (module docstring).
+
+    .. math::
+        \\min_{q, K_z}\\ \\lVert u_a^{FI} - u_a^{LI}\\rVert_{L_2}\\quad\\text{s.t.}\\quad
+        K_c = \\mathrm{LQR}\\big(A_c, B_c, \\operatorname{diag}(q), 1\\big)
+
+    Nelder–Mead over ``(log q, K_z)`` (5 parameters). Because LISC starts at u_a(0) = 0
+    while FISC jumps to ``−K_FI x0``, the unconstrained optimum is an infinitely fast loop;
+    the LISC closed loop is therefore constrained to poles with ``|λ| ≤ omega_max`` rad/s
+    (default 20: the published K_LI has its fastest pole at 15.3 rad/s, and a 25 Hz
+    integrator should not be asked for much more), and every gain to ``|K_LI| ≤ k_max``
+    (default 50; the published maximum is 30.5): the gain on x_κ multiplies the human's
+    motor noise. Raises DesignError if no stable LISC loop within these bounds is found.
+    """
+    if not (omega_max > 0 and k_max > 0):
+        raise ValueError(f"omega_max, k_max: expected > 0, got {omega_max}, {k_max}")
+    K_FI = as_matrix(K_FI, "K_FI")
+    check_shape(K_FI, (1, 4), "K_FI")
+    K_h = as_matrix(K_h, "K_h")
+    check_shape(K_h, (2, 4), "K_h")
+    Xi_a = as_matrix(Xi_a, "Xi_a")
+    check_shape(Xi_a, (2, 1), "Xi_a")
+    Xi_h = as_matrix(Xi_h, "Xi_h")
+    check_shape(Xi_h, (2, 2), "Xi_h")
+    A_e, B_e = extended_system(sys, Xi_a)
+    A_c, B_c = A_e[:3, :3], B_e[:3]
+    R = np.eye(1)
+
+    def gains(p):
+        K_c = lqr(A_c, B_c, np.diag(np.exp(p[:3])), R).K
+        K_z = p[3:5].reshape(1, 2)
+        return K_c, K_z
+
+    def objective(p):
+        if np.any(np.abs(p[:3]) > 25):
+            return 1e6
+        try:
+            K_c, K_z = gains(p)
+        except DesignError:
+            return 1e6
+        K_LI = _assemble(K_c, K_z, Xi_a)
+        fastest = np.abs(np.linalg.eigvals(lisc_closed_loop(sys, K_LI, K_h, Xi_a, Xi_h))).max()
+        excess = max(fastest / omega_max, np.abs(K_LI).max() / k_max)
+        if excess > 1:
+            return 1e3 * excess  # outside the bounds: a wall that still points back
+        rel, _ = lisc_mismatch(sys, K_LI, K_FI, K_h, Xi_a, Xi_h)
+        return rel if np.isfinite(rel) else 1e6
+
+    p0 = np.concatenate([np.log(np.asarray(q0, dtype=float)), np.asarray(K_z0, dtype=float)])
+    best = None
+    for _ in range(2):  # a restart: Nelder–Mead stalls on this landscape otherwise
+        opt = scipy.optimize.minimize(objective, p0 if best is None else best.x,
+                                      method="Nelder-Mead",
+                                      options={"maxiter": maxiter, "xatol": 1e-8,
+                                               "fatol": 1e-12, "adaptive": True})
+        if best is not None and opt.fun >= best.fun - 1e-12:
+            best = opt if opt.fun < best.fun else best
+            break
+        best = opt
+    if not np.isfinite(best.fun) or best.fun >= 1e3:
+        raise DesignError("LISC: no stabilising gain within the bandwidth "
+                          f"{omega_max:g} rad/s and |K| ≤ {k_max:g} found by the nested "
+                          "optimisation")
+    K_c, K_z = gains(best.x)
+    K_LI = _assemble(K_c, K_z, Xi_a)
+    rel, ab = lisc_mismatch(sys, K_LI, K_FI, K_h, Xi_a, Xi_h)
+    eigs = np.linalg.eigvals(lisc_closed_loop(sys, K_LI, K_h, Xi_a, Xi_h))
+    return LISCDesign(K_LI=K_LI, Q_LI=np.diag(np.exp(best.x[:3])), R_LI=R, K_c=K_c, K_z=K_z,
+                      mismatch=rel, mismatch_abs=ab, closed_loop_eigs=eigs,
+                      iterations=int(best.nit), optimizer_message=str(best.message))
+
+
+class LISCController:
+    """Runtime LISC (eqs. newMethodLinController, newMethodLinControllerIntegral).
+
+    Each call of :meth:`step` forms ``x_κ = Ξ_a u_a + Ξ_h u_h`` from the held input u_a and
+    the measured human inputs, ``x_e = [d_v, dθ, u_a, x_κ]``, returns the u_a to apply over
+    the coming interval and advances the integral ``u_a = ∫ u̇_a``, ``u̇_a = −K_LI x_e``.
+    It starts at ``u_a(0) = 0``. It only ever sees d_v, dθ and u_h: the manipulator states
+    are not part of its interface.
+
+    The integral is taken exactly over the tick with the measurements held: u_a feeds back
+    on itself through ``k_s = K_LI[2] + K_LI[3:]·Ξ_a`` (21 s⁻¹ for our design, 20 s⁻¹ for the
+    published one), so ``u_a ← e^{−k_s dt} u_a + (1 − e^{−k_s dt})/k_s · r`` with r the rest of
+    ``u̇_a``. Forward Euler at 25 Hz would put k_s·dt ≈ 0.8 and miss the continuous loop by
+    more than 40 %.
+    """
+
+    def __init__(self, K_LI, Xi_a, Xi_h):
+        self.K = as_matrix(K_LI, "K_LI").reshape(1, 5)
+        self.Xi_a = as_matrix(Xi_a, "Xi_a").reshape(2, 1)
+        self.Xi_h = as_matrix(Xi_h, "Xi_h").reshape(2, 2)
+        k = self.K[0]
+        self._k = tuple(float(v) for v in k)
+        self._k_self = float(k[2] + k[3] * self.Xi_a[0, 0] + k[4] * self.Xi_a[1, 0])
+        # K_κ·Ξ_h: the gain from u_h to u̇_a.
+        self._k_h = tuple(float(v) for v in (k[3:5] @ self.Xi_h))
+        self._cache_dt = None
+        self.u_a = 0.0
+
+    def reset(self) -> None:
+        self.u_a = 0.0
+
+    def _coeffs(self, dt):
+        if dt != self._cache_dt:
+            ks = self._k_self
+            a = float(np.exp(-ks * dt))
+            b = dt if abs(ks * dt) < 1e-9 else (1.0 - a) / ks
+            self._cache_dt, self._a, self._b = dt, a, b
+        return self._a, self._b
+
+    def step(self, measured, u_h, dt: float) -> float:
+        """Return u_a for this tick and advance the integrator.
+
+        Parameters
+        ----------
+        measured : (2,) array_like, ``[d_v, dθ]`` in m, rad
+        u_h : (2,) array_like, the human's ``[ȧ, α̇]`` in m/s, rad/s
+        dt : float, the tick in s
+        """
+        k0, k1 = self._k[0], self._k[1]
+        kh0, kh1 = self._k_h
+        r = -(k0 * float(measured[0]) + k1 * float(measured[1])
+              + kh0 * float(u_h[0]) + kh1 * float(u_h[1]))
+        a, b = self._coeffs(dt)
+        ua = self.u_a
+        self.u_a = a * ua + b * r
+        return ua

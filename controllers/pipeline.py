@@ -1,0 +1,201 @@
+"""The four design steps of the paper ("Design Problem and the Solution Steps") plus NC, as
+one call, and the controller sets the study runs (SPEC §3)."""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import numpy as np
+
+from .cooperation import CooperationState, cooperation_state
+from .fisc import FISCDesign, design_fisc
+from .game import GlobalCost, HumanModel, PAPER_GLOBAL_COST, PAPER_HUMAN, global_cost
+from .lisc import LISCDesign, design_lisc, lisc_closed_loop
+from .model import PAPER_PARAMS, VMParams, system_matrices
+from .nc import design_nc
+from .npdg import (NPDGResult, closed_loop_trajectory, csme, differential_distance,
+                   estimate_gains, identify_npdg)
+from .published import PUBLISHED
+
+__all__ = ["ControllerSet", "Design", "run_design", "published_controller_set",
+           "IDENT_X0S", "IDENT_HORIZON"]
+
+#: Identification runs of step 2: one 10 s run per state from 0.1 in that state.
+IDENT_X0S = tuple(tuple(0.1 * float(i == j) for j in range(4)) for i in range(4))
+IDENT_HORIZON = 10.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerSet:
+    """The gains the study's three conditions run with (SPEC §3).
+
+    ``source`` is ``"designed"`` (this pipeline) or ``"published"`` (the paper's constants).
+    ``K_h`` is the human model's Nash gain against FISC (for virtual subjects).
+    """
+
+    source: str
+    v: float
+    K_NC: np.ndarray   # (1, 2) on [d_v, dθ]
+    K_FI: np.ndarray   # (1, 4) on x
+    Xi_a: np.ndarray   # (2, 1)
+    Xi_h: np.ndarray   # (2, 2)
+    K_LI: np.ndarray   # (1, 5) on [d_v, dθ, u_a, x_κ]
+    K_h: np.ndarray    # (2, 4)
+
+    def to_dict(self) -> dict:
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ControllerSet":
+        shapes = {"K_NC": (1, 2), "K_FI": (1, 4), "Xi_a": (2, 1), "Xi_h": (2, 2),
+                  "K_LI": (1, 5), "K_h": (2, 4)}
+        if not isinstance(d, dict):
+            raise ValueError("controllers: expected an object")
+        missing = [k for k in ("source", "v", *shapes) if k not in d]
+        if missing:
+            raise ValueError(f"controllers: missing field(s) {missing}")
+        out = {}
+        for k, shp in shapes.items():
+            try:
+                arr = np.array(d[k], dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(f"controllers.{k}: expected a numeric matrix") from None
+            if arr.shape != shp or not np.all(np.isfinite(arr)):
+                raise ValueError(f"controllers.{k}: expected a finite {shp} matrix, "
+                                 f"found shape {arr.shape}")
+            out[k] = arr
+        if d["source"] not in ("designed", "published"):
+            raise ValueError(f"controllers.source: expected 'designed' or 'published', "
+                             f"got {d['source']!r}")
+        try:
+            v = float(d["v"])
+        except (TypeError, ValueError):
+            raise ValueError("controllers.v: expected a number") from None
+        return cls(source=d["source"], v=v, **out)
+
+
+def published_controller_set(params: VMParams = PAPER_PARAMS) -> ControllerSet:
+    """The paper's printed gains (K_NC, K_FI, Ξ, K_LI); K_h is the Nash human against the
+    printed Q_a_FI (the printed K_FI itself is not a Nash gain, SPEC erratum 5)."""
+    from .game import vm_game_nash
+    sys = system_matrices(params)
+    nash = vm_game_nash(sys, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    return ControllerSet(source="published", v=params.v, K_NC=np.array(PUBLISHED.K_NC),
+                         K_FI=np.array(PUBLISHED.K_FI), Xi_a=np.array(PUBLISHED.Xi_a),
+                         Xi_h=np.array(PUBLISHED.Xi_h), K_LI=np.array(PUBLISHED.K_LI),
+                         K_h=nash.K[1])
+
+
+@dataclasses.dataclass(frozen=True)
+class Design:
+    """Everything :func:`run_design` computed, with the time each step took (s)."""
+
+    params: VMParams
+    human: HumanModel
+    cost: GlobalCost
+    K_NC: np.ndarray
+    fisc: FISCDesign
+    npdg: NPDGResult
+    npdg_max_sigma: float
+    npdg_max_dx: float
+    npdg_csme: float
+    coop: CooperationState
+    lisc: LISCDesign
+    timings: dict
+
+    @property
+    def controllers(self) -> ControllerSet:
+        return ControllerSet(source="designed", v=self.params.v, K_NC=self.K_NC,
+                             K_FI=self.fisc.K_a, Xi_a=self.coop.Xi_a, Xi_h=self.coop.Xi_h,
+                             K_LI=self.lisc.K_LI, K_h=self.fisc.K_h)
+
+    def to_dict(self) -> dict:
+        """A JSON-ready dict with every matrix, the parameters and the solver figures."""
+        def arr(a):
+            a = np.asarray(a)
+            if np.iscomplexobj(a):
+                return {"re": a.real.tolist(), "im": a.imag.tolist()}
+            return a.tolist()
+        f, n, c, li = self.fisc, self.npdg, self.coop, self.lisc
+        return {
+            "params": self.params.to_dict(),
+            "human": {"Q_h": arr(self.human.Q), "R_hh": arr(self.human.R_hh),
+                      "R_ha": arr(self.human.R_ha)},
+            "global_cost": {"Q_g": arr(self.cost.Q), "R_g": arr(self.cost.R)},
+            "nc": {"K_NC": arr(self.K_NC)},
+            "fisc": {"theta": arr(f.theta), "Q_a": arr(f.Q_a), "R_a": arr(f.R_a),
+                     "K_a": arr(f.K_a), "K_h": arr(f.K_h), "P_a": arr(f.P_a),
+                     "P_h": arr(f.P_h), "J_g": f.J_g, "J_g0": f.J_g0,
+                     "sqp_iterations": f.iterations, "nash_solves": f.nash_solves,
+                     "equilibrium_jumps": f.equilibrium_jumps, "sqp_message": f.sqp_message},
+            "npdg": {"Q_p": arr(n.Q_p), "R_p": arr(n.R_p), "P_p": arr(n.P_care),
+                     "beta": n.beta, "delta": n.delta, "K_p": arr(n.K_p),
+                     "gain_error": n.gain_error, "lemma_bound": n.lemma_bound,
+                     "constraint_f": list(n.constraint_f),
+                     "constraint_f_ok": n.constraint_f_ok, "solver_status": n.solver_status,
+                     "max_sigma": self.npdg_max_sigma, "max_dx": self.npdg_max_dx,
+                     "csme": self.npdg_csme,
+                     "identification": {"x0s": [list(x) for x in IDENT_X0S],
+                                        "horizon_s": IDENT_HORIZON, "dt_s": 0.04}},
+            "cooperation": {"Xi_a": arr(c.Xi_a), "Xi_h": arr(c.Xi_h), "rows": list(c.rows)},
+            "lisc": {"K_LI": arr(li.K_LI), "Q_LI": arr(li.Q_LI), "R_LI": arr(li.R_LI),
+                     "K_c": arr(li.K_c), "K_z": arr(li.K_z), "mismatch": li.mismatch,
+                     "mismatch_abs": li.mismatch_abs,
+                     "closed_loop_eigs": arr(li.closed_loop_eigs),
+                     "iterations": li.iterations},
+            "controllers": self.controllers.to_dict(),
+            "timings_s": dict(self.timings),
+        }
+
+
+def run_design(params: VMParams = PAPER_PARAMS, *, human: HumanModel = PAPER_HUMAN,
+               cost: GlobalCost = PAPER_GLOBAL_COST,
+               progress: Callable[[str], None] | None = None) -> Design:
+    """NC, then steps 1–4: FISC (eq. optim_flad), NPDG (eq. optim_find_pot_games), the
+    cooperation state (eq. coop_state_B), LISC (eq. optim_varga_k).
+
+    Step 2 identifies K̂ by least squares from noise-free FISC closed-loop runs
+    (:data:`IDENT_X0S`, 10 s at 25 Hz) and solves the exact LMI; step 3 uses the Riccati
+    solution of the identified (Q_p, R_p). ``progress`` is called with each step's name.
+    """
+    say = progress or (lambda s: None)
+    sys = system_matrices(params)
+    timings = {}
+
+    def timed(name, fn):
+        say(name)
+        t0 = time.perf_counter()
+        out = fn()
+        timings[name] = time.perf_counter() - t0
+        return out
+
+    K_NC = timed("nc", lambda: design_nc(params).K)
+    fisc = timed("fisc", lambda: design_fisc(sys, human=human, cost=cost))
+
+    def step_npdg():
+        K = np.vstack([fisc.K_a, fisc.K_h])
+        A_cl = sys.A - sys.B @ K
+        t = np.arange(0.0, IDENT_HORIZON + 1e-12, 0.04)
+        X = np.vstack([closed_loop_trajectory(A_cl, x0, t) for x0 in IDENT_X0S])
+        U = -X @ K.T
+        K_hat = estimate_gains(X, U)
+        x_max = float(np.linalg.norm(X, axis=1).max())
+        res = identify_npdg(sys.A, [sys.B_a, sys.B_h], K_hat, [fisc.P_a, fisc.P_h],
+                            [np.array([[fisc.R_a[0, 0]]]), human.R_hh], x_max=x_max,
+                            exact=True)
+        sig = differential_distance(X, U, [sys.B_a, sys.B_h], [fisc.P_a, fisc.P_h],
+                                    [np.array([[fisc.R_a[0, 0]]]), human.R_hh],
+                                    res.P_care, res.R_p)
+        A_p = sys.A - sys.B @ res.K_p
+        Xp = np.vstack([closed_loop_trajectory(A_p, x0, t) for x0 in IDENT_X0S])
+        return res, float(sig.max()), float(np.linalg.norm(Xp - X, axis=1).max()), \
+            csme(A_cl, A_p)
+
+    npdg, max_sig, max_dx, E = timed("npdg", step_npdg)
+    coop = timed("cooperation", lambda: cooperation_state(sys.A, sys.B, npdg.P_care, npdg.Q_p))
+    lisc = timed("lisc", lambda: design_lisc(sys, fisc.K_a, fisc.K_h, coop.Xi_a, coop.Xi_h))
+    return Design(params=params, human=human, cost=cost, K_NC=K_NC, fisc=fisc, npdg=npdg,
+                  npdg_max_sigma=max_sig, npdg_max_dx=max_dx, npdg_csme=E, coop=coop,
+                  lisc=lisc, timings=timings)

@@ -1,0 +1,1 @@
+"""lisc.study: protocol, counterbalancing, blinding, virtual subjects, storage, statistics."""

@@ -1,0 +1,121 @@
+"""FISC, LISC and the whole pipeline at the paper set."""
+import numpy as np
+import pytest
+
+from controllers import (LISCController, PUBLISHED, design_fisc, extended_system, global_cost,
+                         lisc_closed_loop, lisc_mismatch, system_matrices, vm_game_nash)
+from controllers.game import GlobalCost
+
+
+def test_global_cost_closed_form():
+    # Scalar: ẋ = −x, u = −k x with Q_g = q, R_g = r → P_g = (q + r k²)/2, J_g = P_g/2.
+    cost = GlobalCost(Q=np.array([[3.0]]), R=np.array([[2.0]]))
+    J = global_cost(np.array([[-1.0]]), np.array([[0.5]]), cost)
+    assert J == pytest.approx(0.5 * (3.0 + 2.0 * 0.25) / 2)
+    Jx = global_cost(np.array([[-1.0]]), np.array([[0.5]]), cost, x0=[2.0], tau=np.inf)
+    assert Jx == pytest.approx(4 * J)
+
+
+def test_fisc_improves_global_cost(paper_design):
+    f = paper_design.fisc
+    assert f.J_g < f.J_g0
+    m = system_matrices()
+    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    # Our optimum is at least as good as the printed Q_a_FI under the same J_g.
+    assert f.J_g <= global_cost(nash.A_cl, np.vstack(nash.K)) + 1e-9
+    Acl = m.A - m.B_a @ f.K_a - m.B_h @ f.K_h
+    assert np.linalg.eigvals(Acl).real.max() < 0
+    lo = np.array([b[0] for b in __import__("controllers.fisc", fromlist=["x"]).THETA_BOUNDS])
+    assert np.all(f.theta >= lo - 1e-12)
+
+
+def test_fisc_is_stationary(paper_design):
+    # A local minimum: small moves of θ inside the bounds do not decrease J_g.
+    m = system_matrices()
+    from controllers.game import automation_weights
+    f = paper_design.fisc
+    for i in range(4):
+        for s in (+1, -1):
+            th = f.theta.copy()
+            th[i] = max(th[i] * (1 + s * 0.05), 0.0)
+            Qa, Raa, Rah = automation_weights(th)
+            n = vm_game_nash(m, Qa, Raa, Rah)
+            assert global_cost(n.A_cl, np.vstack(n.K)) >= f.J_g - 1e-6
+
+
+def test_extended_system_has_two_uncontrollable_modes():
+    m = system_matrices()
+    Ae, Be = extended_system(m, PUBLISHED.Xi_a)
+    ctrb = np.hstack([np.linalg.matrix_power(Ae, k) @ Be for k in range(5)])
+    assert np.linalg.matrix_rank(ctrb) == 3
+
+
+def test_designed_lisc_is_stable_and_close_to_fisc(paper_design):
+    li = paper_design.lisc
+    assert li.closed_loop_eigs.real.max() < 0
+    assert np.abs(li.closed_loop_eigs).max() <= 20.0 + 1e-6
+    # Mismatch bound: measured 0.394; the published K_LI gives 0.84 under the same measure.
+    assert li.mismatch < 0.5
+    m = system_matrices()
+    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    pub, _ = lisc_mismatch(m, PUBLISHED.K_LI, nash.K[0], nash.K[1], PUBLISHED.Xi_a,
+                           PUBLISHED.Xi_h)
+    assert pub > li.mismatch
+
+
+def _runtime_vs_continuous(c, dt, T=5.0):
+    import scipy.linalg
+    from controllers import discretize
+    m = system_matrices()
+    ctrl = LISCController(c.K_LI, c.Xi_a, c.Xi_h)
+    disc = discretize(m.A, m.B, dt)
+    x = np.array([0.3, 0.0, 0.0, 0.0])
+    A_li = lisc_closed_loop(m, c.K_LI, c.K_h, c.Xi_a, c.Xi_h)
+    Phi = scipy.linalg.expm(A_li * dt)
+    z = np.concatenate([x, [0.0]])
+    err, peak = 0.0, 0.0
+    for _ in range(int(round(T / dt))):
+        uh = -c.K_h @ x
+        ua = ctrl.step(x[[2, 3]], uh, dt)
+        err, peak = max(err, abs(ua - z[4])), max(peak, abs(z[4]))
+        x = disc.Ad @ x + disc.Bd @ np.concatenate([[ua], uh])
+        z = Phi @ z
+    return err / peak
+
+
+@pytest.mark.parametrize("which", ["designed", "published"])
+def test_lisc_runtime_matches_continuous_closed_loop(paper_design, which):
+    """The sampled runtime controller against the continuous LISC loop (human u_h = −K_h x).
+
+    The gap is the sampled-data error, O(dt): at 25 Hz it is stated as < 25 % of the peak
+    |u_a| (measured 19 % designed, 15 % published, from a 0.3 m d_m step); at dt = 4 ms it
+    must be < 3 %, which shows the runtime converges to the continuous design.
+    """
+    from controllers import published_controller_set
+    c = paper_design.controllers if which == "designed" else published_controller_set()
+    e25 = _runtime_vs_continuous(c, 0.04)
+    e250 = _runtime_vs_continuous(c, 0.004)
+    assert e25 < 0.25
+    assert e250 < 0.03
+    assert e250 < e25 / 5
+
+
+def test_lisc_controller_interface_has_no_manipulator_states():
+    c = LISCController(PUBLISHED.K_LI, PUBLISHED.Xi_a, PUBLISHED.Xi_h)
+    assert c.step([0.0, 0.0], [0.0, 0.0], 0.04) == 0.0  # u_a(0) = 0
+    u1 = c.step([0.1, 0.0], [0.0, 0.0], 0.04)
+    assert u1 == 0.0  # the integrator: the first non-zero u_a appears one tick later
+    ks = 30.50 - 29.01 * 0.470 - 22.31 * (-0.127)
+    expected = -(1 - np.exp(-ks * 0.04)) / ks * 11.11 * 0.1
+    assert c.step([0.1, 0.0], [0.0, 0.0], 0.04) == pytest.approx(expected, rel=1e-12)
+
+
+def test_design_json_round_trip(paper_design):
+    import json
+    from controllers import ControllerSet
+    d = json.loads(json.dumps(paper_design.to_dict()))
+    cs = ControllerSet.from_dict(d["controllers"])
+    np.testing.assert_allclose(cs.K_LI, paper_design.lisc.K_LI)
+    assert cs.source == "designed"
+    with pytest.raises(ValueError, match="K_LI"):
+        ControllerSet.from_dict({**d["controllers"], "K_LI": [[1, 2]]})

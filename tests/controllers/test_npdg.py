@@ -1,0 +1,79 @@
+import numpy as np
+import pytest
+
+from controllers import (DesignError, PAPER_HUMAN, PUBLISHED, closed_loop_trajectory, csme,
+                         differential_distance, epsilon_bound, estimate_gains, identify_npdg,
+                         lemma_bound, system_matrices, vm_game_nash)
+from controllers.noise_study import NoiseStudyConfig, add_noise, noise_study
+
+
+@pytest.fixture(scope="module")
+def game():
+    m = system_matrices()
+    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    K = np.vstack(nash.K)
+    t = np.arange(0, 10.0001, 0.04)
+    X = np.vstack([closed_loop_trajectory(m.A - m.B @ K, 0.1 * np.eye(4)[i], t)
+                   for i in range(4)])
+    return m, nash, K, X, -X @ K.T
+
+
+def test_estimate_gains_exact(game):
+    m, nash, K, X, U = game
+    np.testing.assert_allclose(estimate_gains(X, U), K, atol=1e-10)
+
+
+def test_lmi_on_exact_nash_gain_recovers_it(game):
+    # Issue 2: the CARE of the identified (Q_p, R_p) gives back K̂ within 1e-6.
+    m, nash, K, X, U = game
+    x_max = np.linalg.norm(X, axis=1).max()
+    res = identify_npdg(m.A, [m.B_a, m.B_h], K, nash.P, [np.eye(1), PAPER_HUMAN.R_hh],
+                        x_max=x_max, exact=True)
+    assert res.solver_status == "optimal"
+    assert res.gain_error < 1e-6
+    np.testing.assert_allclose(res.K_p, K, atol=1e-6)
+    # The LMI's own bounds hold on the returned matrices.
+    M = np.zeros((7, 7))
+    M[:4, :4], M[4:, 4:] = res.Q_p, res.R_p
+    ev = np.linalg.eigvalsh(M)
+    assert ev.min() >= 1 - 1e-6 and ev.max() <= res.beta + 1e-6
+    assert res.lemma_bound <= res.delta + 1e-6
+    # An exact potential game: its closed loop is the game's closed loop.
+    assert csme(m.A - m.B @ K, m.A - m.B @ res.K_p) < 1e-6
+    sig = differential_distance(X, U, [m.B_a, m.B_h], nash.P, [np.eye(1), PAPER_HUMAN.R_hh],
+                                res.P_care, res.R_p)
+    assert sig.max() < 1e-6
+
+
+def test_lmi_infeasible_names_the_deltas(game):
+    m, nash, K, X, U = game
+    with pytest.raises(DesignError, match="Δ tried: 0.001"):
+        identify_npdg(m.A, [m.B_a, m.B_h], K, nash.P, [np.eye(1), PAPER_HUMAN.R_hh],
+                      x_max=1.0, exact=True, delta_grid=[0.001, 0.002])
+
+
+def test_lemma_bound_and_epsilon(game):
+    m, nash, K, X, U = game
+    lb = lemma_bound([m.B_a, m.B_h], nash.P, nash.P[0], 2.0)
+    assert lb == pytest.approx(2.0 * np.linalg.norm(m.B_h.T @ (nash.P[0] - nash.P[1]), 2))
+    t = np.linspace(0, 1, 5)
+    eps = epsilon_bound(m.A - m.B @ K, m.B, 0.1 * np.ones(4), 0.05, t)
+    assert eps[0] == 0 and np.all(np.diff(eps[:3]) > 0)
+
+
+def test_noisy_identification_degrades_with_noise(game, rng):
+    m, nash, K, X, U = game
+    cfg = NoiseStudyConfig(seeds=4, snr_db=(5.0, 30.0))
+    rows = noise_study(m, nash.K, nash.P, [np.eye(1), PAPER_HUMAN.R_hh], config=cfg, rng=rng)
+    lo, hi = rows
+    assert lo.n_ok == 4 and hi.n_ok == 4
+    assert lo.max_sigma_mean > hi.max_sigma_mean
+    assert lo.delta_mean >= hi.delta_mean
+    assert hi.max_sigma_mean < 0.01  # 30 dB: close to the exact potential
+
+
+def test_add_noise_hits_the_snr(rng):
+    S = np.column_stack([np.sin(np.linspace(0, 50, 20000)), np.ones(20000) * 3])
+    N = add_noise(S, 10.0, rng) - S
+    snr = 10 * np.log10(np.mean(S ** 2, axis=0) / np.mean(N ** 2, axis=0))
+    np.testing.assert_allclose(snr, [10.0, 10.0], atol=0.1)
