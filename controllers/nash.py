@@ -118,16 +118,19 @@ def coupled_residual(A, B, Q, R, P) -> float:
     return worst
 
 
-def best_response_gain(A, B, Q, R, K, i):
+def best_response_gain(A, B, Q, R, K, i, *, balanced: bool = True):
     """Player i's best response to the others' gains ``K`` (CARE of the reduced problem).
 
     Returns ``(K_i, P_i)``; raises DesignError if that CARE has no stabilising solution.
+    ``balanced=False`` skips scipy's balancing (faster; used for intermediate sweeps whose
+    result is verified with balancing afterwards).
     """
     N = len(B)
     Ai = A - sum(B[j] @ K[j] for j in range(N) if j != i)
     Qi = Q[i] + sum(K[j].T @ R[i][j] @ K[j] for j in range(N) if j != i)
     try:
-        Pi = scipy.linalg.solve_continuous_are(Ai, B[i], (Qi + Qi.T) / 2, R[i][i])
+        Pi = scipy.linalg.solve_continuous_are(Ai, B[i], (Qi + Qi.T) / 2, R[i][i],
+                                               balanced=balanced)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise DesignError(f"player {i}'s best response has no stabilising solution") from exc
     Pi = (Pi + Pi.T) / 2
@@ -191,6 +194,8 @@ def _newton(A, B, Q, R, P0, *, max_iter):
         E = np.zeros((n, n))
         E[a, b] = E[b, a] = 1.0
         basis.append(E)
+    E = np.stack(basis)  # (nt, n, n): all directions at once
+    RinvB = [np.linalg.solve(R[k][k], B[k].T) for k in range(N)]
     P = [Pi.copy() for Pi in P0]
     it = 0
     for it in range(1, max_iter + 1):
@@ -200,16 +205,16 @@ def _newton(A, B, Q, R, P0, *, max_iter):
             break
         J = np.empty((N * nt, N * nt))
         for k in range(N):
-            RinvBk = np.linalg.solve(R[k][k], B[k].T)
-            for c, E in enumerate(basis):
-                dK = RinvBk @ E
-                BdK = B[k] @ dK
-                col = k * nt + c
-                for i in range(N):
-                    dF = -BdK.T @ P[i] - P[i] @ BdK + dK.T @ R[i][k] @ K[k] + K[k].T @ R[i][k] @ dK
-                    if i == k:
-                        dF = dF + Ac.T @ E + E @ Ac
-                    J[i * nt:(i + 1) * nt, col] = dF[iu]
+            dK = RinvB[k] @ E                     # (nt, m_k, n)
+            BdK = B[k] @ dK                       # (nt, n, n)
+            BdKT = np.swapaxes(BdK, 1, 2)
+            dKT = np.swapaxes(dK, 1, 2)
+            for i in range(N):
+                RK = R[i][k] @ K[k]
+                dF = -BdKT @ P[i] - P[i] @ BdK + dKT @ RK + np.swapaxes(dKT @ RK, 1, 2)
+                if i == k:
+                    dF = dF + Ac.T @ E + E @ Ac
+                J[i * nt:(i + 1) * nt, k * nt:(k + 1) * nt] = dF[:, iu[0], iu[1]].T
         try:
             dz = np.linalg.solve(J, -f)
         except np.linalg.LinAlgError:
@@ -343,14 +348,14 @@ def feedback_nash(A, B: Sequence, Q: Sequence, R: Sequence, *, K0: Sequence | No
         iterations += 1
         try:
             for i in range(N):
-                K[i], P[i] = best_response_gain(A, B, Q, R, K, i)
+                K[i], P[i] = best_response_gain(A, B, Q, R, K, i, balanced=False)
         except DesignError:
             break
         res = coupled_residual(A, B, Q, R, P)
         if res < tol * 1e-2:
             converged = True
             break
-        if res < 1e-3:  # close enough for Newton's quadratic convergence
+        if res < 1e-2:  # close enough for Newton's quadratic convergence
             break
     if any(Pi is None for Pi in P):
         raise DesignError(f"no stabilising feedback Nash equilibrium found from the {start} "
