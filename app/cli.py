@@ -14,8 +14,7 @@ from pathlib import Path
 __all__ = ["main"]
 
 
-class CLIError(Exception):
-    """A user-facing error: printed as one line."""
+from app.errors import CLIError  # noqa: E402
 
 
 def _load_params(spec: str, v: float | None):

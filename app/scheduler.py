@@ -1,0 +1,123 @@
+"""The fixed-rate scheduler of the 25 Hz loop.
+
+Deadlines are ``t0 + k·dt`` on a monotonic clock (never "sleep dt", which drifts). Each
+tick's lateness is returned. Policy for missed deadlines (stated, never silent): a tick that
+starts more than one period late counts as missed; up to ``max_catchup`` periods behind,
+the loop catches up by running the late ticks back to back (simulated time stays locked to
+the wall clock); further behind (a stall), it re-anchors ``t0`` so simulated time resumes
+from now, and the ticks that were never run are counted as ``skipped``.
+
+The same scheduler runs on a :class:`VirtualClock`, where waiting advances time instantly:
+headless batch runs use the same loop code as live runs.
+"""
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+import time
+
+__all__ = ["MonotonicClock", "VirtualClock", "TickInfo", "FixedRateScheduler"]
+
+
+class MonotonicClock:
+    """Wall time from ``time.perf_counter`` (monotonic, sub-µs resolution)."""
+
+    def now(self) -> float:
+        return time.perf_counter()
+
+    def sleep_until(self, t: float) -> None:
+        while True:
+            rem = t - time.perf_counter()
+            if rem <= 0:
+                return
+            time.sleep(rem)
+
+    async def asleep_until(self, t: float) -> None:
+        rem = t - time.perf_counter()
+        if rem > 0:
+            await asyncio.sleep(rem)
+
+
+class VirtualClock:
+    """Simulated time: waiting jumps to the deadline."""
+
+    def __init__(self, t0: float = 0.0):
+        self.t = float(t0)
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, t: float) -> None:
+        self.t = max(self.t, t)
+
+    async def asleep_until(self, t: float) -> None:
+        self.t = max(self.t, t)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class TickInfo:
+    k: int              # tick index
+    deadline: float     # when it was due (clock time)
+    lateness: float     # start − deadline (s), ≥ 0 up to clock resolution
+    missed: bool        # started more than one period late
+    skipped: int        # ticks dropped by a re-anchor just before this one
+
+
+class FixedRateScheduler:
+    """Yields ticks at a fixed rate; see the module docstring for the policy."""
+
+    def __init__(self, dt: float = 0.04, clock=None, *, max_catchup: int = 3):
+        if not (dt > 0 and math.isfinite(dt)):
+            raise ValueError(f"dt: expected a positive number, got {dt}")
+        self.dt = float(dt)
+        self.clock = clock if clock is not None else MonotonicClock()
+        self.max_catchup = int(max_catchup)
+        self.t0 = None
+        self.k = 0
+        self.missed = 0
+        self.skipped = 0
+
+    def start(self, t0: float | None = None) -> None:
+        self.t0 = self.clock.now() if t0 is None else float(t0)
+        self.k = 0
+
+    def _after_wait(self) -> TickInfo:
+        deadline = self.t0 + self.k * self.dt
+        now = self.clock.now()
+        late = now - deadline
+        skipped = 0
+        if late > self.max_catchup * self.dt:
+            skipped = int(late // self.dt)
+            self.t0 += skipped * self.dt  # re-anchor: the dropped ticks never run
+            self.skipped += skipped
+            deadline = self.t0 + self.k * self.dt
+            late = now - deadline
+        missed = late > self.dt or skipped > 0
+        if missed:
+            self.missed += 1
+        info = TickInfo(self.k, deadline, max(late, 0.0), missed, skipped)
+        self.k += 1
+        return info
+
+    def wait(self) -> TickInfo:
+        """Block until the next deadline; return that tick's info."""
+        if self.t0 is None:
+            self.start()
+        self.clock.sleep_until(self.t0 + self.k * self.dt)
+        return self._after_wait()
+
+    async def wait_async(self) -> TickInfo:
+        """As :meth:`wait`, awaiting instead of blocking (for the server's event loop)."""
+        if self.t0 is None:
+            self.start()
+        await self.clock.asleep_until(self.t0 + self.k * self.dt)
+        return self._after_wait()
+
+    def pause(self) -> None:
+        """Stop the clock of this run; :meth:`resume` continues from the next tick."""
+        self.t0 = None
+
+    def resume(self) -> None:
+        """Re-anchor so tick k is due now (a pause is not a miss)."""
+        self.t0 = self.clock.now() - self.k * self.dt

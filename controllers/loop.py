@@ -1,0 +1,92 @@
+"""One closed-loop tick of a run, and the run's sample record (SPEC §3–4)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .human_input import InputMap
+from .plant import Plant
+from .references import Track
+from .runtime import measure
+
+__all__ = ["ClosedLoop", "COLUMNS", "rmse"]
+
+#: The sample record, one row per tick k (state and inputs at the start of tick k).
+COLUMNS = ("k", "t", "s", "d_m", "d_alpha", "d_v", "d_theta", "r_m", "kappa", "u_a",
+           "uh_a", "uh_alpha", "axis_0", "axis_1", "stale", "paused", "lateness")
+_C = {name: i for i, name in enumerate(COLUMNS)}
+
+
+def rmse(d_m) -> float:
+    """``sqrt(mean(d_m²))`` over the run's samples (paper: Evaluation Criteria)."""
+    d = np.asarray(d_m, dtype=float)
+    if d.size == 0:
+        raise ValueError("rmse: no samples")
+    return float(np.sqrt(np.mean(d * d)))
+
+
+class ClosedLoop:
+    """A run: plant, references, one condition's controller and the human's axes.
+
+    :meth:`tick` is the whole of one 25 Hz step and is deterministic in its arguments, so a
+    run driven by a real-time scheduler and a headless replay of the same inputs record the
+    same samples.
+    """
+
+    def __init__(self, track: Track, controller, plant: Plant, input_map: InputMap = InputMap(),
+                 x0=None):
+        if abs(plant.dt - track.config.dt) > 1e-12:
+            raise ValueError(f"plant dt {plant.dt} differs from the track's {track.config.dt}")
+        self.track = track
+        self.controller = controller
+        self.plant = plant
+        self.input_map = input_map
+        self.x = np.zeros(4) if x0 is None else np.array(x0, dtype=float)
+        self.u_a = 0.0
+        self.k = 0
+        self.samples = np.zeros((track.n_ticks, len(COLUMNS)))
+        self._needs = controller.needs
+
+    @property
+    def done(self) -> bool:
+        return self.k >= self.track.n_ticks
+
+    @property
+    def dt(self) -> float:
+        return self.plant.dt
+
+    def tick(self, axes=(0.0, 0.0), *, stale: bool = False, paused: bool = False,
+             lateness: float = 0.0) -> np.ndarray:
+        """Advance one tick with the human's held axes; returns the recorded row.
+
+        Parameters
+        ----------
+        axes : (2,) the human's axes in [−1, 1] for this tick (zero if the input is stale)
+        stale : the input was older than the limit (recorded as a flag)
+        paused : the first tick after a pause (recorded as a flag)
+        lateness : the scheduler's lateness of this tick in s (recorded)
+        """
+        if self.done:
+            raise RuntimeError("the run is over")
+        k, x, tr = self.k, self.x, self.track
+        a0, a1 = (0.0, 0.0) if stale else (float(axes[0]), float(axes[1]))
+        if not (math.isfinite(a0) and math.isfinite(a1)):
+            raise ValueError("axes: expected finite numbers")
+        u_h = self.input_map.to_rates((a0, a1))
+        u_a = float(self.controller.step(measure(self._needs, x), u_h, self.plant.dt))
+        self.u_a = u_a
+        row = self.samples[k]
+        row[:] = (k, tr.t[k], tr.s[k], x[0], x[1], x[2], x[3], tr.r_m[k], tr.kappa[k], u_a,
+                  u_h[0], u_h[1], a0, a1, float(stale), float(paused), lateness)
+        self.x = self.plant.step(x, u_a, u_h, kappa=float(tr.kappa[k]),
+                                 dr_m=float(tr.r_m[k + 1] - tr.r_m[k]))
+        self.k = k + 1
+        return row
+
+    def column(self, name: str) -> np.ndarray:
+        """One column of the samples recorded so far."""
+        return self.samples[: self.k, _C[name]]
+
+    def rmse(self) -> float:
+        return rmse(self.column("d_m"))

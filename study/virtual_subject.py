@@ -1,0 +1,158 @@
+"""Virtual subjects: the paper's ground-truth human as an LQ player (paper: "Ground Truth
+Human Model"), best-responding to the automation's policy of each condition, with a
+reaction delay, motor noise and per-subject variability drawn from a seeded cohort.
+
+They drive headless runs, the pilot, and the load and browser tests, always through the
+same input path as a person: axes in [−1, 1], then the deadzone and the rate limits.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import scipy.linalg
+
+from controllers import ControllerSet, HumanModel, PAPER_HUMAN, VMParams, lqr, system_matrices
+from controllers.human_input import InputMap
+
+__all__ = ["SubjectTraits", "draw_cohort", "VirtualSubject", "best_response_gain"]
+
+
+@dataclasses.dataclass(frozen=True)
+class SubjectTraits:
+    """One virtual subject. Defaults are the cohort's centre (documented choices).
+
+    q_scale : multiplies the human's Q_h (how much they care about the errors)
+    delay_s : reaction delay (default 0.2 s)
+    noise_sd : motor noise on each axis (axis units, low-pass filtered with tau 0.15 s)
+    seed : the subject's own noise stream
+    """
+
+    q_scale: float = 1.0
+    delay_s: float = 0.2
+    noise_sd: float = 0.05
+    seed: int = 0
+
+
+def draw_cohort(n: int, rng: np.random.Generator) -> list:
+    """n subjects: q_scale ~ logN(0, 0.3), delay ~ U(0.15, 0.3) s, noise ~ U(0.02, 0.1)."""
+    if n < 1:
+        raise ValueError(f"subjects: expected ≥ 1, got {n}")
+    return [SubjectTraits(q_scale=float(np.exp(rng.normal(0, 0.3))),
+                          delay_s=float(rng.uniform(0.15, 0.3)),
+                          noise_sd=float(rng.uniform(0.02, 0.1)),
+                          seed=int(rng.integers(0, 2 ** 31 - 1))) for _ in range(n)]
+
+
+def best_response_gain(condition: str, cs: ControllerSet, params: VMParams,
+                       human: HumanModel = PAPER_HUMAN, q_scale: float = 1.0) -> np.ndarray:
+    """The human's LQ best response to the condition's automation.
+
+    NC and FISC are static policies ``u_a = −K x``: the human solves the CARE of
+    ``(A − B_a K, B_h, q·Q_h, R_hh)``; the gain acts on x (2×4). LISC is dynamic: on
+    ``z = [x, u_a]`` the automation is ``u̇_a = −K_LI x_e`` with x_κ formed from u_h, so the
+    human solves the CARE of the augmented system; the gain acts on z (2×5).
+    """
+    m = system_matrices(params)
+    Q = human.Q * q_scale
+    if condition == "NC":
+        K_a = np.zeros((1, 4))
+        K_a[0, 2:] = np.asarray(cs.K_NC).reshape(2)
+        return lqr(m.A - m.B_a @ K_a, m.B_h, Q, human.R_hh).K
+    if condition == "FISC":
+        return lqr(m.A - m.B_a @ np.asarray(cs.K_FI).reshape(1, 4), m.B_h, Q, human.R_hh).K
+    if condition == "LISC":
+        k = np.asarray(cs.K_LI).reshape(5)
+        Xa, Xh = np.asarray(cs.Xi_a).reshape(2, 1), np.asarray(cs.Xi_h).reshape(2, 2)
+        Az = np.zeros((5, 5))
+        Az[:4, :4] = m.A
+        Az[:4, 4:5] = m.B_a
+        Az[4, 2:4] = -k[:2]
+        Az[4, 4] = -(k[2] + k[3:] @ Xa[:, 0])
+        Bz = np.vstack([m.B_h, -(k[3:] @ Xh).reshape(1, 2)])
+        Qz = scipy.linalg.block_diag(Q, np.zeros((1, 1)))
+        return lqr(Az, Bz, Qz, human.R_hh).K
+    raise ValueError(f"condition: expected NC, FISC or LISC, got {condition!r}")
+
+
+def _internal_model(condition: str, cs: ControllerSet, params: VMParams, dt: float):
+    """The subject's internal model of the loop without them, ``z⁺ = M z + N u_h`` at dt.
+
+    z is x (NC, FISC) or [x, u_a] (LISC, whose discrete integrator is modelled exactly as
+    :class:`controllers.LISCController` runs it).
+    """
+    from controllers import discretize
+    m = system_matrices(params)
+    d = discretize(m.A, m.B, dt)
+    Bd_a, Bd_h = d.Bd[:, :1], d.Bd[:, 1:]
+    if condition == "NC":
+        K_a = np.zeros((1, 4))
+        K_a[0, 2:] = np.asarray(cs.K_NC).reshape(2)
+        return d.Ad - Bd_a @ K_a, Bd_h
+    if condition == "FISC":
+        return d.Ad - Bd_a @ np.asarray(cs.K_FI).reshape(1, 4), Bd_h
+    k = np.asarray(cs.K_LI).reshape(5)
+    Xa, Xh = np.asarray(cs.Xi_a).reshape(2), np.asarray(cs.Xi_h).reshape(2, 2)
+    ks = k[2] + k[3:] @ Xa
+    a = math.exp(-ks * dt)
+    b = dt if abs(ks * dt) < 1e-9 else (1 - a) / ks
+    M = np.zeros((5, 5))
+    M[:4, :4] = d.Ad
+    M[:4, 4:5] = Bd_a
+    M[4, 2:4] = -b * k[:2]
+    M[4, 4] = a
+    N = np.vstack([Bd_h, -b * (k[3:] @ Xh).reshape(1, 2)])
+    return M, N
+
+
+class VirtualSubject:
+    """Produces the axes for each tick from what it perceived ``delay_s`` ago.
+
+    Like the optimal-control model of the human operator (Kleinman, Baron and Levison), the
+    subject does not act on the stale picture: it predicts the present state from it with
+    its internal model of the loop and the commands it gave since, and applies its LQ gain
+    to the prediction. Disturbances it has not seen yet (a step of the red line, a curve)
+    reach it only after the delay. Motor noise is added to the axes.
+
+    Call :meth:`act` once per tick with the current state x and the automation's u_a; it
+    returns ``(axis_0, axis_1)``.
+    """
+
+    def __init__(self, traits: SubjectTraits, condition: str, cs: ControllerSet,
+                 params: VMParams, *, input_map: InputMap = InputMap(), dt: float = 0.04,
+                 human: HumanModel = PAPER_HUMAN):
+        self.traits = traits
+        self.condition = condition
+        self.input_map = input_map
+        self.K = best_response_gain(condition, cs, params, human, traits.q_scale)
+        self._uses_ua = self.K.shape[1] == 5
+        self._delay = max(0, int(round(traits.delay_s / dt)))
+        self._buf = [np.zeros(self.K.shape[1])] * (self._delay + 1)
+        self._cmd = [np.zeros(2)] * max(self._delay, 1)
+        self._M, self._N = _internal_model(condition, cs, params, dt)
+        self._i = 0
+        self._rng = np.random.default_rng(traits.seed)
+        self._rho = math.exp(-dt / 0.15)
+        self._noise_scale = traits.noise_sd * math.sqrt(1 - self._rho ** 2)
+        self._n = np.zeros(2)
+
+    def act(self, x, u_a: float) -> tuple:
+        z = np.empty(self.K.shape[1])
+        z[:4] = x
+        if self._uses_ua:
+            z[4] = u_a
+        n = len(self._buf)
+        self._buf[self._i % n] = z
+        seen = self._buf[(self._i + 1) % n] if self._i >= self._delay else np.zeros_like(z)
+        # Predict the present from the delayed picture and the commands given since.
+        d = self._delay
+        for j in range(d):
+            seen = self._M @ seen + self._N @ self._cmd[(self._i - d + j) % d]
+        u_h = -self.K @ seen
+        if d:
+            self._cmd[self._i % d] = u_h
+        self._i += 1
+        self._n = self._rho * self._n + self._noise_scale * self._rng.standard_normal(2)
+        ax = self.input_map.to_axes(u_h)
+        return (max(-1.0, min(1.0, ax[0] + self._n[0])), max(-1.0, min(1.0, ax[1] + self._n[1])))

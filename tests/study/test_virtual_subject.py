@@ -1,0 +1,92 @@
+import numpy as np
+import pytest
+
+from controllers import PAPER_PARAMS, published_controller_set, system_matrices
+from controllers.lisc import lisc_closed_loop
+from study.latin_square import carryover_counts, williams_design
+from study.pilot import run_pilot, simulate_run
+from study.virtual_subject import SubjectTraits, best_response_gain, draw_cohort
+
+
+@pytest.mark.parametrize("cond", ["NC", "FISC", "LISC"])
+def test_best_response_stabilises_the_loop(cond):
+    cs = published_controller_set()
+    K = best_response_gain(cond, cs, PAPER_PARAMS)
+    m = system_matrices()
+    if cond == "LISC":
+        assert K.shape == (2, 5)
+        k = cs.K_LI.reshape(5)
+        # closed loop on [x, u_a] with u_h = −K z
+        A = np.zeros((5, 5))
+        A[:4, :4] = m.A
+        A[:4, 4:5] = m.B_a
+        A[4, 2:4] = -k[:2]
+        A[4, 4] = -(k[2] + k[3:] @ cs.Xi_a[:, 0])
+        Bz = np.vstack([m.B_h, -(k[3:] @ cs.Xi_h).reshape(1, 2)])
+        assert np.linalg.eigvals(A - Bz @ K).real.max() < 0
+    else:
+        Ka = np.zeros((1, 4))
+        if cond == "NC":
+            Ka[0, 2:] = cs.K_NC
+        else:
+            Ka = cs.K_FI
+        assert np.linalg.eigvals(m.A - m.B_a @ Ka - m.B_h @ K).real.max() < 0
+
+
+def test_fisc_best_response_to_nash_gain_is_the_nash_human():
+    # Against the Nash automation gain the human's best response is the Nash K_h.
+    from controllers import PUBLISHED, vm_game_nash
+    m = system_matrices()
+    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    cs = published_controller_set()
+    import dataclasses
+    cs2 = dataclasses.replace(cs, K_FI=nash.K[0])
+    np.testing.assert_allclose(best_response_gain("FISC", cs2, PAPER_PARAMS), nash.K[1],
+                               atol=1e-8)
+
+
+def test_cohort_is_seeded():
+    a = draw_cohort(5, np.random.default_rng(3))
+    b = draw_cohort(5, np.random.default_rng(3))
+    assert a == b and len({t.seed for t in a}) == 5
+
+
+def test_virtual_subject_run_is_reproducible():
+    cs = published_controller_set()
+    t = SubjectTraits(seed=11)
+    a = simulate_run("LISC", "step", cs, PAPER_PARAMS, t, duration=10.0)
+    b = simulate_run("LISC", "step", cs, PAPER_PARAMS, t, duration=10.0)
+    np.testing.assert_array_equal(a.samples, b.samples)
+
+
+def test_williams_design_balanced_first_order_carryover():
+    seqs = williams_design(3)
+    assert len(seqs) == 6 and len({tuple(s) for s in seqs}) == 6
+    counts = carryover_counts(seqs)
+    assert set(counts.values()) == {2} and len(counts) == 6
+    for n in (4, 5, 6):
+        c = carryover_counts(williams_design(n))
+        assert len(set(c.values())) == 1 and len(c) == n * (n - 1)
+    # each condition appears once per position in each square
+    for pos in range(3):
+        assert sorted(s[pos] for s in seqs) == [0, 0, 1, 1, 2, 2]
+
+
+def test_pilot_12_subjects_nc_worst():
+    # Issue 3: mean RMSE NC > FISC and NC > LISC. How close LISC is to FISC is reported,
+    # not tested.
+    res = run_pilot(12, published_controller_set(), PAPER_PARAMS, seed=0)
+    t = res.table()
+    assert t["NC"]["rmse_mean"] > t["FISC"]["rmse_mean"]
+    assert t["NC"]["rmse_mean"] > t["LISC"]["rmse_mean"]
+    assert len(res.runs) == 12 * 6
+    # every subject ran each condition on both trajectory types, with one neutral label each
+    for s in range(12):
+        rs = [r for r in res.runs if r.subject == s]
+        assert {(r.condition, r.trajectory) for r in rs} == {
+            (c, k) for c in ("NC", "FISC", "LISC") for k in ("step", "v")}
+        labels = {r.condition: r.label for r in rs}
+        assert sorted(labels.values()) == ["Controller A", "Controller B", "Controller C"]
+        # the two runs of a condition are consecutive
+        order = [r.condition for r in sorted(rs, key=lambda r: r.position)]
+        assert order[0] == order[1] and order[2] == order[3] and order[4] == order[5]
