@@ -51,7 +51,7 @@ def cmd_simulate(args) -> int:
             _write_samples_csv(Path(args.out), loop.samples)
             print(f"wrote {args.out}")
         if args.plot:
-            from app.plots import plot_run
+            from study.plots import plot_run
             plot_run(track, loop.samples, args.plot,
                      title=f"{args.condition}, {args.trajectory} track, RMSE {loop.rmse():.3f} m")
             print(f"wrote {args.plot}")
@@ -60,12 +60,34 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _existing_store(path):
+    from study.store import StoreError, open_store
+    if not Path(path).is_file():
+        raise _cli_error(f"--db: no such database: {path}")
+    try:
+        return open_store(path)
+    except StoreError as exc:
+        raise _cli_error(f"--db: {exc}") from None
+
+
+def _study_config(args):
+    from study.config import ConfigError, StudyConfig, load_config
+    if args.study:
+        try:
+            return load_config(args.study), Path(args.study).read_text()
+        except ConfigError as exc:
+            raise _cli_error(f"--study: {exc}") from None
+    return StudyConfig(run_s=args.duration, controllers=args.design or "published"), None
+
+
 def cmd_pilot(args) -> int:
     from controllers import PUBLISHED
     from study.pilot import run_pilot
-    cs, params = _controllers(args)
     if args.subjects < 1:
         raise _cli_error("--subjects: expected at least 1")
+    if args.db:
+        return _pilot_db(args)
+    cs, params = _controllers(args)
 
     def bar(done, total):
         if args.json:
@@ -112,7 +134,177 @@ def cmd_pilot(args) -> int:
     return 0
 
 
+def _pilot_db(args) -> int:
+    import time
+    from controllers import PUBLISHED
+    from study.analysis import AnalysisError, collect
+    from study.designs import DesignFileError
+    from study.pilot import run_pilot_db
+    from study.service import create_study, load_study
+    from study.store import StoreError, open_store
+    import numpy as np
+    config, toml_text = _study_config(args)
+    try:
+        store = open_store(args.db)
+    except StoreError as exc:
+        raise _cli_error(f"--db: {exc}") from None
+    try:
+        sid = create_study(store=store, config=config, config_toml=toml_text)
+    except DesignFileError as exc:
+        raise _cli_error(f"controllers: {exc}") from None
+    study = load_study(store=store, study_id=sid)
+
+    def bar(done, total):
+        if not args.json:
+            w = 30
+            f = int(w * done / total)
+            print(f"\r[{'#' * f}{'.' * (w - f)}] {done}/{total} runs", end="", file=sys.stderr,
+                  flush=True)
+
+    t0 = time.perf_counter()
+    run_pilot_db(store=store, study=study, n_subjects=args.subjects, seed=args.seed,
+                 progress=bar)
+    elapsed = time.perf_counter() - t0
+    if not args.json:
+        print(file=sys.stderr)
+    subs = collect(store=store, study_id=sid)["subjects"]
+    table = {}
+    for c in study.config.conditions:
+        v = [s["rmse"][c] for s in subs.values() if c in s["rmse"]]
+        table[c] = {"rmse_mean": float(np.mean(v)),
+                    "rmse_sd": float(np.std(v, ddof=1)) if len(v) > 1 else 0.0}
+    if args.out:
+        from study.export import export_csv
+        try:
+            export_csv(store=store, out_dir=args.out, study_id=sid)
+        except OSError as exc:
+            raise _cli_error(f"--out: cannot write {args.out}: {exc}") from None
+    store.close()
+    if args.json:
+        print(json.dumps({"n_subjects": args.subjects, "conditions": table,
+                          "elapsed_s": elapsed, "db": args.db, "study_id": sid}))
+        return 0
+    paper = dict(zip(("NC", "FISC", "LISC"), PUBLISHED.rmse))
+    print(f"study #{sid} in {args.db}: {args.subjects} virtual subjects "
+          f"({study.controllers.source} controllers, v = {study.params.v} m/s)")
+    print(f"{'':6} {'ours':>18} {'paper':>18}")
+    for c in ("NC", "FISC", "LISC"):
+        t = table[c]
+        pm, ps = paper[c]
+        print(f"{c:6} {t['rmse_mean']:9.3f} ({t['rmse_sd']:.3f}) {pm:9.3f} ({ps:.3f})")
+    print(f"{elapsed:.1f} s; next: lisc analyze --db {args.db}")
+    return 0
+
+
+def cmd_study_init(args) -> int:
+    from study.config import DEFAULT_TOML
+    p = Path(args.file)
+    if p.exists() and not args.force:
+        raise _cli_error(f"{p} exists (use --force to overwrite)")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(DEFAULT_TOML)
+    except OSError as exc:
+        raise _cli_error(f"cannot write {p}: {exc}") from None
+    print(f"wrote {p}: edit it, then `lisc serve --study {p}` or `lisc pilot --study {p} ...`")
+    return 0
+
+
+def _print_analysis(res) -> None:
+    d = res["descriptives"]
+    print(f"study #{res['study']['id']} {res['study']['name']!r}: n = {res['n']} complete of "
+          f"{res['n_enrolled']} ({res['study']['controllers']} controllers, v = {res['study']['v']})")
+    print(res["counterbalancing"]["note"])
+    for e in res["excluded"]:
+        print(f"  excluded {e['subject']}: missing {', '.join(e['missing'])}")
+    print("\nRMSE of d_m, mean (SD) in m")
+    for c, v in d.items():
+        print(f"  {c:5} {v['mean']:.4f} ({v['sd']:.4f})")
+    h1, h2 = res["H1"], res["H2"]
+    print(f"\nH1 LISC better than NC: t({h1['df']}) = {h1['t']:.3f}, p = {h1['p']:.3g}, "
+          f"α = {h1['alpha']:g} (Bonferroni) → {'accepted' if h1['accepted'] else 'rejected'}; "
+          f"d_z = {h1.get('dz', float('nan')):.2f}, power {h1.get('power', float('nan')):.2f}, "
+          f"n for 80 % power {h1.get('n_for_80_power')}")
+    print(f"H2 FISC ≡ LISC within [{h2['low']:g}, {h2['upp']:g}] m: p = ({h2['p_lower']:.3g}, "
+          f"{h2['p_upper']:.3g}), 90 % CI [{h2['ci90'][0]:.4f}, {h2['ci90'][1]:.4f}], "
+          f"α = {h2['alpha']:g} → {'equivalent' if h2['equivalent'] else 'not shown equivalent'}")
+    for k, q in res["questionnaire"].items():
+        means = " / ".join(f"{c} {v['mean']:.2f}" for c, v in q["descriptives"].items())
+        if "H1" not in q:
+            print(f"{k}: {means} (n = {q['n']}: too few to test)")
+            continue
+        print(f"{k}: {means}; H1 p = {q['H1']['p']:.3g} → "
+              f"{'accepted' if q['H1']['accepted'] else 'rejected'}; H2 p = "
+              f"({q['H2']['p_lower']:.3g}, {q['H2']['p_upper']:.3g}) → "
+              f"{'equivalent' if q['H2']['equivalent'] else 'not shown equivalent'} within "
+              f"[{q['H2']['low']:g}, {q['H2']['upp']:g}]")
+
+
+def cmd_analyze(args) -> int:
+    from study.analysis import AnalysisError, analyze
+    store = _existing_store(args.db)
+    try:
+        res = analyze(store=store, study_id=args.study_id)
+    except (AnalysisError, ValueError) as exc:
+        raise _cli_error(str(exc)) from None
+    if args.json:
+        print(json.dumps(res, indent=1))
+    else:
+        _print_analysis(res)
+    return 0
+
+
+def cmd_report(args) -> int:
+    from study.analysis import AnalysisError
+    from study.report import build_report
+    store = _existing_store(args.db)
+    try:
+        text = build_report(store=store, study_id=args.study_id)
+    except (AnalysisError, ValueError) as exc:
+        raise _cli_error(str(exc)) from None
+    try:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text)
+    except OSError as exc:
+        raise _cli_error(f"--out: cannot write {args.out}: {exc}") from None
+    print(f"wrote {args.out} ({len(text) // 1024} KiB)")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from study.export import export_csv
+    store = _existing_store(args.db)
+    try:
+        paths = export_csv(store=store, out_dir=args.out, study_id=args.study_id)
+    except OSError as exc:
+        raise _cli_error(f"--out: cannot write {args.out}: {exc}") from None
+    except ValueError as exc:
+        raise _cli_error(str(exc)) from None
+    for p in paths:
+        print(f"wrote {p}")
+    return 0
+
+
 def register(sub) -> None:
+    si = sub.add_parser("study", help="study configuration")
+    si_sub = si.add_subparsers(dest="study_command", required=True)
+    init = si_sub.add_parser("init", help="write a documented default study config (TOML)")
+    init.add_argument("file")
+    init.add_argument("--force", action="store_true")
+    init.set_defaults(fn=cmd_study_init)
+
+    for name, fn, hlp in (("analyze", cmd_analyze, "tables and hypothesis decisions"),
+                          ("report", cmd_report, "a self-contained HTML report"),
+                          ("export", cmd_export, "CSV files of the whole study")):
+        a = sub.add_parser(name, help=hlp)
+        a.add_argument("--db", required=True)
+        a.add_argument("--study-id", type=int, default=None, help="default: the newest study")
+        if name == "analyze":
+            a.add_argument("--json", action="store_true")
+        else:
+            a.add_argument("--out", required=True)
+        a.set_defaults(fn=fn)
+
     s = sub.add_parser("simulate", help="one headless run with a virtual subject")
     s.add_argument("--condition", required=True, choices=["NC", "FISC", "LISC"])
     s.add_argument("--trajectory", required=True, choices=["step", "v"])
@@ -128,6 +320,8 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--design", default=None, help="design JSON (default: the published set)")
     p.add_argument("--duration", type=float, default=100.0, help="run length in s")
-    p.add_argument("--out", default=None, help="write runs.csv and the samples into DIR")
+    p.add_argument("--out", default=None, help="write CSV files into DIR")
+    p.add_argument("--db", default=None, help="write into a study database (SQLite)")
+    p.add_argument("--study", default=None, help="study config TOML (with --db)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_pilot)

@@ -19,7 +19,8 @@ from .blinding import assign_labels
 from .latin_square import williams_design
 from .virtual_subject import SubjectTraits, VirtualSubject, draw_cohort
 
-__all__ = ["PilotRun", "PilotResult", "run_pilot", "simulate_run", "subject_plan"]
+__all__ = ["PilotRun", "PilotResult", "run_pilot", "simulate_run", "subject_plan",
+           "run_pilot_db", "synthetic_answers"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,3 +103,76 @@ def run_pilot(n_subjects: int, cs: ControllerSet, params: VMParams, *, seed: int
                 if progress:
                     progress(len(runs), total)
     return PilotResult(n_subjects=n_subjects, runs=runs, elapsed_s=time.perf_counter() - t0)
+
+
+def synthetic_answers(rmse_by_condition: dict, items, rng: np.random.Generator) -> dict:
+    """A virtual subject's questionnaire: a documented toy model, not a claim about people.
+
+    Each answer is ``round(9.5 − 30·RMSE + N(0, 1))`` clipped to the item's range, with
+    RMSE the subject's mean over that condition's two runs: better tracking, better ratings.
+    """
+    out = {}
+    for c, r in rmse_by_condition.items():
+        out[c] = {it.id: int(np.clip(round(9.5 - 30.0 * r + rng.normal(0, 1.0)), it.min, it.max))
+                  for it in items}
+    return out
+
+
+def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
+                 progress: Callable[[int, int], None] | None = None) -> dict:
+    """Run ``n_subjects`` virtual subjects through the real protocol into the database.
+
+    Every step goes through :class:`study.protocol.Protocol` and the samples through the
+    sample writer, exactly as for a person; returns ``{"subjects": [...], "elapsed_s"}``.
+    """
+    from .service import enrol
+    from .writer import SampleWriter
+    if n_subjects < 1:
+        raise ValueError(f"subjects: expected ≥ 1, got {n_subjects}")
+    t0 = time.perf_counter()
+    own_writer = writer is None
+    writer = writer or SampleWriter(store.path)
+    cfg, cs, params, proto = study.config, study.controllers, study.params, study.protocol
+    rng = np.random.default_rng(seed)
+    cohort = draw_cohort(n_subjects, rng)
+    tracks = {k: make_track(TrackConfig(kind=k, duration=cfg.run_s, v=params.v))
+              for k in cfg.trajectories}
+    fam = make_track(TrackConfig(kind="step", duration=cfg.familiarisation_s, v=params.v))
+    existing = len(__import__("study.store", fromlist=["x"]).list_subjects(store=store,
+                                                                          study_id=study.id))
+    total = n_subjects * (1 + len(cfg.conditions) * len(cfg.trajectories))
+    done, codes = 0, []
+    for i, traits in enumerate(cohort):
+        subj = enrol(store=store, study=study, code=f"V{existing + i + 1:03d}")
+        sid = subj["id"]
+        codes.append(subj["code"])
+        proto.consent(sid)
+        proto.instructions_done(sid)
+        rmse = {}
+        while True:
+            step = proto.current(sid)
+            if step.kind in ("familiarisation", "run"):
+                run, step = proto.start_run(sid)
+                cond = step.condition or "NC"
+                track = fam if step.kind == "familiarisation" else tracks[step.trajectory]
+                loop = simulate_run(cond, step.trajectory, cs, params, traits, track=track)
+                writer.submit(run["id"], loop.samples)
+                proto.complete_run(run["id"], rmse=loop.rmse(), n_samples=track.n_ticks)
+                if step.kind == "run":
+                    rmse.setdefault(cond, []).append(loop.rmse())
+                done += 1
+                if progress:
+                    progress(done, total)
+            elif step.kind == "questionnaire":
+                ans = synthetic_answers({step.condition: float(np.mean(rmse[step.condition]))},
+                                        cfg.items, rng)[step.condition]
+                proto.submit_questionnaire(sid, ans, notes="(virtual subject)")
+            elif step.kind == "final":
+                proto.submit_final(sid, "(virtual subject)")
+            else:
+                break
+    if own_writer:
+        writer.close()
+    else:
+        writer.flush()
+    return {"subjects": codes, "elapsed_s": time.perf_counter() - t0}

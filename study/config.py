@@ -1,0 +1,215 @@
+"""The study configuration (TOML). ``lisc study init FILE`` writes :data:`DEFAULT_TOML`."""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+
+from controllers.references import TRAJECTORY_TYPES
+from controllers.runtime import CONDITIONS
+
+__all__ = ["StudyConfig", "QuestionItem", "ConfigError", "load_config", "parse_config",
+           "DEFAULT_TOML"]
+
+
+class ConfigError(ValueError):
+    """The study config is malformed; the message names the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class QuestionItem:
+    id: str
+    text: str
+    low: str
+    high: str
+    min: int = 0
+    max: int = 10
+
+
+PAPER_ITEMS = (
+    QuestionItem("Q1", "How do you assess your task performance?", "insufficient", "very good"),
+    QuestionItem("Q2", "How intuitive did you find the support?", "not intuitive",
+                 "very intuitive"),
+    QuestionItem("Q3", "How useful was the support to better accomplish the task?",
+                 "very disturbing", "very helpful"),
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    name: str = "LISC study"
+    seed: int = 1
+    conditions: tuple = CONDITIONS
+    controllers: str = "published"          # "published" or a design JSON path
+    v: float | None = None                  # None: the design's own velocity
+    trajectories: tuple = TRAJECTORY_TYPES
+    familiarisation_s: float = 250.0
+    run_s: float = 100.0
+    items: tuple = PAPER_ITEMS
+    alpha_h1: float = 0.02
+    bonferroni: int = 2
+    alpha_h2: float = 0.05
+    tost_rmse: tuple = (-0.1, 0.1)          # m, FISC − LISC
+    tost_items: tuple = (-1.0, 1.0)         # points, FISC − LISC
+
+    @property
+    def alpha_h1_corrected(self) -> float:
+        return self.alpha_h1 / self.bonferroni
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["items"] = [dataclasses.asdict(i) for i in self.items]
+        return d
+
+
+DEFAULT_TOML = '''# lisc study configuration. Every field is optional; these are the defaults.
+# Written by `lisc study init`. Durations in seconds, RMSE bounds in metres.
+
+name = "LISC study"
+# Seed of everything drawn per subject: the order of the two trajectories inside a
+# condition and the neutral labels. The condition order is the Williams design (6
+# sequences for 3 conditions): subject i gets sequence i mod 6.
+seed = 1
+
+# Condition codes (experimenter side only; subjects see "Controller A/B/C").
+conditions = ["NC", "FISC", "LISC"]
+# "published": the paper's printed gains; or the path of a design JSON from `lisc design`.
+controllers = "published"
+# Vehicle velocity in m/s. Leave unset to use the design's own velocity; a design file must
+# have been computed for the same v (`lisc design --v`).
+# v = 1.2
+
+trajectories = ["step", "v"]
+familiarisation_s = 250.0   # free practice before the first condition
+run_s = 100.0               # one run; each condition has one run per trajectory type
+
+[hypotheses]
+# H1: LISC better than NC, one-tailed paired t-test, alpha Bonferroni-corrected.
+alpha_h1 = 0.02
+bonferroni = 2              # H1's alpha is divided by this (0.02 / 2 = 0.01)
+# H2: FISC and LISC equivalent, paired TOST with the bounds below (90 % CI).
+alpha_h2 = 0.05
+tost_rmse = [-0.1, 0.1]     # equivalence bounds for RMSE (m), on FISC − LISC
+tost_items = [-1.0, 1.0]    # equivalence bounds for Q1-Q3 (points), on FISC − LISC
+
+# The questionnaire after each condition: 0..10 scales with the paper's anchors.
+[[items]]
+id = "Q1"
+text = "How do you assess your task performance?"
+low = "insufficient"
+high = "very good"
+
+[[items]]
+id = "Q2"
+text = "How intuitive did you find the support?"
+low = "not intuitive"
+high = "very intuitive"
+
+[[items]]
+id = "Q3"
+text = "How useful was the support to better accomplish the task?"
+low = "very disturbing"
+high = "very helpful"
+'''
+
+
+def _num(d, key, default, *, positive=False, prob=False):
+    val = d.get(key, default)
+    if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
+        raise ConfigError(f"{key}: expected a number, got {val!r}")
+    if positive and val <= 0:
+        raise ConfigError(f"{key}: expected > 0, got {val}")
+    if prob and not (0 < val < 1):
+        raise ConfigError(f"{key}: expected 0 < {key} < 1, got {val}")
+    return float(val)
+
+
+def _bounds(d, key, default):
+    val = d.get(key, list(default))
+    if (not isinstance(val, (list, tuple)) or len(val) != 2
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in val)):
+        raise ConfigError(f"{key}: expected [low, high], got {val!r}")
+    lo, hi = float(val[0]), float(val[1])
+    if not lo < 0 < hi:
+        raise ConfigError(f"{key}: expected low < 0 < high, got [{lo}, {hi}]")
+    return (lo, hi)
+
+
+def parse_config(data: dict) -> StudyConfig:
+    """A :class:`StudyConfig` from a parsed TOML document."""
+    base = StudyConfig()
+    known = {"name", "seed", "conditions", "controllers", "v", "trajectories",
+             "familiarisation_s", "run_s", "hypotheses", "items"}
+    unknown = set(data) - known
+    if unknown:
+        raise ConfigError(f"unknown field(s) {sorted(unknown)}")
+    name = data.get("name", base.name)
+    if not isinstance(name, str) or not name.strip():
+        raise ConfigError("name: expected a non-empty string")
+    seed = data.get("seed", base.seed)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ConfigError(f"seed: expected an integer, got {seed!r}")
+    conds = tuple(data.get("conditions", base.conditions))
+    if sorted(conds) != sorted(CONDITIONS):
+        raise ConfigError(f"conditions: expected the three codes {list(CONDITIONS)}, got {list(conds)}")
+    trajs = tuple(data.get("trajectories", base.trajectories))
+    if not trajs or any(t not in TRAJECTORY_TYPES for t in trajs) or len(set(trajs)) != len(trajs):
+        raise ConfigError(f"trajectories: expected a subset of {list(TRAJECTORY_TYPES)}, got {list(trajs)}")
+    ctrl = data.get("controllers", base.controllers)
+    if not isinstance(ctrl, str) or not ctrl:
+        raise ConfigError("controllers: expected 'published' or a design JSON path")
+    v = data.get("v", None)
+    if v is not None:
+        v = _num(data, "v", None, positive=True)
+    h = data.get("hypotheses", {})
+    if not isinstance(h, dict):
+        raise ConfigError("hypotheses: expected a table")
+    unknown_h = set(h) - {"alpha_h1", "bonferroni", "alpha_h2", "tost_rmse", "tost_items"}
+    if unknown_h:
+        raise ConfigError(f"hypotheses: unknown field(s) {sorted(unknown_h)}")
+    bonf = h.get("bonferroni", base.bonferroni)
+    if isinstance(bonf, bool) or not isinstance(bonf, int) or bonf < 1:
+        raise ConfigError(f"hypotheses.bonferroni: expected an integer ≥ 1, got {bonf!r}")
+    items_raw = data.get("items", None)
+    if items_raw is None:
+        items = base.items
+    else:
+        if not isinstance(items_raw, list) or not items_raw:
+            raise ConfigError("items: expected a list of questionnaire items")
+        items = []
+        for i, it in enumerate(items_raw):
+            if not isinstance(it, dict):
+                raise ConfigError(f"items[{i}]: expected a table")
+            for f in ("id", "text", "low", "high"):
+                if not isinstance(it.get(f), str) or not it[f].strip():
+                    raise ConfigError(f"items[{i}].{f}: expected a non-empty string")
+            lo, hi = it.get("min", 0), it.get("max", 10)
+            if not (isinstance(lo, int) and isinstance(hi, int) and lo < hi):
+                raise ConfigError(f"items[{i}]: expected integer min < max")
+            items.append(QuestionItem(it["id"], it["text"], it["low"], it["high"], lo, hi))
+        if len({i.id for i in items}) != len(items):
+            raise ConfigError("items: ids must be unique")
+        items = tuple(items)
+    return StudyConfig(
+        name=name.strip(), seed=seed, conditions=conds, controllers=ctrl, v=v,
+        trajectories=trajs, familiarisation_s=_num(data, "familiarisation_s",
+                                                   base.familiarisation_s, positive=True),
+        run_s=_num(data, "run_s", base.run_s, positive=True), items=items,
+        alpha_h1=_num(h, "alpha_h1", base.alpha_h1, prob=True), bonferroni=bonf,
+        alpha_h2=_num(h, "alpha_h2", base.alpha_h2, prob=True),
+        tost_rmse=_bounds(h, "tost_rmse", base.tost_rmse),
+        tost_items=_bounds(h, "tost_items", base.tost_items))
+
+
+def load_config(path) -> StudyConfig:
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"study config not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"study config {path} is not valid TOML: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"study config {path} unreadable: {exc}") from None
+    return parse_config(data)

@@ -1,0 +1,103 @@
+"""``lisc export``: the study as CSV files (unblinded: experimenter side only)."""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+from . import store as st
+from .analysis import analyze
+
+__all__ = ["export_csv", "EXPORT_FILES"]
+
+EXPORT_FILES = ("samples.csv", "runs.csv", "questionnaires.csv", "subjects.csv", "results.csv")
+
+
+def _flatten(prefix, o, out):
+    if isinstance(o, dict):
+        for k, v in o.items():
+            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
+    elif isinstance(o, list) and all(not isinstance(v, (dict, list)) for v in o):
+        out.append((prefix, json.dumps(o)))
+    elif isinstance(o, list):
+        for i, v in enumerate(o):
+            _flatten(f"{prefix}[{i}]", v, out)
+    else:
+        out.append((prefix, o))
+
+
+def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list:
+    """Write the five CSV files into ``out_dir``; return their paths.
+
+    results.csv holds the analysis flattened to ``key,value`` rows; if the data are too
+    incomplete to test, it holds the reason instead.
+    """
+    studies = st.list_studies(store=store)
+    if not studies:
+        raise ValueError("the database holds no study")
+    sid = study_id if study_id is not None else studies[-1]["id"]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    subjects = {s["id"]: s for s in st.list_subjects(store=store, study_id=sid)}
+    runs = st.list_runs(store=store, study_id=sid)
+    paths = []
+
+    p = out / "subjects.csv"
+    with p.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["subject", "idx", "sequence_index", "order", "labels", "trajectories", "age",
+                    "gender", "step", "final_notes", "created_at"])
+        for s in subjects.values():
+            w.writerow([s["code"], s["idx"], s["sequence_index"], " ".join(json.loads(s["order_json"])),
+                        json.dumps(json.loads(s["labels_json"])), s["trajectories_json"],
+                        s["age"], s["gender"], s["step"], s["final_notes"], s["created_at"]])
+    paths.append(p)
+
+    p = out / "runs.csv"
+    with p.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["run_id", "subject", "kind", "condition", "trajectory", "step", "attempt",
+                    "status", "rmse", "n_samples", "started_at", "ended_at", "reason"])
+        for r in runs:
+            w.writerow([r["id"], r["subject_code"], r["kind"], r["condition"], r["trajectory"],
+                        r["step"], r["attempt"], r["status"], r["rmse"], r["n_samples"],
+                        r["started_at"], r["ended_at"], r["reason"]])
+    paths.append(p)
+
+    p = out / "questionnaires.csv"
+    qs = st.list_questionnaires(store=store, study_id=sid)
+    item_ids = sorted({k for q in qs for k in json.loads(q["answers_json"])})
+    with p.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["subject", "condition", *item_ids, "notes", "submitted_at"])
+        for q in qs:
+            a = json.loads(q["answers_json"])
+            w.writerow([q["subject_code"], q["condition"], *[a.get(i) for i in item_ids],
+                        q["notes"], q["submitted_at"]])
+    paths.append(p)
+
+    p = out / "samples.csv"
+    cols = st.SAMPLE_COLUMNS
+    with p.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["run_id", "subject", "condition", "trajectory", "attempt", "status", *cols])
+        for r in runs:
+            samples = st.get_samples(store=store, run_id=r["id"])
+            pre = [r["id"], r["subject_code"], r["condition"] or "", r["trajectory"],
+                   r["attempt"], r["status"]]
+            for row in samples:
+                w.writerow([*pre, int(row[0]), *(f"{v:.9g}" for v in row[1:])])
+    paths.append(p)
+
+    p = out / "results.csv"
+    with p.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["key", "value"])
+        try:
+            flat = []
+            _flatten("", analyze(store=store, study_id=sid), flat)
+            w.writerows(flat)
+        except ValueError as exc:
+            w.writerow(["error", str(exc)])
+    paths.append(p)
+    return paths

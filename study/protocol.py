@@ -1,0 +1,207 @@
+"""The protocol as a persisted state machine per subject (SPEC §5).
+
+consent → instructions → familiarisation → for each condition: its two runs, then the
+questionnaire → final notes → done.
+
+The subject's position is ``subjects.step``, an index into :func:`steps`; every transition is
+a compare-and-set with an audit event. A crash leaves the current run 'running'; recovery
+marks it 'interrupted' and the subject, still at that step, repeats the run as a new attempt.
+The experimenter can restart a run (the reason is recorded); nothing is overwritten.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+
+from . import store as st
+from .blinding import assign_labels
+from .config import StudyConfig
+from .latin_square import williams_design
+
+__all__ = ["Step", "steps", "plan_for_subject", "Protocol", "ProtocolError"]
+
+
+class ProtocolError(ValueError):
+    """A request out of order, or invalid answers (the message says which)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Step:
+    kind: str                     # consent, instructions, familiarisation, run, questionnaire, final, done
+    condition: str | None = None
+    trajectory: str | None = None
+    index: int = 0                # the run's number among the trial runs (1..6), 0 otherwise
+
+
+def plan_for_subject(config: StudyConfig, idx: int):
+    """``(sequence_index, order, labels, trajectories)`` of the idx-th subject, from the seed.
+
+    The Williams sequence is ``idx mod 6``; labels and the trajectory order inside each
+    condition are drawn from ``default_rng([seed, idx])``, so they are reproducible.
+    """
+    seqs = williams_design(len(config.conditions))
+    seq = idx % len(seqs)
+    order = [config.conditions[j] for j in seqs[seq]]
+    rng = np.random.default_rng([config.seed, idx])
+    labels = assign_labels(config.conditions, rng)
+    trajs = {c: [str(t) for t in rng.permutation(list(config.trajectories))]
+             for c in config.conditions}
+    return seq, order, labels, trajs
+
+
+def steps(subject: dict) -> list:
+    order = json.loads(subject["order_json"])
+    trajs = json.loads(subject["trajectories_json"])
+    out = [Step("consent"), Step("instructions"), Step("familiarisation", trajectory="step")]
+    n = 0
+    for c in order:
+        for t in trajs[c]:
+            n += 1
+            out.append(Step("run", c, t, n))
+        out.append(Step("questionnaire", c))
+    out += [Step("final"), Step("done")]
+    return out
+
+
+class Protocol:
+    """Protocol operations on a study's subjects; the store is the only state."""
+
+    def __init__(self, store: st.Store, config: StudyConfig):
+        self.store = store
+        self.config = config
+
+    # -- reading ----------------------------------------------------------------------
+    def subject(self, subject_id: int) -> dict:
+        return st.get_subject(store=self.store, subject_id=subject_id)
+
+    def current(self, subject_id: int) -> Step:
+        s = self.subject(subject_id)
+        return steps(s)[s["step"]]
+
+    def n_trial_runs(self, subject: dict) -> int:
+        return sum(1 for x in steps(subject) if x.kind == "run")
+
+    # -- transitions ------------------------------------------------------------------
+    def _advance(self, subject: dict, expect_kind: str, event: str, detail=None) -> Step:
+        sp = steps(subject)
+        cur = sp[subject["step"]]
+        if cur.kind != expect_kind:
+            raise ProtocolError(f"expected step '{cur.kind}', not '{expect_kind}'")
+        st.set_subject_step(store=self.store, subject_id=subject["id"], expected=subject["step"],
+                            step=subject["step"] + 1, event=event, detail=detail)
+        return sp[subject["step"] + 1]
+
+    def consent(self, subject_id: int) -> Step:
+        return self._advance(self.subject(subject_id), "consent", "consented")
+
+    def instructions_done(self, subject_id: int) -> Step:
+        return self._advance(self.subject(subject_id), "instructions", "instructions_read")
+
+    def start_run(self, subject_id: int) -> tuple:
+        """Open a new attempt of the current run (or familiarisation); ``(run, step)``."""
+        s = self.subject(subject_id)
+        cur = steps(s)[s["step"]]
+        if cur.kind not in ("run", "familiarisation"):
+            raise ProtocolError(f"no run to start: the subject is at '{cur.kind}'")
+        run = st.create_run(store=self.store, subject_id=subject_id, step=s["step"],
+                            kind="trial" if cur.kind == "run" else "familiarisation",
+                            condition=cur.condition, trajectory=cur.trajectory or "step")
+        return run, cur
+
+    def complete_run(self, run_id: int, *, rmse: float, n_samples: int) -> Step:
+        run = st.get_run(store=self.store, run_id=run_id)
+        s = self.subject(run["subject_id"])
+        if run["step"] != s["step"]:
+            raise ProtocolError("this run is not the subject's current step")
+        st.finish_run(store=self.store, run_id=run_id, status="complete",
+                      rmse=None if not math.isfinite(rmse) else float(rmse), n_samples=n_samples)
+        kind = steps(s)[s["step"]].kind
+        return self._advance(s, kind, "run_done", {"run_id": run_id})
+
+    def abort_run(self, run_id: int, *, reason: str) -> None:
+        st.finish_run(store=self.store, run_id=run_id, status="aborted", reason=reason)
+
+    def restart_run(self, subject_id: int, *, reason: str) -> Step:
+        """Repeat the current run, or the one just completed (if nothing came after it).
+
+        A running attempt is marked 'restarted'; a completed one keeps its data, is marked
+        'restarted' and the subject goes back to that step. Either way a new attempt follows.
+        """
+        if not reason or not reason.strip():
+            raise ProtocolError("restart: a reason is required")
+        s = self.subject(subject_id)
+        sp = steps(s)
+        cur = sp[s["step"]]
+        runs = st.list_runs(store=self.store, subject_id=subject_id)
+        if cur.kind in ("run", "familiarisation"):
+            for r in runs:
+                if r["step"] == s["step"] and r["status"] == "running":
+                    st.finish_run(store=self.store, run_id=r["id"], status="restarted",
+                                  reason=reason)
+            st.log_event(store=self.store, kind="run_restart", study_id=s["study_id"],
+                         subject_id=subject_id, detail={"step": s["step"], "reason": reason})
+            return cur
+        prev = s["step"] - 1
+        if prev >= 0 and sp[prev].kind in ("run", "familiarisation"):
+            done = [r for r in runs if r["step"] == prev and r["status"] == "complete"]
+            for r in done:
+                st.finish_run(store=self.store, run_id=r["id"], status="restarted",
+                              reason=reason)
+            st.set_subject_step(store=self.store, subject_id=subject_id, expected=s["step"],
+                                step=prev, event="run_restart",
+                                detail={"reason": reason, "step": prev})
+            return sp[prev]
+        raise ProtocolError(f"no run to restart: the subject is at '{cur.kind}'")
+
+    def validate_answers(self, answers: dict) -> dict:
+        items = {i.id: i for i in self.config.items}
+        if not isinstance(answers, dict):
+            raise ProtocolError("answers: expected an object")
+        missing = [k for k in items if k not in answers]
+        extra = [k for k in answers if k not in items]
+        if missing or extra:
+            raise ProtocolError(f"answers: missing {missing}, unknown {extra}")
+        out = {}
+        for k, it in items.items():
+            v = answers[k]
+            if isinstance(v, bool) or not isinstance(v, int) or not (it.min <= v <= it.max):
+                raise ProtocolError(f"answers.{k}: expected an integer {it.min}..{it.max}, got {v!r}")
+            out[k] = v
+        return out
+
+    def submit_questionnaire(self, subject_id: int, answers: dict, notes: str = "") -> tuple:
+        """Store the answers for the current condition; ``(row, created)``.
+
+        A repeat of the same submission (a double click, a resent request) after the step
+        moved on returns the stored row with ``created=False`` and changes nothing.
+        """
+        answers = self.validate_answers(answers)
+        if not isinstance(notes, str) or len(notes) > 5000:
+            raise ProtocolError("notes: expected text of at most 5000 characters")
+        s = self.subject(subject_id)
+        sp = steps(s)
+        cur = sp[s["step"]]
+        if cur.kind != "questionnaire":
+            prev = sp[s["step"] - 1] if s["step"] > 0 else None
+            if prev is not None and prev.kind == "questionnaire":
+                rows = [q for q in st.list_questionnaires(store=self.store, study_id=s["study_id"])
+                        if q["subject_id"] == subject_id and q["condition"] == prev.condition]
+                if rows:
+                    return rows[0], False
+            raise ProtocolError(f"no questionnaire due: the subject is at '{cur.kind}'")
+        row, created = st.save_questionnaire(store=self.store, subject_id=subject_id,
+                                             condition=cur.condition, answers=answers,
+                                             notes=notes)
+        self._advance(s, "questionnaire", "questionnaire_submitted",
+                      {"condition": cur.condition})
+        return row, created
+
+    def submit_final(self, subject_id: int, notes: str = "") -> Step:
+        if not isinstance(notes, str) or len(notes) > 5000:
+            raise ProtocolError("notes: expected text of at most 5000 characters")
+        s = self.subject(subject_id)
+        st.set_final_notes(store=self.store, subject_id=subject_id, notes=notes)
+        return self._advance(s, "final", "finished")

@@ -1,0 +1,61 @@
+"""Study-level operations shared by the CLI, the pilot and the web app."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+from controllers import ControllerSet, VMParams
+
+from . import store as st
+from .config import QuestionItem, StudyConfig
+from .designs import load_controller_set
+from .protocol import Protocol, plan_for_subject
+
+__all__ = ["create_study", "load_study", "enrol", "LoadedStudy", "config_from_dict"]
+
+
+def config_from_dict(d: dict) -> StudyConfig:
+    d = dict(d)
+    d["items"] = tuple(QuestionItem(**i) for i in d["items"])
+    for k in ("conditions", "trajectories", "tost_rmse", "tost_items"):
+        d[k] = tuple(d[k])
+    return StudyConfig(**d)
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadedStudy:
+    id: int
+    config: StudyConfig
+    controllers: ControllerSet
+    params: VMParams
+    protocol: Protocol
+
+
+def create_study(*, store: st.Store, config: StudyConfig, config_toml: str | None = None) -> int:
+    """Create a study; its controller set is resolved now and frozen into the database."""
+    cs, params = load_controller_set(config.controllers, v=config.v)
+    return st.create_study(store=store, name=config.name, seed=config.seed,
+                           config=config.to_dict(), config_toml=config_toml,
+                           controllers=cs.to_dict(), params=params.to_dict())
+
+
+def load_study(*, store: st.Store, study_id: int) -> LoadedStudy:
+    row = st.get_study(store=store, study_id=study_id)
+    config = config_from_dict(json.loads(row["config_json"]))
+    return LoadedStudy(id=study_id, config=config,
+                       controllers=ControllerSet.from_dict(json.loads(row["controllers_json"])),
+                       params=VMParams.from_dict(json.loads(row["params_json"])),
+                       protocol=Protocol(store, config))
+
+
+def enrol(*, store: st.Store, study: LoadedStudy, code: str, age: int | None = None,
+          gender: str | None = None) -> dict:
+    if not isinstance(code, str) or not code.strip() or len(code) > 64:
+        raise ValueError("code: expected a subject ID of 1..64 characters")
+    if age is not None and (isinstance(age, bool) or not isinstance(age, int) or not 0 < age < 130):
+        raise ValueError("age: expected an integer between 1 and 129")
+    if gender is not None and (not isinstance(gender, str) or len(gender) > 32):
+        raise ValueError("gender: expected text of at most 32 characters")
+    return st.add_subject(store=store, study_id=study.id, code=code.strip(),
+                          plan_for=lambda idx: plan_for_subject(study.config, idx),
+                          age=age, gender=gender)

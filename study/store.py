@@ -1,0 +1,443 @@
+"""The study database: SQLite through the stdlib, WAL mode, schema versioned with
+``PRAGMA user_version`` and forward migrations.
+
+Every function takes keyword-only arguments and the :class:`Store` (template: ``def
+create_user(*, session, user_create)``), so another backend can replace this module without
+touching callers. Nothing is ever overwritten: a repeated run is a new row, an interrupted or
+restarted run keeps its row and its samples.
+"""
+from __future__ import annotations
+
+import json
+import secrets
+import sqlite3
+import threading
+import time
+from pathlib import Path
+
+from controllers.loop import COLUMNS
+
+__all__ = ["Store", "open_store", "StoreError", "SCHEMA_VERSION", "SAMPLE_COLUMNS",
+           "create_study", "get_study", "list_studies", "add_subject", "get_subject",
+           "get_subject_by_token", "list_subjects", "set_subject_step", "create_run",
+           "finish_run", "get_run", "list_runs", "interrupt_running_runs", "save_questionnaire",
+           "list_questionnaires", "log_event", "list_events", "insert_samples", "get_samples",
+           "set_final_notes", "DEFAULT_DB"]
+
+DEFAULT_DB = "data/lisc.db"
+SAMPLE_COLUMNS = tuple(c for c in COLUMNS)
+SCHEMA_VERSION = 1
+
+
+class StoreError(RuntimeError):
+    """A request the data does not allow (unknown id, a step out of order, …)."""
+
+
+_SAMPLE_COLS_SQL = ", ".join(f'"{c}" REAL' for c in SAMPLE_COLUMNS if c != "k")
+
+MIGRATIONS = {
+    1: f"""
+    CREATE TABLE studies (
+        id INTEGER PRIMARY KEY,
+        name TEXT NOT NULL,
+        seed INTEGER NOT NULL,
+        config_json TEXT NOT NULL,
+        config_toml TEXT,
+        controllers_json TEXT NOT NULL,
+        params_json TEXT NOT NULL,
+        created_at REAL NOT NULL
+    );
+    CREATE TABLE subjects (
+        id INTEGER PRIMARY KEY,
+        study_id INTEGER NOT NULL REFERENCES studies(id),
+        code TEXT NOT NULL,
+        idx INTEGER NOT NULL,
+        sequence_index INTEGER NOT NULL,
+        order_json TEXT NOT NULL,
+        labels_json TEXT NOT NULL,
+        trajectories_json TEXT NOT NULL,
+        token TEXT NOT NULL UNIQUE,
+        age INTEGER,
+        gender TEXT,
+        step INTEGER NOT NULL DEFAULT 0,
+        final_notes TEXT,
+        created_at REAL NOT NULL,
+        UNIQUE (study_id, code),
+        UNIQUE (study_id, idx)
+    );
+    CREATE TABLE runs (
+        id INTEGER PRIMARY KEY,
+        subject_id INTEGER NOT NULL REFERENCES subjects(id),
+        step INTEGER NOT NULL,
+        kind TEXT NOT NULL CHECK (kind IN ('familiarisation', 'trial')),
+        condition TEXT,
+        trajectory TEXT NOT NULL,
+        attempt INTEGER NOT NULL,
+        status TEXT NOT NULL CHECK (status IN ('running', 'complete', 'interrupted',
+                                               'restarted', 'aborted')),
+        reason TEXT,
+        started_at REAL NOT NULL,
+        ended_at REAL,
+        n_samples INTEGER,
+        rmse REAL,
+        UNIQUE (subject_id, step, attempt)
+    );
+    CREATE TABLE samples (
+        run_id INTEGER NOT NULL REFERENCES runs(id),
+        "k" INTEGER NOT NULL,
+        {_SAMPLE_COLS_SQL},
+        PRIMARY KEY (run_id, "k")
+    ) WITHOUT ROWID;
+    CREATE TABLE questionnaires (
+        id INTEGER PRIMARY KEY,
+        subject_id INTEGER NOT NULL REFERENCES subjects(id),
+        condition TEXT NOT NULL,
+        answers_json TEXT NOT NULL,
+        notes TEXT NOT NULL DEFAULT '',
+        submitted_at REAL NOT NULL,
+        UNIQUE (subject_id, condition)
+    );
+    CREATE TABLE events (
+        id INTEGER PRIMARY KEY,
+        study_id INTEGER,
+        subject_id INTEGER,
+        run_id INTEGER,
+        kind TEXT NOT NULL,
+        detail_json TEXT NOT NULL DEFAULT '{{}}',
+        at REAL NOT NULL
+    );
+    CREATE INDEX events_subject ON events(subject_id);
+    CREATE INDEX runs_subject ON runs(subject_id);
+    """,
+}
+
+
+class Store:
+    """One connection shared behind a lock (``check_same_thread=False``), WAL mode.
+
+    The sample writer opens its own connection to the same file (SQLite allows one writer
+    at a time; WAL lets readers proceed meanwhile, and ``busy_timeout`` waits for the lock).
+    """
+
+    def __init__(self, path: str):
+        self.path = str(path)
+        self.lock = threading.RLock()
+        self.conn = connect(self.path)
+        migrate(self.conn)
+
+    def close(self) -> None:
+        with self.lock:
+            self.conn.close()
+
+    def tx(self):
+        """``with store.tx() as c:`` — one locked transaction."""
+        return _Tx(self)
+
+
+class _Tx:
+    def __init__(self, store):
+        self.store = store
+
+    def __enter__(self):
+        self.store.lock.acquire()
+        self.store.conn.execute("BEGIN IMMEDIATE")
+        return self.store.conn
+
+    def __exit__(self, et, ev, tb):
+        try:
+            if et is None:
+                self.store.conn.execute("COMMIT")
+            else:
+                self.store.conn.execute("ROLLBACK")
+        finally:
+            self.store.lock.release()
+        return False
+
+
+def connect(path: str) -> sqlite3.Connection:
+    """A connection in autocommit mode (transactions are explicit), WAL, foreign keys on."""
+    if path != ":memory:":
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+    conn = sqlite3.connect(path, check_same_thread=False, isolation_level=None, timeout=10.0)
+    conn.row_factory = sqlite3.Row
+    conn.execute("PRAGMA journal_mode=WAL")
+    conn.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: durable at each checkpoint, safe on crash
+    conn.execute("PRAGMA foreign_keys=ON")
+    conn.execute("PRAGMA busy_timeout=10000")
+    return conn
+
+
+def migrate(conn: sqlite3.Connection) -> int:
+    """Apply the migrations above the file's ``user_version``; return the new version."""
+    v = conn.execute("PRAGMA user_version").fetchone()[0]
+    if v > SCHEMA_VERSION:
+        raise StoreError(f"database schema v{v} is newer than this lisc (v{SCHEMA_VERSION})")
+    for target in range(v + 1, SCHEMA_VERSION + 1):
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            for stmt in MIGRATIONS[target].split(";"):
+                if stmt.strip():
+                    conn.execute(stmt)
+            conn.execute(f"PRAGMA user_version = {target}")
+            conn.execute("COMMIT")
+        except Exception:
+            conn.execute("ROLLBACK")
+            raise
+    return SCHEMA_VERSION
+
+
+def open_store(path: str = DEFAULT_DB) -> Store:
+    try:
+        return Store(path)
+    except sqlite3.DatabaseError as exc:
+        raise StoreError(f"cannot open database {path}: {exc}") from None
+
+
+def _row(r):
+    return None if r is None else dict(r)
+
+
+# -- studies ---------------------------------------------------------------------------
+
+def create_study(*, store: Store, name: str, seed: int, config: dict, config_toml: str | None,
+                 controllers: dict, params: dict) -> int:
+    with store.tx() as c:
+        cur = c.execute("INSERT INTO studies (name, seed, config_json, config_toml, "
+                        "controllers_json, params_json, created_at) VALUES (?,?,?,?,?,?,?)",
+                        (name, seed, json.dumps(config), config_toml, json.dumps(controllers),
+                         json.dumps(params), time.time()))
+        sid = cur.lastrowid
+        c.execute("INSERT INTO events (study_id, kind, detail_json, at) VALUES (?,?,?,?)",
+                  (sid, "study_created", json.dumps({"name": name}), time.time()))
+    return sid
+
+
+def get_study(*, store: Store, study_id: int) -> dict:
+    with store.lock:
+        r = store.conn.execute("SELECT * FROM studies WHERE id = ?", (study_id,)).fetchone()
+    if r is None:
+        raise StoreError(f"no study {study_id}")
+    return dict(r)
+
+
+def list_studies(*, store: Store) -> list:
+    with store.lock:
+        return [dict(r) for r in store.conn.execute("SELECT * FROM studies ORDER BY id")]
+
+
+# -- subjects --------------------------------------------------------------------------
+
+def add_subject(*, store: Store, study_id: int, code: str, plan_for, age: int | None = None,
+                gender: str | None = None) -> dict:
+    """Enrol a subject; ``plan_for(idx)`` gives ``(sequence_index, order, labels, trajectories)``.
+
+    The enrolment index and the plan are decided inside the same transaction, so two
+    concurrent enrolments cannot get the same index.
+    """
+    with store.tx() as c:
+        if c.execute("SELECT 1 FROM studies WHERE id = ?", (study_id,)).fetchone() is None:
+            raise StoreError(f"no study {study_id}")
+        if c.execute("SELECT 1 FROM subjects WHERE study_id = ? AND code = ?",
+                     (study_id, code)).fetchone():
+            raise StoreError(f"subject {code!r} already exists in this study")
+        idx = c.execute("SELECT COUNT(*) FROM subjects WHERE study_id = ?",
+                        (study_id,)).fetchone()[0]
+        seq, order, labels, trajs = plan_for(idx)
+        token = secrets.token_urlsafe(24)
+        cur = c.execute(
+            "INSERT INTO subjects (study_id, code, idx, sequence_index, order_json, labels_json,"
+            " trajectories_json, token, age, gender, created_at) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+            (study_id, code, idx, seq, json.dumps(order), json.dumps(labels), json.dumps(trajs),
+             token, age, gender, time.time()))
+        sid = cur.lastrowid
+        c.execute("INSERT INTO events (study_id, subject_id, kind, detail_json, at) "
+                  "VALUES (?,?,?,?,?)", (study_id, sid, "subject_added",
+                                         json.dumps({"code": code, "idx": idx}), time.time()))
+        return dict(c.execute("SELECT * FROM subjects WHERE id = ?", (sid,)).fetchone())
+
+
+def get_subject(*, store: Store, subject_id: int) -> dict:
+    with store.lock:
+        r = store.conn.execute("SELECT * FROM subjects WHERE id = ?", (subject_id,)).fetchone()
+    if r is None:
+        raise StoreError(f"no subject {subject_id}")
+    return dict(r)
+
+
+def get_subject_by_token(*, store: Store, token: str) -> dict | None:
+    with store.lock:
+        return _row(store.conn.execute("SELECT * FROM subjects WHERE token = ?",
+                                       (token,)).fetchone())
+
+
+def list_subjects(*, store: Store, study_id: int) -> list:
+    with store.lock:
+        return [dict(r) for r in store.conn.execute(
+            "SELECT * FROM subjects WHERE study_id = ? ORDER BY idx", (study_id,))]
+
+
+def set_subject_step(*, store: Store, subject_id: int, expected: int, step: int,
+                     event: str, detail: dict | None = None) -> None:
+    """Move a subject from step ``expected`` to ``step`` (compare-and-set), with an event."""
+    with store.tx() as c:
+        cur = c.execute("UPDATE subjects SET step = ? WHERE id = ? AND step = ?",
+                        (step, subject_id, expected))
+        if cur.rowcount != 1:
+            raise StoreError(f"subject {subject_id} is not at step {expected}")
+        study = c.execute("SELECT study_id FROM subjects WHERE id = ?", (subject_id,)).fetchone()[0]
+        c.execute("INSERT INTO events (study_id, subject_id, kind, detail_json, at) "
+                  "VALUES (?,?,?,?,?)", (study, subject_id, event,
+                                         json.dumps({"from": expected, "to": step, **(detail or {})}),
+                                         time.time()))
+
+
+def set_final_notes(*, store: Store, subject_id: int, notes: str) -> None:
+    with store.tx() as c:
+        c.execute("UPDATE subjects SET final_notes = ? WHERE id = ? AND final_notes IS NULL",
+                  (notes, subject_id))
+
+
+# -- runs ------------------------------------------------------------------------------
+
+def create_run(*, store: Store, subject_id: int, step: int, kind: str, condition: str | None,
+               trajectory: str) -> dict:
+    """A new attempt of the run at ``step``; a still-running attempt is marked interrupted."""
+    with store.tx() as c:
+        now = time.time()
+        for r in c.execute("SELECT id FROM runs WHERE subject_id = ? AND step = ? AND "
+                           "status = 'running'", (subject_id, step)).fetchall():
+            c.execute("UPDATE runs SET status = 'interrupted', ended_at = ? WHERE id = ?",
+                      (now, r[0]))
+        attempt = c.execute("SELECT COALESCE(MAX(attempt), 0) + 1 FROM runs WHERE subject_id = ?"
+                            " AND step = ?", (subject_id, step)).fetchone()[0]
+        cur = c.execute("INSERT INTO runs (subject_id, step, kind, condition, trajectory, attempt,"
+                        " status, started_at) VALUES (?,?,?,?,?,?, 'running', ?)",
+                        (subject_id, step, kind, condition, trajectory, attempt, now))
+        rid = cur.lastrowid
+        study = c.execute("SELECT study_id FROM subjects WHERE id = ?", (subject_id,)).fetchone()[0]
+        c.execute("INSERT INTO events (study_id, subject_id, run_id, kind, detail_json, at) "
+                  "VALUES (?,?,?,?,?,?)", (study, subject_id, rid, "run_started",
+                                           json.dumps({"step": step, "attempt": attempt}), now))
+        return dict(c.execute("SELECT * FROM runs WHERE id = ?", (rid,)).fetchone())
+
+
+def finish_run(*, store: Store, run_id: int, status: str, rmse: float | None = None,
+               n_samples: int | None = None, reason: str | None = None) -> None:
+    with store.tx() as c:
+        r = c.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone()
+        if r is None:
+            raise StoreError(f"no run {run_id}")
+        if r["status"] != "running" and not (status == "restarted" and r["status"] == "complete"):
+            raise StoreError(f"run {run_id} is {r['status']}, not running")
+        c.execute("UPDATE runs SET status = ?, ended_at = ?, rmse = COALESCE(?, rmse), "
+                  "n_samples = COALESCE(?, n_samples), reason = COALESCE(?, reason) WHERE id = ?",
+                  (status, time.time(), rmse, n_samples, reason, run_id))
+        study = c.execute("SELECT study_id FROM subjects WHERE id = ?",
+                          (r["subject_id"],)).fetchone()[0]
+        c.execute("INSERT INTO events (study_id, subject_id, run_id, kind, detail_json, at) "
+                  "VALUES (?,?,?,?,?,?)", (study, r["subject_id"], run_id, f"run_{status}",
+                                           json.dumps({"reason": reason, "rmse": rmse}),
+                                           time.time()))
+
+
+def get_run(*, store: Store, run_id: int) -> dict:
+    with store.lock:
+        r = store.conn.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone()
+    if r is None:
+        raise StoreError(f"no run {run_id}")
+    return dict(r)
+
+
+def list_runs(*, store: Store, study_id: int | None = None, subject_id: int | None = None) -> list:
+    q = ("SELECT runs.*, subjects.code AS subject_code, subjects.idx AS subject_idx "
+         "FROM runs JOIN subjects ON subjects.id = runs.subject_id")
+    if subject_id is not None:
+        q += " WHERE runs.subject_id = ?"
+        arg = (subject_id,)
+    elif study_id is not None:
+        q += " WHERE subjects.study_id = ?"
+        arg = (study_id,)
+    else:
+        arg = ()
+    with store.lock:
+        return [dict(r) for r in store.conn.execute(q + " ORDER BY runs.id", arg)]
+
+
+def interrupt_running_runs(*, store: Store) -> list:
+    """Startup recovery: every run still 'running' was cut off by a crash. Returns their ids."""
+    with store.tx() as c:
+        ids = [r[0] for r in c.execute("SELECT id FROM runs WHERE status = 'running'")]
+        now = time.time()
+        for rid in ids:
+            n = c.execute("SELECT COUNT(*) FROM samples WHERE run_id = ?", (rid,)).fetchone()[0]
+            c.execute("UPDATE runs SET status = 'interrupted', ended_at = ?, n_samples = ?, "
+                      "reason = 'server stopped during the run' WHERE id = ?", (now, n, rid))
+            sub = c.execute("SELECT subject_id FROM runs WHERE id = ?", (rid,)).fetchone()[0]
+            study = c.execute("SELECT study_id FROM subjects WHERE id = ?", (sub,)).fetchone()[0]
+            c.execute("INSERT INTO events (study_id, subject_id, run_id, kind, detail_json, at) "
+                      "VALUES (?,?,?,?,?,?)", (study, sub, rid, "run_interrupted",
+                                               json.dumps({"samples_kept": n}), now))
+    return ids
+
+
+# -- questionnaires and events ---------------------------------------------------------
+
+def save_questionnaire(*, store: Store, subject_id: int, condition: str, answers: dict,
+                       notes: str) -> tuple:
+    """Insert once per (subject, condition); a repeat returns the stored row, created=False."""
+    with store.tx() as c:
+        cur = c.execute("INSERT OR IGNORE INTO questionnaires (subject_id, condition, "
+                        "answers_json, notes, submitted_at) VALUES (?,?,?,?,?)",
+                        (subject_id, condition, json.dumps(answers), notes, time.time()))
+        created = cur.rowcount == 1
+        row = dict(c.execute("SELECT * FROM questionnaires WHERE subject_id = ? AND condition = ?",
+                             (subject_id, condition)).fetchone())
+    return row, created
+
+
+def list_questionnaires(*, store: Store, study_id: int) -> list:
+    with store.lock:
+        return [dict(r) for r in store.conn.execute(
+            "SELECT q.*, s.code AS subject_code, s.idx AS subject_idx FROM questionnaires q "
+            "JOIN subjects s ON s.id = q.subject_id WHERE s.study_id = ? ORDER BY q.id",
+            (study_id,))]
+
+
+def log_event(*, store: Store, kind: str, study_id: int | None = None,
+              subject_id: int | None = None, run_id: int | None = None,
+              detail: dict | None = None) -> None:
+    with store.tx() as c:
+        c.execute("INSERT INTO events (study_id, subject_id, run_id, kind, detail_json, at) "
+                  "VALUES (?,?,?,?,?,?)", (study_id, subject_id, run_id, kind,
+                                           json.dumps(detail or {}), time.time()))
+
+
+def list_events(*, store: Store, subject_id: int | None = None, run_id: int | None = None) -> list:
+    q, arg = "SELECT * FROM events", ()
+    if subject_id is not None:
+        q, arg = q + " WHERE subject_id = ?", (subject_id,)
+    elif run_id is not None:
+        q, arg = q + " WHERE run_id = ?", (run_id,)
+    with store.lock:
+        return [dict(r) for r in store.conn.execute(q + " ORDER BY id", arg)]
+
+
+# -- samples ---------------------------------------------------------------------------
+
+_INSERT_SAMPLES = (f'INSERT OR IGNORE INTO samples (run_id, {", ".join(chr(34) + c + chr(34) for c in SAMPLE_COLUMNS)}) '
+                   f'VALUES ({", ".join("?" * (len(SAMPLE_COLUMNS) + 1))})')
+
+
+def insert_samples(conn: sqlite3.Connection, run_id: int, rows) -> None:
+    """Insert sample rows (each in :data:`SAMPLE_COLUMNS` order) inside the caller's transaction."""
+    conn.executemany(_INSERT_SAMPLES, ((run_id, int(r[0]), *map(float, r[1:])) for r in rows))
+
+
+def get_samples(*, store: Store, run_id: int):
+    """The run's samples as an (n, len(SAMPLE_COLUMNS)) float array, ordered by k."""
+    import numpy as np
+    cols = ", ".join(f'"{c}"' for c in SAMPLE_COLUMNS)
+    with store.lock:
+        rows = store.conn.execute(f"SELECT {cols} FROM samples WHERE run_id = ? ORDER BY k",
+                                  (run_id,)).fetchall()
+    return np.array([tuple(r) for r in rows], dtype=float).reshape(-1, len(SAMPLE_COLUMNS))
