@@ -127,8 +127,9 @@ class Protocol:
     def restart_run(self, subject_id: int, *, reason: str) -> Step:
         """Repeat the current run, or the one just completed (if nothing came after it).
 
-        A running attempt is marked 'restarted'; a completed one keeps its data, is marked
-        'restarted' and the subject goes back to that step. Either way a new attempt follows.
+        The current run if it has an attempt (a running one is marked 'restarted'); else the
+        run just completed, if the step right before is a run: it keeps its data, is marked
+        'restarted' and the subject goes back to it. Either way a new attempt follows.
         """
         if not reason or not reason.strip():
             raise ProtocolError("restart: a reason is required")
@@ -136,7 +137,9 @@ class Protocol:
         sp = steps(s)
         cur = sp[s["step"]]
         runs = st.list_runs(store=self.store, subject_id=subject_id)
-        if cur.kind in ("run", "familiarisation"):
+        started_here = any(r["step"] == s["step"] for r in runs)
+        prev_is_run = s["step"] > 0 and sp[s["step"] - 1].kind in ("run", "familiarisation")
+        if cur.kind in ("run", "familiarisation") and (started_here or not prev_is_run):
             for r in runs:
                 if r["step"] == s["step"] and r["status"] == "running":
                     st.finish_run(store=self.store, run_id=r["id"], status="restarted",
