@@ -26,8 +26,7 @@ chromium:
 	fi
 
 run: $(STAMP)
-	$(BIN)/lisc design --out data/design.json
-	$(BIN)/lisc paper --brief --seeds 5
+	$(BIN)/lisc serve --db data/lisc.db
 
 test: $(STAMP) chromium
 	$(BIN)/python -m pytest

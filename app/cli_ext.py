@@ -221,6 +221,9 @@ def _print_analysis(res) -> None:
     for c, v in d.items():
         print(f"  {c:5} {v['mean']:.4f} ({v['sd']:.4f})")
     h1, h2 = res["H1"], res["H2"]
+    if h1 is None:
+        print(f"\n{res['tests_note']}")
+        return
     print(f"\nH1 LISC better than NC: t({h1['df']}) = {h1['t']:.3f}, p = {h1['p']:.3g}, "
           f"α = {h1['alpha']:g} (Bonferroni) → {'accepted' if h1['accepted'] else 'rejected'}; "
           f"d_z = {h1.get('dz', float('nan')):.2f}, power {h1.get('power', float('nan')):.2f}, "
@@ -285,7 +288,43 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_serve(args) -> int:
+    import uvicorn
+    from app.config import Settings, experimenter_token
+    from app.main import create_app
+    from study.config import ConfigError, load_config
+    if args.study:
+        try:
+            load_config(args.study)
+        except ConfigError as exc:
+            raise _cli_error(f"--study: {exc}") from None
+    settings = Settings(host=args.host, port=args.port, db=args.db, study=args.study,
+                        viewer=not args.no_viewer, viewer_port=args.viewer_port,
+                        countdown_s=args.countdown)
+    try:
+        token = experimenter_token(settings)
+    except (ValueError, OSError) as exc:
+        raise _cli_error(str(exc)) from None
+    shown = "localhost" if args.host in ("127.0.0.1", "0.0.0.0", "::") else args.host
+    print(f"lisc: dashboard http://{shown}:{args.port}/login?token={token}", flush=True)
+    print(f"lisc: database {args.db} (token in {Path(args.db).with_name('lisc-token.txt')} "
+          f"unless LISC_TOKEN is set)", flush=True)
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="warning",
+                ws_max_size=65536)
+    return 0
+
+
 def register(sub) -> None:
+    sv = sub.add_parser("serve", help="the web app: subject pages, dashboard, 3D view")
+    sv.add_argument("--host", default="127.0.0.1")
+    sv.add_argument("--port", type=int, default=8000)
+    sv.add_argument("--db", default="data/lisc.db")
+    sv.add_argument("--study", default=None, help="study TOML to create if the db has none")
+    sv.add_argument("--viewer-port", type=int, default=8081)
+    sv.add_argument("--no-viewer", action="store_true", help="no 3D view (state only)")
+    sv.add_argument("--countdown", type=float, default=3.0, help="seconds before each run")
+    sv.set_defaults(fn=cmd_serve)
+
     si = sub.add_parser("study", help="study configuration")
     si_sub = si.add_subparsers(dest="study_command", required=True)
     init = si_sub.add_parser("init", help="write a documented default study config (TOML)")

@@ -65,18 +65,20 @@ class Poses:
 def poses(track, k: int, x) -> Poses:
     """Poses at sample k from the path coordinate, the references and the errors.
 
-    The vehicle sits ``d_v`` left of the gray line with heading ψ + dθ; the tip sits ``d_m``
-    left of the red line (which is the nominal reach right of the gray line, plus r_m); the
-    arm base is on the vehicle's right flank.
+    Sign conventions (from the model): dθ > 0 turns left (``ḋθ = v·δ``), so ``d_v > 0`` is
+    left of the gray line. The arm is on the right; extending it (``ȧ > 0``) raises d_m
+    (``ḋ_m = sin α_e·ȧ + …``), so ``d_m > 0`` is *outward*, right of the red line. The red
+    line sits the nominal reach right of the gray line plus ``r_m`` (also outward positive).
+    The arm base is on the vehicle's right flank.
     """
     X, Y, psi = float(track.X[k]), float(track.Y[k]), float(track.psi[k])
     nx, ny = -math.sin(psi), math.cos(psi)
     d_m, d_v, d_th = float(x[0]), float(x[2]), float(x[3])
     vx, vy = X + nx * d_v, Y + ny * d_v
     head = psi + d_th
-    red_off = -track.config.nominal_reach + float(track.r_m[k])
+    red_off = -track.config.nominal_reach - float(track.r_m[k])
     rx, ry = X + nx * red_off, Y + ny * red_off
-    tx, ty = rx + nx * d_m, ry + ny * d_m
+    tx, ty = rx - nx * d_m, ry - ny * d_m
     bx, by = vx + math.sin(head) * 0.9, vy - math.cos(head) * 0.9
     return Poses(vehicle_xy=(vx, vy), vehicle_heading=head, arm_base_xy=(bx, by),
                  tip_xy=(tx, ty), gray_xy=(X, Y), red_xy=(rx, ry))

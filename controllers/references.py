@@ -62,7 +62,7 @@ class Track:
     ----------
     t, s : time (s) and path coordinate (m, ``s = v·t``)
     kappa : curvature of the gray line (1/m)
-    r_m : lateral offset of the red line from its nominal (m, positive left)
+    r_m : lateral offset of the red line from its nominal (m, positive outward = right)
     X, Y, psi : world position (m) and heading (rad) of the gray line at s
     """
 
@@ -82,7 +82,7 @@ class Track:
 
     def red_line(self) -> tuple:
         """World (X, Y) of the red line: right of the gray line at the nominal reach + r_m."""
-        off = -self.config.nominal_reach + self.r_m
+        off = -self.config.nominal_reach - self.r_m
         return self.X - np.sin(self.psi) * off, self.Y + np.cos(self.psi) * off
 
 

@@ -102,9 +102,8 @@ def analyze(*, store: st.Store, study_id: int | None = None) -> dict:
     excluded = [{"subject": c, "missing": s["missing"], "at_step": s["at_step"]}
                 for c, s in subs.items() if s["missing"]]
     n = len(rmse_ok)
-    if n < 3:
-        raise AnalysisError(f"{n} complete subject(s): at least 3 are needed for the tests "
-                            f"({len(subs)} enrolled; incomplete: "
+    if n == 0:
+        raise AnalysisError(f"no complete subject yet ({len(subs)} enrolled; incomplete: "
                             f"{', '.join(e['subject'] for e in excluded) or 'none'})")
     desc = {c: stt.descriptives([v[c] for v in rmse_ok.values()]) for c in cfg.conditions}
     out = {
@@ -121,8 +120,13 @@ def analyze(*, store: st.Store, study_id: int | None = None) -> dict:
         "tost_bounds": {"rmse": list(cfg.tost_rmse), "items": list(cfg.tost_items)},
         "descriptives": desc,
     }
-    out.update(_tests(rmse_ok, better="less", alpha1=cfg.alpha_h1_corrected,
-                      alpha2=cfg.alpha_h2, bounds=cfg.tost_rmse))
+    if n >= 3:
+        out.update(_tests(rmse_ok, better="less", alpha1=cfg.alpha_h1_corrected,
+                          alpha2=cfg.alpha_h2, bounds=cfg.tost_rmse))
+    else:
+        out.update(H1=None, H2=None)
+    out["tests_note"] = None if n >= 3 else (
+        f"n = {n} complete subject(s): the tests need at least 3; descriptives only")
     q = {}
     for it in cfg.items:
         vals = {c: {k: a[k][it.id] for k in cfg.conditions} for c, a in q_ok.items()}

@@ -65,6 +65,20 @@ def _sentence_h2(name, r, measure, unit):
             f"{_f(r['alpha'], 2)}): H2 {'accepted' if ok else 'rejected'}.</div>")
 
 
+def _tests_table(res) -> str:
+    h1, h2 = res["H1"], res["H2"]
+    ci = h1.get("dz_ci95") or [None, None]
+    return _table(["test", "statistic", "p", "effect / CI", "notes"], [
+        ["H1 t-test LISC < NC", f"t({h1['df']}) = {_f(h1['t'])}", _f(h1["p"], 4),
+         f"d_z = {_f(h1.get('dz'))} [{_f(ci[0])}, {_f(ci[1])}]",
+         f"power {_f(h1.get('power'))}; n for 80 %: {h1.get('n_for_80_power')}"],
+        ["robustness: Wilcoxon", f"W = {_f(h1['wilcoxon']['W'])}", _f(h1["wilcoxon"]["p"], 4),
+         "", f"Shapiro–Wilk on differences p = {_f(h1['shapiro']['p'], 3)}"],
+        ["H2 TOST FISC − LISC", f"t = {_f(h2['t_lower'])}, {_f(h2['t_upper'])}",
+         f"{_f(h2['p_lower'], 4)}, {_f(h2['p_upper'], 4)}", f"mean diff {_f(h2['mean_diff'])}",
+         ""]], left=1)
+
+
 def build_report(*, store: st.Store, study_id: int | None = None) -> str:
     """The report as an HTML string."""
     res = analyze(store=store, study_id=study_id)
@@ -81,8 +95,11 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
              "</p>"]
     # Decisions first: what a reader wants.
     parts.append("<h2>Decisions</h2>")
-    parts.append(_sentence_h1("RMSE", res["H1"], "the manipulator RMSE"))
-    parts.append(_sentence_h2("RMSE", res["H2"], "the manipulator RMSE", "m"))
+    if res["H1"] is None:
+        parts.append(f'<div class="dec no"><b>Not tested</b>: {html.escape(res["tests_note"])}.</div>')
+    else:
+        parts.append(_sentence_h1("RMSE", res["H1"], "the manipulator RMSE"))
+        parts.append(_sentence_h2("RMSE", res["H2"], "the manipulator RMSE", "m"))
     for it in cfg.items:
         q = res["questionnaire"][it.id]
         if "H1" in q:
@@ -135,17 +152,8 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
     parts.append(_table(["", *conds], [
         ["mean (SD), m, ours", *[f"{_f(d[c]['mean'])} ({_f(d[c]['sd'])})" for c in conds]],
         ["paper, n = 16", *[f"{pub[c][0]:.3f} ({pub[c][1]:.3f})" for c in conds]]]))
-    h1 = res["H1"]
-    parts.append(_table(["test", "statistic", "p", "effect / CI", "notes"], [
-        ["H1 t-test LISC < NC", f"t({h1['df']}) = {_f(h1['t'])}", _f(h1["p"], 4),
-         f"d_z = {_f(h1.get('dz'))} [{_f((h1.get('dz_ci95') or [None, None])[0])}, "
-         f"{_f((h1.get('dz_ci95') or [None, None])[1])}]",
-         f"power {_f(h1.get('power'))}; n for 80 %: {h1.get('n_for_80_power')}"],
-        ["robustness: Wilcoxon", f"W = {_f(h1['wilcoxon']['W'])}", _f(h1["wilcoxon"]["p"], 4),
-         "", f"Shapiro–Wilk on differences p = {_f(h1['shapiro']['p'], 3)}"],
-        ["H2 TOST FISC − LISC", f"t = {_f(res['H2']['t_lower'])}, {_f(res['H2']['t_upper'])}",
-         f"{_f(res['H2']['p_lower'], 4)}, {_f(res['H2']['p_upper'], 4)}",
-         f"mean diff {_f(res['H2']['mean_diff'])}", ""]], left=1))
+    if res["H1"] is not None:
+        parts.append(_tests_table(res))
     rm = {c: s["rmse"] for c, s in subs.items() if s["rmse_complete"]}
     figs = [svg(paired_figure(rm, conds, ylabel="RMSE of d_m / m",
                               title="RMSE per subject (lines pair a subject's conditions)"))]

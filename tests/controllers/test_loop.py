@@ -120,5 +120,18 @@ def test_poses_follow_the_errors():
     p1 = poses(track, 0, [0.3, 0, 0.2, 0])
     # Straight road at k = 0, heading 0: "left" is +y.
     assert p1.vehicle_xy[1] - p0.vehicle_xy[1] == pytest.approx(0.2)
-    assert p1.tip_xy[1] - p0.tip_xy[1] == pytest.approx(0.3)
+    # d_m > 0 is outward: the tip is right (−y) of the red line.
+    assert p1.tip_xy[1] - p0.tip_xy[1] == pytest.approx(-0.3)
     assert p0.tip_xy[1] == pytest.approx(-track.config.nominal_reach)
+
+
+def test_extending_the_arm_moves_the_tip_right():
+    """Axis 0 right → ȧ > 0 → d_m grows → the tip moves right in the world."""
+    cs = published_controller_set()
+    track = make_track(TrackConfig(kind="step", duration=2.0))
+    loop = ClosedLoop(track, make_controller("NC", cs), Plant.make())
+    for _ in range(10):
+        loop.tick((1.0, 0.0))
+    assert loop.column("uh_a")[0] == pytest.approx(0.8)
+    y = [poses(track, k, loop.samples[k, 3:7]).tip_xy[1] for k in range(10)]
+    assert all(b < a for a, b in zip(y[1:], y[2:]))

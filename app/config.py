@@ -1,0 +1,45 @@
+"""Server settings, built from the CLI options and the environment (``LISC_TOKEN``)."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import secrets
+from pathlib import Path
+
+__all__ = ["Settings", "experimenter_token"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    host: str = "127.0.0.1"
+    port: int = 8000
+    db: str = "data/lisc.db"
+    study: str | None = None          # a study TOML to create at start if the db has none
+    viewer: bool = True               # run the viser server (the 3D view)
+    viewer_port: int = 8081           # viser moves to the next free port; read back with get_port()
+    token: str | None = None          # experimenter token; None: LISC_TOKEN or the token file
+    countdown_s: float = 3.0
+    state_every: int = 1              # send the subject a state message every n ticks
+
+
+def experimenter_token(settings: Settings) -> str:
+    """The experimenter token: settings, else ``LISC_TOKEN``, else a file beside the database
+    (created with a fresh 32-byte random token, mode 0600, at first start)."""
+    if settings.token:
+        return settings.token
+    env = os.environ.get("LISC_TOKEN")
+    if env:
+        if len(env) < 16:
+            raise ValueError("LISC_TOKEN: expected at least 16 characters")
+        return env
+    path = Path(settings.db).with_name("lisc-token.txt")
+    if path.is_file():
+        tok = path.read_text().strip()
+        if len(tok) >= 16:
+            return tok
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tok = secrets.token_urlsafe(32)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(tok + "\n")
+    return tok

@@ -1,0 +1,97 @@
+"""The FastAPI app: ``create_app(settings)``; the lifespan opens the store, recovers runs cut
+off by a crash, starts the sample writer and the viser server, and stops them on exit."""
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from study import store as st
+from study.config import StudyConfig, load_config
+from study.service import create_study, load_study
+from study.writer import SampleWriter
+
+from .config import Settings, experimenter_token
+from .deps import AuthLimiter, ExperimenterDep
+from .replay import Replays
+from .routes import experimenter, subject, viewer
+from .sessions import SessionManager
+
+__all__ = ["create_app", "AppState"]
+
+STATIC = Path(__file__).resolve().parents[1] / "static"
+
+
+@dataclasses.dataclass
+class AppState:
+    settings: Settings
+    store: st.Store
+    writer: SampleWriter
+    sessions: SessionManager
+    viewer: object | None
+    token: str
+    limiter: AuthLimiter
+    replays: Replays
+    recovered: list
+    rejected: int = 0
+    _studies: dict = dataclasses.field(default_factory=dict)
+
+    def study(self, study_id: int):
+        if study_id not in self._studies:
+            self._studies[study_id] = load_study(store=self.store, study_id=study_id)
+        return self._studies[study_id]
+
+
+def create_app(settings: Settings = Settings()) -> FastAPI:
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        store = st.open_store(settings.db)
+        recovered = st.interrupt_running_runs(store=store)
+        if not st.list_studies(store=store):
+            cfg = load_config(settings.study) if settings.study else StudyConfig()
+            create_study(store=store, config=cfg,
+                         config_toml=Path(settings.study).read_text() if settings.study else None)
+        writer = SampleWriter(settings.db)
+        hub = None
+        if settings.viewer:
+            from .scene import ViewerHub
+            hub = ViewerHub(settings.host, settings.viewer_port)
+        sessions = SessionManager(store, writer, settings, hub)
+        sessions.bind(asyncio.get_running_loop())
+        app.state.lisc = AppState(settings=settings, store=store, writer=writer,
+                                  sessions=sessions, viewer=hub,
+                                  token=experimenter_token(settings), limiter=AuthLimiter(),
+                                  replays=Replays(), recovered=recovered)
+        try:
+            yield
+        finally:
+            await sessions.shutdown()
+            writer.close()
+            if hub is not None:
+                hub.stop()
+            store.close()
+
+    app = FastAPI(title="lisc", lifespan=lifespan)
+
+    @app.exception_handler(st.StoreError)
+    async def _store_error(request: Request, exc: st.StoreError):
+        return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.get("/api/x/health")
+    def health(request: Request, _: ExperimenterDep):
+        state = request.app.state.lisc
+        w = state.writer.status()
+        return {"ok": w["error"] is None, "writer": w, "active_runs": len(state.sessions.runs),
+                "ticks": state.sessions.ticks, "missed": state.sessions.missed,
+                "rejected_messages": state.rejected}
+
+    app.include_router(viewer.router)
+    app.include_router(subject.router)
+    app.include_router(experimenter.router)
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    return app

@@ -1,0 +1,47 @@
+"""Replays of recorded runs in the experimenter's viser view, moved by a time slider."""
+from __future__ import annotations
+
+import json
+import threading
+
+from controllers.references import TrackConfig, make_track
+from study import store as st
+
+from .scene import SceneView
+
+__all__ = ["Replays"]
+
+
+class Replays:
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._open: dict = {}   # key -> dict(samples, track, client, scene)
+
+    def open(self, state, run: dict) -> str:
+        samples = st.get_samples(store=state.store, run_id=run["id"])
+        subject = st.get_subject(store=state.store, subject_id=run["subject_id"])
+        study = state.study(subject["study_id"])
+        duration = study.config.familiarisation_s if run["kind"] == "familiarisation" \
+            else study.config.run_s
+        track = make_track(TrackConfig(kind=run["trajectory"], duration=duration,
+                                       v=study.params.v))
+        entry = {"samples": samples, "track": track, "client": None, "scene": None}
+
+        def connected(client):
+            entry["client"] = client
+
+        key = state.viewer.new_key(connected, lambda: entry.update(client=None, scene=None))
+        with self._lock:
+            self._open[key] = entry
+        return key
+
+    def seek(self, key: str, k: int) -> bool:
+        with self._lock:
+            e = self._open.get(key)
+        if e is None or e["client"] is None or len(e["samples"]) == 0:
+            return False
+        if e["scene"] is None:
+            e["scene"] = SceneView(e["client"], e["track"])
+        k = min(k, len(e["samples"]) - 1)
+        e["scene"].update(k, e["samples"][k, 3:7])
+        return True

@@ -1,0 +1,257 @@
+"""The experimenter's dashboard and API; every route needs the token."""
+from __future__ import annotations
+
+import io
+import json
+import tempfile
+import tomllib
+import zipfile
+from pathlib import Path
+
+from fastapi import APIRouter, HTTPException, Request
+from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
+
+from study import store as st
+from study.analysis import AnalysisError, analyze, collect
+from study.config import ConfigError, parse_config
+from study.designs import DesignFileError
+from study.export import export_csv
+from study.protocol import ProtocolError, steps
+from study.report import build_report
+from study.service import create_study, enrol
+
+from ..deps import ExperimenterDep, StoreDep, check_token, get_state
+from ..schemas import LoginIn, ReasonIn, SeekIn, StudyCreate, SubjectCreate
+
+router = APIRouter()
+STATIC = Path(__file__).resolve().parents[2] / "static"
+
+
+@router.get("/", include_in_schema=False)
+def root():
+    return RedirectResponse("/dashboard")
+
+
+@router.get("/login", include_in_schema=False)
+def login_page():
+    return FileResponse(STATIC / "login.html", media_type="text/html")
+
+
+@router.post("/login")
+def login(body: LoginIn, request: Request):
+    state = get_state(request)
+    if not check_token(state, request, body.token):
+        raise HTTPException(401, "wrong token")
+    resp = Response(json.dumps({"ok": True}), media_type="application/json")
+    resp.set_cookie("lisc_token", body.token, httponly=True, samesite="strict")
+    return resp
+
+
+@router.post("/logout")
+def logout():
+    resp = Response(json.dumps({"ok": True}), media_type="application/json")
+    resp.delete_cookie("lisc_token")
+    return resp
+
+
+@router.get("/dashboard", include_in_schema=False)
+def dashboard(request: Request):
+    state = get_state(request)
+    if not check_token(state, request, request.cookies.get("lisc_token")):
+        return RedirectResponse("/login")
+    return FileResponse(STATIC / "dashboard.html", media_type="text/html")
+
+
+@router.get("/api/x/studies")
+def studies(_: ExperimenterDep, store: StoreDep):
+    return [{"id": s["id"], "name": s["name"], "created_at": s["created_at"],
+             "controllers": json.loads(s["controllers_json"])["source"]}
+            for s in st.list_studies(store=store)]
+
+
+@router.post("/api/x/studies")
+def new_study(body: StudyCreate, _: ExperimenterDep, store: StoreDep):
+    try:
+        cfg = parse_config(tomllib.loads(body.config_toml or ""))
+        sid = create_study(store=store, config=cfg, config_toml=body.config_toml)
+    except tomllib.TOMLDecodeError as exc:
+        raise HTTPException(422, f"config is not valid TOML: {exc}") from None
+    except (ConfigError, DesignFileError) as exc:
+        raise HTTPException(422, f"config: {exc}") from None
+    return {"id": sid}
+
+
+def _subject_row(request, s, study, sessions):
+    sp = steps(s)
+    cur = sp[s["step"]]
+    live = sessions.runs.get(s["id"])
+    return {"id": s["id"], "code": s["code"], "idx": s["idx"], "age": s["age"],
+            "gender": s["gender"], "link": f"/s/{s['token']}",
+            "order": json.loads(s["order_json"]), "labels": json.loads(s["labels_json"]),
+            "trajectories": json.loads(s["trajectories_json"]),
+            "step": cur.kind, "step_index": s["step"], "n_steps": len(sp),
+            "condition": cur.condition, "trajectory": cur.trajectory,
+            "live": None if live is None else {"phase": live.phase, "t": live.loop.k * 0.04,
+                                               "duration": live.track.n_ticks * 0.04,
+                                               "paused_for": sorted(live.pause_reasons),
+                                               "run_id": live.run["id"]},
+            "connected": s["id"] in sessions.channels}
+
+
+@router.get("/api/x/studies/{study_id}/subjects")
+def subjects(study_id: int, request: Request, _: ExperimenterDep, store: StoreDep):
+    state = get_state(request)
+    study = _study_or_404(state, study_id)
+    return [_subject_row(request, s, study, state.sessions)
+            for s in st.list_subjects(store=store, study_id=study_id)]
+
+
+def _study_or_404(state, study_id):
+    try:
+        return state.study(study_id)
+    except st.StoreError:
+        raise HTTPException(404, f"no study {study_id}") from None
+
+
+@router.post("/api/x/studies/{study_id}/subjects")
+def add_subject(study_id: int, body: SubjectCreate, request: Request, _: ExperimenterDep,
+                store: StoreDep):
+    state = get_state(request)
+    study = _study_or_404(state, study_id)
+    try:
+        s = enrol(store=store, study=study, code=body.code, age=body.age, gender=body.gender)
+    except st.StoreError as exc:
+        raise HTTPException(409, str(exc)) from None
+    return _subject_row(request, s, study, state.sessions)
+
+
+@router.get("/api/x/studies/{study_id}/runs")
+def runs(study_id: int, _: ExperimenterDep, store: StoreDep):
+    return st.list_runs(store=store, study_id=study_id)
+
+
+@router.get("/api/x/subjects/{subject_id}/live")
+def live(subject_id: int, request: Request, _: ExperimenterDep):
+    state = get_state(request)
+    rows = state.sessions.live.get(subject_id, [])[-25 * 20:]
+    from controllers.loop import COLUMNS
+    cols = {c: [r[i] for r in rows] for i, c in enumerate(COLUMNS)
+            if c in ("t", "d_m", "u_a", "uh_a", "uh_alpha", "axis_0", "axis_1")}
+    lr = state.sessions.runs.get(subject_id)
+    return {"active": lr is not None, "phase": lr.phase if lr else None, **cols}
+
+
+def _subject_or_404(store, subject_id):
+    try:
+        return st.get_subject(store=store, subject_id=subject_id)
+    except st.StoreError:
+        raise HTTPException(404, f"no subject {subject_id}") from None
+
+
+@router.post("/api/x/subjects/{subject_id}/pause")
+def pause(subject_id: int, body: ReasonIn, request: Request, _: ExperimenterDep):
+    lr = get_state(request).sessions.runs.get(subject_id)
+    if lr is None:
+        raise HTTPException(409, "no active run")
+    lr.set_pause("experimenter")
+    st.log_event(store=get_state(request).store, kind="experimenter_pause",
+                 subject_id=subject_id, run_id=lr.run["id"], detail={"reason": body.reason})
+    return {"ok": True}
+
+
+@router.post("/api/x/subjects/{subject_id}/resume")
+def resume(subject_id: int, request: Request, _: ExperimenterDep):
+    lr = get_state(request).sessions.runs.get(subject_id)
+    if lr is None:
+        raise HTTPException(409, "no active run")
+    lr.clear_pause("experimenter")
+    return {"ok": True}
+
+
+@router.post("/api/x/subjects/{subject_id}/abort")
+async def abort(subject_id: int, body: ReasonIn, request: Request, _: ExperimenterDep):
+    state = get_state(request)
+    if not await state.sessions.stop_run(subject_id, "aborted", body.reason):
+        raise HTTPException(409, "no active run")
+    return {"ok": True}
+
+
+@router.post("/api/x/subjects/{subject_id}/restart")
+async def restart(subject_id: int, body: ReasonIn, request: Request, _: ExperimenterDep,
+                  store: StoreDep):
+    state = get_state(request)
+    s = _subject_or_404(store, subject_id)
+    await state.sessions.stop_run(subject_id, "restarted", body.reason)
+    try:
+        step = state.study(s["study_id"]).protocol.restart_run(subject_id, reason=body.reason)
+    except ProtocolError as exc:
+        raise HTTPException(409, str(exc)) from None
+    state.sessions.push(subject_id, {"type": "step_changed"})
+    return {"ok": True, "step": step.kind}
+
+
+@router.get("/api/x/studies/{study_id}/analysis")
+def analysis(study_id: int, _: ExperimenterDep, store: StoreDep):
+    try:
+        return analyze(store=store, study_id=study_id)
+    except (AnalysisError, st.StoreError) as exc:
+        raise HTTPException(409, str(exc)) from None
+
+
+@router.get("/api/x/studies/{study_id}/report")
+def report(study_id: int, _: ExperimenterDep, store: StoreDep):
+    try:
+        text = build_report(store=store, study_id=study_id)
+    except (AnalysisError, st.StoreError) as exc:
+        raise HTTPException(409, str(exc)) from None
+    return HTMLResponse(text, headers={"Content-Disposition":
+                                       f'attachment; filename="lisc-report-{study_id}.html"'})
+
+
+@router.get("/api/x/studies/{study_id}/export")
+def export(study_id: int, _: ExperimenterDep, store: StoreDep):
+    try:
+        st.get_study(store=store, study_id=study_id)
+    except st.StoreError:
+        raise HTTPException(404, f"no study {study_id}") from None
+    buf = io.BytesIO()
+    with tempfile.TemporaryDirectory() as d:
+        paths = export_csv(store=store, out_dir=d, study_id=study_id)
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+            for p in paths:
+                z.write(p, arcname=Path(p).name)
+    return Response(buf.getvalue(), media_type="application/zip",
+                    headers={"Content-Disposition":
+                             f'attachment; filename="lisc-export-{study_id}.zip"'})
+
+
+@router.get("/api/x/runs/{run_id}/samples")
+def samples(run_id: int, _: ExperimenterDep, store: StoreDep):
+    try:
+        run = st.get_run(store=store, run_id=run_id)
+    except st.StoreError:
+        raise HTTPException(404, f"no run {run_id}") from None
+    arr = st.get_samples(store=store, run_id=run_id)
+    return {"run": run, "columns": list(st.SAMPLE_COLUMNS), "rows": arr.tolist()}
+
+
+@router.post("/api/x/runs/{run_id}/replay")
+def replay(run_id: int, request: Request, _: ExperimenterDep, store: StoreDep):
+    """Open a viser replay of a recorded run: returns the viewer key for the iframe."""
+    state = get_state(request)
+    if state.viewer is None:
+        raise HTTPException(409, "the viewer is disabled on this server")
+    try:
+        run = st.get_run(store=store, run_id=run_id)
+    except st.StoreError:
+        raise HTTPException(404, f"no run {run_id}") from None
+    key = state.replays.open(state, run)
+    return {"key": key, "port": state.viewer.port, "n": run["n_samples"] or 0}
+
+
+@router.post("/api/x/replay/{key}/seek")
+def seek(key: str, body: SeekIn, request: Request, _: ExperimenterDep):
+    state = get_state(request)
+    if not state.replays.seek(key, body.k):
+        raise HTTPException(404, "no such replay, or its viewer is not connected yet")
+    return {"ok": True}

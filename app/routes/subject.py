@@ -1,0 +1,187 @@
+"""The subject's pages and API: reachable only with the subject's own unguessable token.
+
+Nothing here names a condition: runs carry the subject's neutral label only.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+
+from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import FileResponse
+from pydantic import TypeAdapter, ValidationError
+
+from study import store as st
+from study.protocol import ProtocolError, steps
+
+from ..deps import StoreDep, get_state
+from ..schemas import ClientMessage, FinalIn, QuestionnaireIn
+from ..sessions import SubjectChannel
+
+router = APIRouter()
+_msg = TypeAdapter(ClientMessage)
+STATIC = __import__("pathlib").Path(__file__).resolve().parents[2] / "static"
+
+
+def _subject(store, token: str) -> dict:
+    s = st.get_subject_by_token(store=store, token=token) if len(token) < 100 else None
+    if s is None:
+        raise HTTPException(404, "unknown link")
+    return s
+
+
+def _study(request, subject):
+    return get_state(request).study(subject["study_id"])
+
+
+@router.get("/s/{token}", include_in_schema=False)
+def subject_page(token: str, store: StoreDep):
+    _subject(store, token)
+    return FileResponse(STATIC / "subject.html", media_type="text/html")
+
+
+@router.get("/api/s/{token}/state")
+def subject_state(token: str, request: Request, store: StoreDep):
+    s = _subject(store, token)
+    study = _study(request, s)
+    sp = steps(s)
+    cur = sp[s["step"]]
+    labels = json.loads(s["labels_json"])
+    state = get_state(request)
+    live = state.sessions.runs.get(s["id"])
+    out = {"step": cur.kind, "run": cur.index, "n_runs": sum(1 for x in sp if x.kind == "run"),
+           "label": labels.get(cur.condition) if cur.condition else None,
+           "duration_s": (study.config.familiarisation_s if cur.kind == "familiarisation"
+                          else study.config.run_s),
+           "viewer_port": state.viewer.port if state.viewer else None,
+           "viewer_key": live.viewer_key if live else None,
+           "active": live is not None}
+    if cur.kind == "questionnaire":
+        out["items"] = [{"id": i.id, "text": i.text, "low": i.low, "high": i.high,
+                         "min": i.min, "max": i.max} for i in study.config.items]
+    return out
+
+
+def _act(fn):
+    try:
+        return fn()
+    except ProtocolError as exc:
+        raise HTTPException(409, str(exc)) from None
+
+
+@router.post("/api/s/{token}/consent")
+def consent(token: str, request: Request, store: StoreDep):
+    s = _subject(store, token)
+    _act(lambda: _study(request, s).protocol.consent(s["id"]))
+    return {"ok": True}
+
+
+@router.post("/api/s/{token}/instructions")
+def instructions(token: str, request: Request, store: StoreDep):
+    s = _subject(store, token)
+    _act(lambda: _study(request, s).protocol.instructions_done(s["id"]))
+    return {"ok": True}
+
+
+@router.post("/api/s/{token}/questionnaire")
+def questionnaire(token: str, body: QuestionnaireIn, request: Request, store: StoreDep):
+    s = _subject(store, token)
+    row, created = _act(lambda: _study(request, s).protocol.submit_questionnaire(
+        s["id"], body.answers, body.notes))
+    return {"ok": True, "created": created}
+
+
+@router.post("/api/s/{token}/final")
+def final(token: str, body: FinalIn, request: Request, store: StoreDep):
+    s = _subject(store, token)
+    _act(lambda: _study(request, s).protocol.submit_final(s["id"], body.notes))
+    return {"ok": True}
+
+
+@router.websocket("/ws/s/{token}")
+async def subject_socket(websocket: WebSocket, token: str):
+    state = websocket.app.state.lisc
+    store = state.store
+    s = st.get_subject_by_token(store=store, token=token) if len(token) < 100 else None
+    if s is None:
+        await websocket.close(code=4404, reason="unknown link")
+        return
+    await websocket.accept()
+    ch = SubjectChannel(websocket)
+    if not state.sessions.attach(s["id"], ch):
+        await websocket.send_text(json.dumps({
+            "type": "refused", "message": "This session is already open in another tab or "
+                                          "window. Close this one and continue there."}))
+        await websocket.close(code=4409, reason="session open elsewhere")
+        return
+    ch.task = asyncio.create_task(ch.pump())
+    st.log_event(store=store, kind="socket_connected", study_id=s["study_id"], subject_id=s["id"])
+    live = state.sessions.runs.get(s["id"])
+    if live is not None:
+        ch.send(live.public_state())
+    bad = 0
+    try:
+        while True:
+            raw = await websocket.receive()
+            if raw.get("type") == "websocket.disconnect":
+                break
+            text = raw.get("text")
+            if text is None or len(text) > 4096:
+                bad += 1
+                reason = "binary frame" if text is None else "message too large"
+                msg = None
+            else:
+                try:
+                    msg = _msg.validate_json(text)
+                    reason = None
+                except ValidationError as exc:
+                    bad += 1
+                    msg = None
+                    reason = exc.errors()[0]["msg"] if exc.errors() else "invalid message"
+            if msg is None:
+                state.rejected += 1
+                if bad <= 5 or bad % 100 == 0:
+                    st.log_event(store=store, kind="message_rejected", study_id=s["study_id"],
+                                 subject_id=s["id"], detail={"reason": reason, "count": bad})
+                ch.send({"type": "error", "message": f"rejected: {reason}"})
+                if bad >= 200:
+                    await websocket.close(code=1008, reason="too many invalid messages")
+                    break
+                continue
+            live = state.sessions.runs.get(s["id"])
+            if msg.type == "input":
+                if live is not None:
+                    live.feed(msg.axes)
+            elif msg.type == "start":
+                if live is None:
+                    await _start_run(state, s["id"], ch)
+                else:
+                    ch.send(live.public_state())
+            elif msg.type == "ping":
+                ch.send({"type": "pong"})
+            elif msg.type == "view":
+                if live is not None:
+                    live.top_down = msg.mode == "top"
+    except WebSocketDisconnect:
+        pass
+    finally:
+        state.sessions.detach(s["id"], ch)
+        if ch.task is not None:
+            ch.task.cancel()
+        st.log_event(store=store, kind="socket_disconnected", study_id=s["study_id"],
+                     subject_id=s["id"])
+
+
+async def _start_run(state, subject_id: int, ch: SubjectChannel) -> None:
+    subject = st.get_subject(store=state.store, subject_id=subject_id)
+    study = state.study(subject["study_id"])
+    try:
+        run, step = study.protocol.start_run(subject_id)
+    except ProtocolError as exc:
+        ch.send({"type": "error", "message": str(exc)})
+        return
+    subject = st.get_subject(store=state.store, subject_id=subject_id)
+    lr = state.sessions.start(subject, run, step, study)
+    ch.send({"type": "viewer", "key": lr.viewer_key,
+             "port": state.viewer.port if state.viewer else None})
+    ch.send(lr.public_state())

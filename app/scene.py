@@ -1,0 +1,159 @@
+"""The viser view: one viser server beside FastAPI, one per-client scene per session.
+
+viser is not ASGI; it runs its own websocket server (its own thread and port, read back
+with ``get_port()``: it moves on silently when the port is taken). The subject page embeds
+viser's client (served by FastAPI from the installed viser package, so client and server
+versions match) with ``?websocket=ws://host:port/v/<viewer key>``. The key pairs a viser
+client with a session; a client without a valid key gets an empty scene. Only that
+client's scene (``client.scene``) is ever written, so subjects see only their own run.
+
+Scene nodes are named after what they show, never after the condition.
+"""
+from __future__ import annotations
+
+import math
+import secrets
+import threading
+
+import numpy as np
+
+from controllers.plant import poses
+
+__all__ = ["ViewerHub", "SceneView"]
+
+
+def _wxyz_z(yaw: float):
+    return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+
+
+class SceneView:
+    """The scene of one session in one viser client: road, references, tractor, arm, tip."""
+
+    def __init__(self, client, track, *, top_down: bool = True):
+        self.client = client
+        self.track = track
+        self.top_down = top_down
+        self._trail: list = []
+        sc = client.scene
+        with client.atomic():
+            sc.set_up_direction("+z")
+            step = 5
+            X, Y = track.X[::step], track.Y[::step]
+            pts = np.stack([X, Y, np.full_like(X, 0.01)], axis=1)
+            seg = np.stack([pts[:-1], pts[1:]], axis=1)
+            sc.add_line_segments("/road", seg, (205, 205, 200), thickness=7.0)
+            sc.add_line_segments("/ref/vehicle", seg + [0, 0, 0.02], (120, 120, 120),
+                                 thickness=0.12)
+            rx, ry = track.red_line()
+            rp = np.stack([rx[::step], ry[::step], np.full(len(rx[::step]), 0.04)], axis=1)
+            sc.add_line_segments("/ref/tip", np.stack([rp[:-1], rp[1:]], axis=1),
+                                 (220, 30, 30), thickness=0.12)
+            self.vehicle = sc.add_box("/vehicle", (40, 110, 60), (4.0, 2.2, 1.0),
+                                      position=(0.0, 0.0, 0.5))
+            self.arm = sc.add_box("/arm", (230, 160, 20), (1.0, 0.15, 0.15),
+                                  position=(0.0, -1.0, 0.9))
+            self.tip = sc.add_icosphere("/tip", radius=0.25, color=(20, 60, 220),
+                                        position=(0.0, -2.56, 0.9))
+            self.trail = sc.add_line_segments("/trail", np.zeros((1, 2, 3)), (20, 60, 220),
+                                              thickness=0.06)
+            client.camera.fov = math.radians(20.0)
+        self.update(0, (0.0, 0.0, 0.0, 0.0))
+
+    def update(self, k: int, x) -> None:
+        """Move everything to sample k with state x (one atomic update, then flush)."""
+        tr = self.track
+        k = min(k, len(tr.t) - 1)
+        p = poses(tr, k, x)
+        vx, vy = p.vehicle_xy
+        bx, by = p.arm_base_xy
+        tx, ty = p.tip_xy
+        c = self.client
+        if k % 5 == 0:
+            self._trail.append((tx, ty))
+            self._trail = self._trail[-120:]
+        with c.atomic():
+            self.vehicle.position = (vx, vy, 0.5)
+            self.vehicle.wxyz = _wxyz_z(p.vehicle_heading)
+            mx, my = (bx + tx) / 2, (by + ty) / 2
+            length = max(0.1, math.hypot(tx - bx, ty - by))
+            self.arm.position = (mx, my, 0.9)
+            self.arm.wxyz = _wxyz_z(math.atan2(ty - by, tx - bx))
+            self.arm.scale = (length, 1.0, 1.0)
+            self.tip.position = (tx, ty, 0.9)
+            if k % 5 == 0 and len(self._trail) > 1:
+                t = np.array(self._trail)
+                pts = np.concatenate([t, np.full((len(t), 1), 0.05)], axis=1)
+                self.trail.points = np.stack([pts[:-1], pts[1:]], axis=1)
+            cx, cy = vx, vy - 1.3  # centre between tractor and tip
+            h = p.vehicle_heading
+            if self.top_down:
+                c.camera.position = (cx + 4.0 * math.cos(h), cy + 4.0 * math.sin(h), 60.0)
+                c.camera.look_at = (cx + 4.0 * math.cos(h), cy + 4.0 * math.sin(h), 0.0)
+                c.camera.up_direction = (math.cos(h), math.sin(h), 0.0)
+            else:
+                c.camera.position = (vx - 9 * math.cos(h), vy - 9 * math.sin(h), 6.0)
+                c.camera.look_at = (vx + 6 * math.cos(h), vy + 6 * math.sin(h) - 1.5, 0.0)
+                c.camera.up_direction = (0.0, 0.0, 1.0)
+        c.flush()
+
+
+class ViewerHub:
+    """The viser server and the pairing of viser clients with sessions."""
+
+    def __init__(self, host: str, port: int):
+        import viser
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.port = self.server.get_port()
+        self._lock = threading.Lock()
+        self._pending: dict = {}     # key -> callback(client) when its client connects
+        self._clients: dict = {}     # key -> ClientHandle
+        self._gone: dict = {}        # key -> callback() when its client disconnects
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
+
+    def stop(self) -> None:
+        self.server.stop()
+
+    def new_key(self, on_connect, on_disconnect) -> str:
+        key = secrets.token_urlsafe(18)
+        with self._lock:
+            self._pending[key] = on_connect
+            self._gone[key] = on_disconnect
+        return key
+
+    def drop_key(self, key: str) -> None:
+        with self._lock:
+            self._pending.pop(key, None)
+            self._gone.pop(key, None)
+            self._clients.pop(key, None)
+
+    def client_for(self, key: str):
+        with self._lock:
+            return self._clients.get(key)
+
+    def _key_of(self, client) -> str | None:
+        # viser 1.1.1: the websocket path the client connected with (pinned version).
+        conn = self.server._websock_server._live_connections.get(client.client_id)
+        path = getattr(getattr(conn, "request", None), "path", "") or ""
+        path = path.split("?")[0]
+        return path[len("/v/"):] if path.startswith("/v/") else None
+
+    def _on_connect(self, client) -> None:
+        client.gui.configure_theme(show_logo=False, show_share_button=False)
+        client.gui.main_panel.minimize()  # the subject needs the view, not viser's panel
+        key = self._key_of(client)
+        with self._lock:
+            cb = self._pending.get(key) if key else None
+            if cb is not None:
+                self._clients[key] = client
+        if cb is not None:
+            cb(client)
+
+    def _on_disconnect(self, client) -> None:
+        with self._lock:
+            key = next((k for k, c in self._clients.items() if c is client), None)
+            if key is not None:
+                self._clients.pop(key, None)
+            cb = self._gone.get(key) if key else None
+        if cb is not None:
+            cb()

@@ -1,0 +1,76 @@
+"""Request bodies and websocket messages (pydantic): everything a client sends is validated."""
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+__all__ = ["InputMessage", "StartMessage", "PingMessage", "ClientMessage", "QuestionnaireIn",
+           "FinalIn", "SubjectCreate", "StudyCreate", "ReasonIn", "LoginIn", "SeekIn"]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class InputMessage(_Strict):
+    type: Literal["input"]
+    axes: tuple[float, float]
+    device: Literal["keyboard", "gamepad", "none"] = "keyboard"
+
+    @field_validator("axes")
+    @classmethod
+    def _range(cls, v):
+        for a in v:
+            if not math.isfinite(a) or not -1.0 <= a <= 1.0:
+                raise ValueError("axes must be finite numbers in [-1, 1]")
+        return v
+
+
+class StartMessage(_Strict):
+    type: Literal["start"]
+
+
+class PingMessage(_Strict):
+    type: Literal["ping"]
+
+
+class ViewMessage(_Strict):
+    type: Literal["view"]
+    mode: Literal["top", "chase"]
+
+
+ClientMessage = Annotated[Union[InputMessage, StartMessage, PingMessage, ViewMessage],
+                          Field(discriminator="type")]
+
+
+class QuestionnaireIn(_Strict):
+    answers: dict[str, int]
+    notes: str = Field(default="", max_length=5000)
+
+
+class FinalIn(_Strict):
+    notes: str = Field(default="", max_length=5000)
+
+
+class SubjectCreate(_Strict):
+    code: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")
+    age: int | None = Field(default=None, ge=1, le=129)
+    gender: str | None = Field(default=None, max_length=32)
+
+
+class StudyCreate(_Strict):
+    config_toml: str | None = Field(default=None, max_length=100_000)
+
+
+class ReasonIn(_Strict):
+    reason: str = Field(min_length=1, max_length=500)
+
+
+class LoginIn(_Strict):
+    token: str = Field(min_length=1, max_length=256)
+
+
+class SeekIn(_Strict):
+    k: int = Field(ge=0)

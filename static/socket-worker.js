@@ -1,0 +1,30 @@
+// The subject's socket lives here, off the page's main thread: the view can keep the main
+// thread busy for hundreds of milliseconds (software rendering), and the server treats input
+// older than 200 ms as stale. This worker relays every frame to the page verbatim and keeps
+// sending the last axes the page reported, at 30 Hz, from its own timer.
+"use strict";
+let ws = null, url = null, backoff = 250, stop = false;
+let axes = [0, 0], device = "keyboard", active = false;
+
+function open() {
+  ws = new WebSocket(url);
+  ws.onopen = () => { backoff = 250; postMessage({type: "open"}); };
+  ws.onmessage = (ev) => postMessage({type: "frame", data: ev.data});
+  ws.onclose = (ev) => {
+    postMessage({type: "close", code: ev.code});
+    if (stop || ev.code === 4409 || ev.code === 4404) return;  // refused or unknown link
+    setTimeout(open, backoff);
+    backoff = Math.min(backoff * 2, 4000);
+  };
+}
+
+onmessage = (e) => {
+  const m = e.data;
+  if (m.type === "connect") { url = m.url; open(); }
+  else if (m.type === "axes") { axes = m.axes; device = m.device; active = m.active; }
+  else if (m.type === "send" && ws && ws.readyState === 1) ws.send(JSON.stringify(m.msg));
+};
+
+setInterval(() => {
+  if (active && ws && ws.readyState === 1) ws.send(JSON.stringify({type: "input", axes, device}));
+}, 33);

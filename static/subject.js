@@ -1,0 +1,201 @@
+// The subject's page: renders the current step, captures keyboard/gamepad input and sends
+// it to the server at 30 Hz, shows the neutral HUD. It never learns which condition runs.
+"use strict";
+const token = location.pathname.split("/").pop();
+const $ = (id) => document.getElementById(id);
+let wsOpen = false, refused = false;
+const sock = new Worker("/static/socket-worker.js");
+function send(msg) { sock.postMessage({type: "send", msg}); }
+let view = null;            // last state from /api/s/<token>/state
+let live = null;            // last live state message
+let viewerKey = null, viewerPort = null, viewerLoadedAt = 0;
+const keys = new Set();
+const STEER = {ArrowLeft: [0, -1], KeyA: [0, -1], ArrowRight: [0, 1], KeyD: [0, 1],
+               ArrowUp: [1, 1], KeyW: [1, 1], ArrowDown: [1, -1], KeyS: [1, -1]};
+
+function show(id) {
+  for (const s of document.querySelectorAll("main > section")) s.classList.toggle("on", s.id === id);
+}
+
+async function api(path, body) {
+  const r = await fetch(`/api/s/${token}/${path}`, body === undefined ? {} :
+    {method: "POST", headers: {"Content-Type": "application/json"}, body: JSON.stringify(body)});
+  const data = await r.json().catch(() => ({}));
+  if (!r.ok) throw new Error(typeof data.detail === "string" ? data.detail : "request failed");
+  return data;
+}
+
+async function refresh() {
+  if (refused) return;
+  try { view = await api("state"); } catch (e) { setTimeout(refresh, 1000); return; }
+  if (refused) return;  // a refusal may arrive while the request was under way
+  const s = view.step;
+  $("hud-label").textContent = view.label || (s === "familiarisation" ? "Practice" : "Driving study");
+  $("hud-run").textContent = s === "run" ? `Drive ${view.run} of ${view.n_runs}` : "";
+  if (s === "consent") show("consent");
+  else if (s === "instructions") show("instructions");
+  else if (s === "familiarisation" || s === "run") {
+    show("run");
+    $("practice-note").textContent = s === "familiarisation" ?
+      "Practice: try the controls freely; the input check above shows what the page receives." : "";
+    if (view.viewer_key) setViewer(view.viewer_key, view.viewer_port);
+    // A run may have started while this request was under way: live state wins.
+    const running = live && ["countdown", "running", "paused"].includes(live.phase) && view.active !== false;
+    if (!view.active && !running) overlay("Ready when you are.", "", true);
+  } else if (s === "questionnaire") { renderQuestionnaire(); show("questionnaire"); }
+  else if (s === "final") show("final");
+  else show("done");
+}
+
+function overlay(text, count, startButton) {
+  $("overlay").classList.toggle("hidden", !text && !count);
+  $("ov-text").textContent = text || "";
+  $("ov-count").textContent = count || "";
+  $("btn-start").style.display = startButton ? "" : "none";
+}
+
+function setViewer(key, port) {
+  if (!key || !port) return;
+  if (key === viewerKey && Date.now() - viewerLoadedAt < 3000) return;
+  viewerKey = key; viewerPort = port; viewerLoadedAt = Date.now();
+  const proto = location.protocol === "https:" ? "wss" : "ws";
+  // viser's client retries only while its frame has focus; the frame never gets focus here
+  // (the steering keys stay on this page), so a lost viewer is reloaded instead.
+  // ?dpr=0.5 on the subject link fixes the view's render scale (for slow machines).
+  const dpr = new URLSearchParams(location.search).get("dpr");
+  const fixed = dpr && /^[0-9.]+$/.test(dpr) ? `&fixedDpr=${dpr}` : "";
+  $("viewer").src = `/viewer/?websocket=${proto}://${location.hostname}:${port}/v/${key}${fixed}`;
+}
+
+function onState(m) {
+  live = m;
+  const left = Math.max(0, m.duration - m.t);
+  $("hud-time").textContent = `${Math.floor(left / 60)}:${String(Math.floor(left % 60)).padStart(2, "0")} left`;
+  $("hud-bar").style.width = `${Math.min(100, 100 * m.t / m.duration)}%`;
+  $("hud-label").textContent = m.label;
+  $("hud-run").textContent = m.practice ? "" : `Drive ${m.run} of ${m.n_runs}`;
+  if (m.phase === "countdown") overlay("Get ready", String(m.countdown), false);
+  else if (m.phase === "running") overlay("", "", false);
+  else if (m.phase === "paused") {
+    const why = m.paused_for.includes("socket") ? "Connection lost: reconnecting…" :
+      m.paused_for.includes("viewer") ? "Loading the view…" : "Paused by the experimenter.";
+    overlay(why, "", false);
+    if (m.paused_for.includes("viewer") && viewerKey) setViewer(viewerKey, viewerPort);
+  }
+}
+
+function connect() {
+  const proto = location.protocol === "https:" ? "wss" : "ws";
+  sock.onmessage = (ev) => {
+    const e = ev.data;
+    if (e.type === "open") { wsOpen = true; conn(true); refresh(); return; }
+    if (e.type === "close") { wsOpen = false; conn(false); return; }
+    const m = JSON.parse(e.data);
+    if (m.type === "state") onState(m);
+    else if (m.type === "viewer") setViewer(m.key, m.port);
+    else if (m.type === "step_changed") { live = null; refresh(); }
+    else if (m.type === "refused") { refused = true; $("refused-text").textContent = m.message; show("refused"); }
+    else if (m.type === "error") console.warn(m.message);
+  };
+  sock.postMessage({type: "connect", url: `${proto}://${location.host}/ws/s/${token}`});
+}
+
+function conn(ok) {
+  const el = $("hud-conn");
+  el.textContent = ok ? "connected" : "reconnecting…";
+  el.className = "conn " + (ok ? "ok" : "bad");
+}
+
+// -- input --------------------------------------------------------------------------------
+function readAxes() {
+  const want = $("device").value;
+  const pads = navigator.getGamepads ? Array.from(navigator.getGamepads()).filter(Boolean) : [];
+  const pad = pads[0];
+  let kb = [0, 0];
+  for (const k of keys) { const s = STEER[k]; if (s) kb[s[0]] += s[1]; }
+  kb = kb.map((v) => Math.max(-1, Math.min(1, v)));
+  const usePad = pad && (want === "gamepad" || (want === "auto" && keys.size === 0 &&
+    (Math.abs(pad.axes[0]) > 0.05 || Math.abs(pad.axes[1]) > 0.05)));
+  if (usePad) return {axes: [pad.axes[0] || 0, -(pad.axes[1] || 0)], device: "gamepad"};
+  return {axes: kb, device: "keyboard"};
+}
+
+function inputTick() {
+  const {axes, device} = readAxes();
+  $("dev-active").textContent = device;
+  for (const i of [0, 1]) {
+    const v = Math.max(-1, Math.min(1, axes[i]));
+    $(`v${i}`).textContent = v.toFixed(2);
+    const bar = $(`m${i}`);
+    bar.style.left = `${50 + Math.min(0, v) * 50}%`;
+    bar.style.width = `${Math.abs(v) * 50}%`;
+  }
+  const active = !!(view && (view.step === "run" || view.step === "familiarisation"));
+  sock.postMessage({type: "axes", axes: axes.map((v) => Math.max(-1, Math.min(1, v))), device, active});
+}
+setInterval(inputTick, 33);
+
+// A key change is sent at once, not only at the next 30 Hz tick.
+window.addEventListener("keydown", (e) => {
+  if (STEER[e.code]) { e.preventDefault(); if (!keys.has(e.code)) { keys.add(e.code); inputTick(); } }
+});
+window.addEventListener("keyup", (e) => {
+  if (STEER[e.code]) { e.preventDefault(); keys.delete(e.code); inputTick(); }
+});
+window.addEventListener("blur", () => keys.clear());
+// Keep the keyboard on this page: the view cannot take focus (shield over it, tabindex -1).
+$("shield").addEventListener("mousedown", (e) => { e.preventDefault(); document.body.focus(); });
+$("viewer").addEventListener("load", () => { document.body.focus(); });
+
+$("btn-consent").onclick = async () => { await api("consent", {}); refresh(); };
+$("btn-instructions").onclick = async () => { await api("instructions", {}); refresh(); };
+$("btn-start").onclick = () => {
+  send({type: "start"});
+  overlay("Starting…", "", false);
+  document.body.focus();
+};
+$("chase").onchange = () => {
+  send({type: "view", mode: $("chase").checked ? "chase" : "top"});
+  document.body.focus();
+};
+
+function renderQuestionnaire() {
+  const f = $("q-form");
+  $("q-title").textContent = `Your rating of ${view.label}`;
+  f.innerHTML = "";
+  for (const it of view.items) {
+    const d = document.createElement("div");
+    d.className = "item";
+    let scale = "";
+    for (let v = it.min; v <= it.max; v++)
+      scale += `<label><input type="radio" name="${it.id}" value="${v}">${v}</label>`;
+    d.innerHTML = `<div class="q"></div><div class="scale">${scale}</div>
+      <div class="anchors"><span></span><span></span></div>`;
+    d.querySelector(".q").textContent = it.text;
+    const a = d.querySelectorAll(".anchors span");
+    a[0].textContent = `${it.min} ${it.low}`; a[1].textContent = `${it.max} ${it.high}`;
+    f.appendChild(d);
+  }
+  $("q-notes").value = ""; $("q-err").textContent = "";
+}
+
+$("btn-q").onclick = async () => {
+  const answers = {};
+  for (const it of view.items) {
+    const c = document.querySelector(`input[name="${it.id}"]:checked`);
+    if (!c) { $("q-err").textContent = "Please answer every question."; return; }
+    answers[it.id] = parseInt(c.value, 10);
+  }
+  $("btn-q").disabled = true;
+  try { await api("questionnaire", {answers, notes: $("q-notes").value}); refresh(); }
+  catch (e) { $("q-err").textContent = e.message; }
+  finally { $("btn-q").disabled = false; }
+};
+$("btn-final").onclick = async () => {
+  $("btn-final").disabled = true;
+  try { await api("final", {notes: $("f-notes").value}); } finally { $("btn-final").disabled = false; }
+  refresh();
+};
+
+connect();
+refresh();

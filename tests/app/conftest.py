@@ -1,0 +1,85 @@
+"""A real `lisc serve` in a subprocess, on free ports, with a short study."""
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+TOKEN = "test-experimenter-token-0123456789"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run",
+                 "--enable-unsafe-swiftshader"]
+
+SHORT_STUDY = """
+name = "browser test"
+seed = 3
+familiarisation_s = 4.0
+run_s = 4.0
+"""
+
+
+def free_port():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+class Server:
+    def __init__(self, tmp: Path, *, viewer=True, study_text=SHORT_STUDY):
+        self.tmp = tmp
+        self.port = free_port()
+        self.viewer_port = free_port()
+        self.db = tmp / "lisc.db"
+        study = tmp / "study.toml"
+        study.write_text(study_text)
+        args = [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port), "--db",
+                str(self.db), "--study", str(study), "--viewer-port", str(self.viewer_port),
+                "--countdown", "1"]
+        if not viewer:
+            args.append("--no-viewer")
+        env = {**os.environ, "LISC_TOKEN": TOKEN}
+        self.log = open(tmp / "server.log", "w")
+        self.proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=self.log,
+                                     stderr=subprocess.STDOUT)
+        self.url = f"http://127.0.0.1:{self.port}"
+        deadline = time.time() + 30
+        while time.time() < deadline:
+            try:
+                urllib.request.urlopen(self.url + "/login", timeout=1)
+                return
+            except OSError:
+                if self.proc.poll() is not None:
+                    raise RuntimeError((tmp / "server.log").read_text())
+                time.sleep(0.2)
+        raise RuntimeError("server did not start")
+
+    def stop(self):
+        self.proc.terminate()
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+        self.log.close()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    s = Server(tmp_path_factory.mktemp("srv"))
+    yield s
+    s.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        yield b
+        b.close()

@@ -1,0 +1,289 @@
+"""The web app in a real browser (Debian's Chromium through Playwright): a whole blinded
+session driven by held keys, the blinding scan, authentication and the run page's view."""
+import json
+import re
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controllers.loop import COLUMNS
+from study import store as st
+
+from .conftest import TOKEN
+
+FORBIDDEN_CODES = re.compile(r"(?<![A-Za-z0-9_])(NC|FISC|LISC|FI|LI)(?![A-Za-z0-9_])")
+FORBIDDEN_PHRASES = re.compile(r"non-cooperative|full information|limited information", re.I)
+
+
+def _viser_client_bytes():
+    import viser
+    return (Path(viser.__file__).parent / "client" / "build" / "index.html").read_bytes()
+
+
+def _viser_strings(payload: bytes) -> list:
+    """The strings inside one viser frame (16-byte header, zstd msgpack, raw buffers)."""
+    import msgspec
+    import zstandard
+    n_inner = int.from_bytes(payload[:8], "little")
+    n_comp = int.from_bytes(payload[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(payload[16:16 + n_comp],
+                                                    max_output_size=n_inner)
+    out = []
+
+    def walk(o):
+        if isinstance(o, str):
+            out.append(o)
+        elif isinstance(o, dict):
+            for k, v in o.items():
+                walk(k)
+                walk(v)
+        elif isinstance(o, (list, tuple)):
+            for v in o:
+                walk(v)
+    walk(msgspec.msgpack.decode(inner))
+    return out
+
+
+class Recorder:
+    """Everything the subject's browser receives: HTTP bodies and websocket frames."""
+
+    def __init__(self, context, page):
+        self.bodies, self.text_frames, self.viser_frames = [], [], []
+        context.on("response", self._response)
+        page.on("websocket", self._ws)
+
+    def _response(self, r):
+        try:
+            self.bodies.append((r.url, r.body()))
+        except Exception:  # redirects and aborted requests have no body
+            pass
+
+    def _ws(self, ws):
+        def got(payload):
+            if isinstance(payload, (bytes, bytearray)):
+                self.viser_frames.append(bytes(payload))
+            else:
+                self.text_frames.append(payload)
+        ws.on("framereceived", got)
+
+
+def _login(browser, server):
+    ctx = browser.new_context()
+    page = ctx.new_page()
+    page.goto(f"{server.url}/login?token={TOKEN}")
+    page.wait_for_url("**/dashboard")
+    return ctx, page
+
+
+def _drive_run(page, key: str, hold_s: float):
+    page.wait_for_selector("#btn-start", state="visible", timeout=20000)
+    page.click("#btn-start")
+    page.wait_for_function("document.getElementById('overlay').classList.contains('hidden')",
+                           timeout=20000)
+    page.keyboard.down(key)
+    page.wait_for_timeout(int(hold_s * 1000))
+    page.keyboard.up(key)
+
+
+@pytest.fixture(scope="module")
+def session(server, browser):
+    """The experimenter adds a subject in the dashboard; the subject does the whole study."""
+    ctx, dash = _login(browser, server)
+    dash.fill("#code", "P01")
+    dash.fill("#age", "31")
+    dash.click("#add button[type=submit]")
+    dash.wait_for_selector("#subjects tbody tr a.sl")
+    link = dash.get_attribute("#subjects tbody tr a.sl", "href")
+    assert link.startswith("/s/")
+    sctx = browser.new_context()  # the subject's own browser: no experimenter cookie
+    page = sctx.new_page()
+    rec = Recorder(sctx, page)
+    page.goto(server.url + link)
+    page.click("#btn-consent")
+    page.click("#btn-instructions")
+    _drive_run(page, "ArrowRight", 1.5)  # familiarisation
+    shot = None
+    for n in range(6):
+        _drive_run(page, "ArrowRight", 1.5)
+        if n == 0:
+            page.wait_for_timeout(200)
+        if n % 2 == 1:
+            page.wait_for_selector("#questionnaire.on", timeout=20000)
+            for q, v in (("Q1", 7), ("Q2", 5 + n // 2), ("Q3", 6)):
+                page.check(f"input[name={q}][value='{v}']")
+            page.fill("#q-notes", f"notes {n}")
+            page.click("#btn-q")
+    page.wait_for_selector("#final.on", timeout=20000)
+    page.fill("#f-notes", "done")
+    page.click("#btn-final")
+    page.wait_for_selector("#done.on", timeout=20000)
+    yield {"rec": rec, "dash": dash, "ctx": ctx, "link": link, "page": page}
+    sctx.close()
+    ctx.close()
+
+
+def test_database_holds_runs_samples_answers(server, session):
+    store = st.open_store(str(server.db))
+    subj = st.list_subjects(store=store, study_id=1)[0]
+    runs = st.list_runs(store=store, subject_id=subj["id"])
+    done = [r for r in runs if r["status"] == "complete"]
+    assert len([r for r in done if r["kind"] == "trial"]) == 6
+    assert len([r for r in done if r["kind"] == "familiarisation"]) == 1
+    assert {r["condition"] for r in done if r["kind"] == "trial"} == {"NC", "FISC", "LISC"}
+    qs = st.list_questionnaires(store=store, study_id=1)
+    assert len(qs) == 3 and all(set(json.loads(q["answers_json"])) == {"Q1", "Q2", "Q3"} for q in qs)
+    assert st.get_subject(store=store, subject_id=subj["id"])["final_notes"] == "done"
+    c = {n: i for i, n in enumerate(COLUMNS)}
+    moved = []
+    for r in done:
+        s = st.get_samples(store=store, run_id=r["id"])
+        assert len(s) == r["n_samples"] > 40
+        held = s[:, c["axis_0"]] == 1.0
+        assert held.sum() > 10, "the held key did not reach the loop"
+        assert np.all(s[held, c["uh_a"]] == pytest.approx(0.8))
+        # The key says "out" (→): the tip moves outward, d_m grows while it is held.
+        idx = np.flatnonzero(held[:-1] & held[1:])
+        moved.append(np.mean(s[idx + 1, c["d_m"]] - s[idx, c["d_m"]]))
+    assert np.mean(moved) > 0 and sum(m > 0 for m in moved) >= 6
+    store.close()
+
+
+def test_blinding_scan(session):
+    rec = session["rec"]
+    viser_html = _viser_client_bytes()
+    assert rec.bodies and rec.text_frames and rec.viser_frames
+    checked = 0
+    for url, body in rec.bodies:
+        if "/viewer/" in url:
+            # viser's own client bundle: byte-identical for every subject and condition
+            # (its compressed payload contains letter pairs like "FI" by chance).
+            assert body == viser_html
+            continue
+        text = body.decode("utf-8", errors="replace")
+        assert not FORBIDDEN_CODES.search(text), (url, FORBIDDEN_CODES.search(text))
+        assert not FORBIDDEN_PHRASES.search(text), url
+        checked += 1
+    for f in rec.text_frames:
+        assert not FORBIDDEN_CODES.search(f) and not FORBIDDEN_PHRASES.search(f), f
+    n_strings = 0
+    for payload in rec.viser_frames:
+        for s in _viser_strings(payload):
+            n_strings += 1
+            assert not FORBIDDEN_CODES.search(s) and not FORBIDDEN_PHRASES.search(s), s
+    assert checked >= 10 and n_strings > 50
+    labels = [json.loads(f).get("label") for f in rec.text_frames if '"state"' in f]
+    assert set(labels) - {None} <= {"Practice", "Controller A", "Controller B", "Controller C"}
+
+
+def test_report_downloads_from_dashboard(session, server):
+    dash = session["dash"]
+    dash.click("#analyze")
+    dash.wait_for_function("document.getElementById('analysis').textContent.length > 0")
+    with dash.expect_download() as dl:
+        dash.click("#dl-report")
+    path = dl.value.path()
+    text = Path(path).read_text()
+    assert "<svg" in text and "study report" in text
+    with dash.expect_download() as dl2:
+        dash.click("#dl-export")
+    import zipfile
+    names = zipfile.ZipFile(dl2.value.path()).namelist()
+    assert {"runs.csv", "samples.csv", "questionnaires.csv", "subjects.csv", "results.csv"} <= set(names)
+
+
+def _get(url, token=None, method="GET", body=None):
+    req = urllib.request.Request(url, method=method, data=None if body is None else
+                                 json.dumps(body).encode(),
+                                 headers={"Content-Type": "application/json",
+                                          **({"Authorization": f"Bearer {token}"} if token else {})})
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, r.read()
+    except urllib.error.HTTPError as e:
+        return e.code, e.read()
+
+
+def test_subject_link_reads_only_its_own_session(server, session):
+    code, body = _get(server.url + "/api/x/studies", TOKEN, "POST", {"config_toml": ""})
+    code, body = _get(server.url + "/api/x/studies/1/subjects", TOKEN, "POST", {"code": "P02"})
+    assert code == 200
+    other = json.loads(body)["link"].split("/")[-1]
+    mine = session["link"].split("/")[-1]
+    code, a = _get(f"{server.url}/api/s/{mine}/state")
+    code2, b = _get(f"{server.url}/api/s/{other}/state")
+    assert json.loads(a)["step"] == "done" and json.loads(b)["step"] == "consent"
+    for bad in ("nope", mine[:-2], "../../api/x/studies"):
+        code, _ = _get(f"{server.url}/api/s/{bad}/state")
+        assert code == 404
+    code, _ = _get(f"{server.url}/api/s/{mine}/consent", None, "POST", {})
+    assert code == 409  # a finished subject cannot step back
+    # the subject's own answers cannot be re-submitted or changed
+    code, _ = _get(f"{server.url}/api/s/{mine}/questionnaire", None, "POST",
+                   {"answers": {"Q1": 1, "Q2": 1, "Q3": 1}, "notes": ""})
+    assert code == 409
+
+
+def test_run_page_shows_the_scene(server, browser, tmp_path):
+    code, body = _get(server.url + "/api/x/studies/1/subjects", TOKEN, "POST", {"code": "P03"})
+    link = json.loads(body)["link"]
+    ctx = browser.new_context(viewport={"width": 1280, "height": 900})
+    page = ctx.new_page()
+    page.goto(server.url + link)
+    page.click("#btn-consent")
+    page.click("#btn-instructions")
+    page.click("#btn-start")
+    page.wait_for_function("live && live.phase === 'running' && live.t > 0.5", timeout=20000)
+    # The HUD overlay is translucent; the property here is what the view itself renders.
+    page.evaluate("document.getElementById('overlay').style.display = 'none'")
+    png = tmp_path / "run.png"
+    page.locator("#viewer").screenshot(path=str(png))
+    from PIL import Image
+    img = np.asarray(Image.open(png).convert("RGB"), dtype=int)
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    tractor = (g - r > 50) & (g - b > 30)
+    road = (abs(r - 205) < 12) & (abs(g - 205) < 12) & (abs(b - 200) < 12)
+    tip = (b > 150) & (r < 110) & (g < 130)
+    assert img.std() > 10, "blank view"
+    assert tractor.sum() > 300 and road.sum() > 2000 and tip.sum() > 30, \
+        (tractor.sum(), road.sum(), tip.sum())
+    ctx.close()
+
+
+def test_second_tab_is_refused(server, browser):
+    code, body = _get(server.url + "/api/x/studies/1/subjects", TOKEN, "POST", {"code": "P04"})
+    link = json.loads(body)["link"]
+    ctx = browser.new_context()
+    a = ctx.new_page()
+    a.goto(server.url + link)
+    a.wait_for_selector("#hud-conn.ok")
+    b = ctx.new_page()
+    b.goto(server.url + link)
+    b.wait_for_selector("#refused.on", timeout=10000)
+    assert "another tab" in b.inner_text("#refused")
+    ctx.close()
+
+
+# Last in this module: it trips the brute-force limiter for 127.0.0.1.
+def test_zz_experimenter_routes_refuse_without_token(server, session):
+    from app.main import create_app
+    paths = []
+    for path, ops in create_app().openapi()["paths"].items():
+        if path.startswith("/api/x/"):
+            for m in ops:
+                paths.append((m.upper(), path.replace("{study_id}", "1")
+                              .replace("{subject_id}", "1").replace("{run_id}", "1")
+                              .replace("{key}", "k")))
+    assert len(paths) >= 14
+    code, _ = _get(server.url + "/api/x/studies", TOKEN)
+    assert code == 200
+    for method, path in paths:
+        body = {"reason": "x", "k": 0, "code": "Z9"} if method == "POST" else None
+        for tok in (None, "wrong-token-wrong-token", session["link"].split("/")[-1]):
+            code, _ = _get(server.url + path, tok, method, body)
+            assert code in (401, 429), (method, path, tok, code)
+    # Brute force: after 10 wrong tokens in a minute this address gets 429, valid or not.
+    code, body = _get(server.url + "/api/x/studies", "another-wrong-token-value")
+    assert code == 429 and b"too many" in body
