@@ -5,10 +5,15 @@
 "use strict";
 let ws = null, url = null, backoff = 250, stop = false;
 let axes = [0, 0], device = "keyboard", active = false;
+const outbox = [];  // messages the page sent before the socket was open
 
 function open() {
   ws = new WebSocket(url);
-  ws.onopen = () => { backoff = 250; postMessage({type: "open"}); };
+  ws.onopen = () => {
+    backoff = 250;
+    while (outbox.length) ws.send(outbox.shift());
+    postMessage({type: "open"});
+  };
   ws.onmessage = (ev) => postMessage({type: "frame", data: ev.data});
   ws.onclose = (ev) => {
     postMessage({type: "close", code: ev.code});
@@ -22,7 +27,10 @@ onmessage = (e) => {
   const m = e.data;
   if (m.type === "connect") { url = m.url; open(); }
   else if (m.type === "axes") { axes = m.axes; device = m.device; active = m.active; }
-  else if (m.type === "send" && ws && ws.readyState === 1) ws.send(JSON.stringify(m.msg));
+  else if (m.type === "send") {
+    if (ws && ws.readyState === 1) ws.send(JSON.stringify(m.msg));
+    else if (outbox.length < 16) outbox.push(JSON.stringify(m.msg));
+  }
 };
 
 setInterval(() => {

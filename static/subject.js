@@ -101,6 +101,7 @@ function connect() {
 }
 
 function conn(ok) {
+  $("btn-start").disabled = !ok;
   const el = $("hud-conn");
   el.textContent = ok ? "connected" : "reconnecting…";
   el.className = "conn " + (ok ? "ok" : "bad");
