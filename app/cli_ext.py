@@ -80,8 +80,19 @@ def _study_config(args):
     return StudyConfig(run_s=args.duration, controllers=args.design or "published"), None
 
 
-def cmd_pilot(args) -> int:
+def _print_rmse_table(table: dict, header: str) -> None:
+    """Our RMSE mean (SD) per condition beside the paper's Table dev_manip_avg."""
     from controllers import PUBLISHED
+    paper = dict(zip(("NC", "FISC", "LISC"), PUBLISHED.rmse))
+    print(header)
+    print(f"{'':6} {'ours':>18} {'paper':>18}")
+    for c in ("NC", "FISC", "LISC"):
+        t = table[c]
+        pm, ps = paper[c]
+        print(f"{c:6} {t['rmse_mean']:9.3f} ({t['rmse_sd']:.3f}) {pm:9.3f} ({ps:.3f})")
+
+
+def cmd_pilot(args) -> int:
     from study.pilot import run_pilot
     if args.subjects < 1:
         raise _cli_error("--subjects: expected at least 1")
@@ -122,22 +133,16 @@ def cmd_pilot(args) -> int:
         print(json.dumps({"n_subjects": res.n_subjects, "conditions": table,
                           "elapsed_s": res.elapsed_s}))
         return 0
-    paper = dict(zip(("NC", "FISC", "LISC"), PUBLISHED.rmse))
-    print(f"RMSE of d_m per condition, mean (SD) over {res.n_subjects} virtual subjects "
-          f"({cs.source} controllers, v = {params.v} m/s); paper: n = 16 people")
-    print(f"{'':6} {'ours':>18} {'paper':>18}")
-    for c in ("NC", "FISC", "LISC"):
-        t = table[c]
-        pm, ps = paper[c]
-        print(f"{c:6} {t['rmse_mean']:9.3f} ({t['rmse_sd']:.3f}) {pm:9.3f} ({ps:.3f})")
+    _print_rmse_table(table, f"RMSE of d_m per condition, mean (SD) over {res.n_subjects} "
+                             f"virtual subjects ({cs.source} controllers, v = {params.v} m/s); "
+                             "paper: n = 16 people")
     print(f"{res.elapsed_s:.1f} s" + (f"; wrote {args.out}" if args.out else ""))
     return 0
 
 
 def _pilot_db(args) -> int:
     import time
-    from controllers import PUBLISHED
-    from study.analysis import AnalysisError, collect
+    from study.analysis import collect
     from study.designs import DesignFileError
     from study.pilot import run_pilot_db
     from study.service import create_study, load_study
@@ -184,14 +189,8 @@ def _pilot_db(args) -> int:
         print(json.dumps({"n_subjects": args.subjects, "conditions": table,
                           "elapsed_s": elapsed, "db": args.db, "study_id": sid}))
         return 0
-    paper = dict(zip(("NC", "FISC", "LISC"), PUBLISHED.rmse))
-    print(f"study #{sid} in {args.db}: {args.subjects} virtual subjects "
-          f"({study.controllers.source} controllers, v = {study.params.v} m/s)")
-    print(f"{'':6} {'ours':>18} {'paper':>18}")
-    for c in ("NC", "FISC", "LISC"):
-        t = table[c]
-        pm, ps = paper[c]
-        print(f"{c:6} {t['rmse_mean']:9.3f} ({t['rmse_sd']:.3f}) {pm:9.3f} ({ps:.3f})")
+    _print_rmse_table(table, f"study #{sid} in {args.db}: {args.subjects} virtual subjects "
+                             f"({study.controllers.source} controllers, v = {study.params.v} m/s)")
     print(f"{elapsed:.1f} s; next: lisc analyze --db {args.db}")
     return 0
 

@@ -19,7 +19,7 @@ class Settings:
     viewer_port: int = 8081           # viser moves to the next free port; read back with get_port()
     token: str | None = None          # experimenter token; None: LISC_TOKEN or the token file
     countdown_s: float = 3.0
-    state_every: int = 1              # send the subject a state message every n ticks
+    state_every: int = 5              # the HUD state every n ticks (5 Hz: a clock and a bar)
 
 
 def experimenter_token(settings: Settings) -> str:

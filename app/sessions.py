@@ -146,54 +146,49 @@ class LiveRun:
                 return
         self.countdown = 0
 
+    async def _wait_until_clear(self) -> None:
+        """Wait for every pause reason to clear, then count down (again if one came back)."""
+        while True:
+            await self._resume.wait()
+            await self._countdown()
+            if not self.pause_reasons:
+                return
+
     async def main(self) -> None:
-        try:
-            if self.viewer_key is not None and self.viewer_client is None:
-                self.pause_reasons.add("viewer")
-                self._resume.clear()
-            while True:
-                await self._resume.wait()
-                await self._countdown()
-                if not self.pause_reasons:
-                    break
-            self.phase = "running"
-            first = self.loop.k == 0
-            self.sched.start()
-            self.m.push(self.subject_id, self.public_state())
-            writer, run_id = self.m.writer, self.run["id"]
-            every = max(1, self.m.settings.state_every)
-            while not self.loop.done:
-                if self.pause_reasons or not self._resume.is_set():
-                    while True:
-                        await self._resume.wait()
-                        await self._countdown()
-                        if not self.pause_reasons:
-                            break
-                    self.phase = "running"
-                    self._flag_pause = True
-                    self.sched.resume()
-                info = await self.sched.wait_async()
-                if self.pause_reasons:
-                    continue
-                axes, stale = self.held.read(time.perf_counter())
-                row = self.loop.tick(axes, stale=stale, paused=self._flag_pause or False,
-                                     lateness=info.lateness)
-                self._flag_pause = False
-                writer.submit(run_id, row)
-                if self.viewer_client is not None:
-                    if self.scene is None or self.scene.client is not self.viewer_client:
-                        from .scene import SceneView
-                        self.scene = SceneView(self.viewer_client, self.track)
-                    self.scene.top_down = self.top_down
-                    self.scene.update(self.loop.k, self.loop.x)
-                if self.loop.k % every == 0:
-                    self.m.push(self.subject_id, self.public_state())
-                self.m.live_tick(self, row, info)
-            del first
-            self.phase = "finished"
-            await self.m.finish(self, "complete")
-        except asyncio.CancelledError:
-            raise
+        if self.viewer_key is not None and self.viewer_client is None:
+            self.pause_reasons.add("viewer")
+            self._resume.clear()
+        await self._wait_until_clear()
+        self.phase = "running"
+        self.sched.start()
+        self.m.push(self.subject_id, self.public_state())
+        writer, run_id = self.m.writer, self.run["id"]
+        every = max(1, self.m.settings.state_every)
+        while not self.loop.done:
+            if self.pause_reasons or not self._resume.is_set():
+                await self._wait_until_clear()
+                self.phase = "running"
+                self._flag_pause = True
+                self.sched.resume()
+            info = await self.sched.wait_async()
+            if self.pause_reasons:
+                continue
+            axes, stale = self.held.read(time.perf_counter())
+            row = self.loop.tick(axes, stale=stale, paused=self._flag_pause,
+                                 lateness=info.lateness)
+            self._flag_pause = False
+            writer.submit(run_id, row)
+            if self.viewer_client is not None:
+                if self.scene is None or self.scene.client is not self.viewer_client:
+                    from .scene import SceneView
+                    self.scene = SceneView(self.viewer_client, self.track)
+                self.scene.top_down = self.top_down
+                self.scene.update(self.loop.k, self.loop.x)
+            if self.loop.k % every == 0:
+                self.m.push(self.subject_id, self.public_state())
+            self.m.live_tick(self, row, info)
+        self.phase = "finished"
+        await self.m.finish(self, "complete")
 
 
 class SessionManager:

@@ -2,6 +2,7 @@
 session driven by held keys, the blinding scan, authentication and the run page's view."""
 import json
 import re
+import time
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -61,6 +62,9 @@ class Recorder:
         except Exception:  # redirects and aborted requests have no body
             pass
 
+    def count(self, kind: str) -> int:
+        return sum(f'"type": "{kind}"' in f or f'"type":"{kind}"' in f for f in self.text_frames)
+
     def _ws(self, ws):
         def got(payload):
             if isinstance(payload, (bytes, bytearray)):
@@ -78,13 +82,19 @@ def _login(browser, server):
     return ctx, page
 
 
-def _drive_run(page, key: str, hold_s: float):
-    page.wait_for_selector("#btn-start", state="visible", timeout=20000)
+def _drive_run(page, rec, key: str):
+    """Start the run and hold ``key`` through all of it: pressed at the start, released when
+    the server's ``step_changed`` frame says the run is over. The frames are watched at the
+    network layer, because the page itself may trail the server by seconds while headless
+    Chromium renders the view in software."""
+    n0 = rec.count("step_changed")
+    page.wait_for_selector("#btn-start:not([disabled])", state="visible", timeout=40000)
     page.click("#btn-start")
-    page.wait_for_function("document.getElementById('overlay').classList.contains('hidden')",
-                           timeout=20000)
     page.keyboard.down(key)
-    page.wait_for_timeout(int(hold_s * 1000))
+    deadline = time.time() + 60
+    while rec.count("step_changed") == n0:
+        assert time.time() < deadline, "the run did not end"
+        page.wait_for_timeout(100)
     page.keyboard.up(key)
 
 
@@ -104,22 +114,19 @@ def session(server, browser):
     page.goto(server.url + link)
     page.click("#btn-consent")
     page.click("#btn-instructions")
-    _drive_run(page, "ArrowRight", 1.5)  # familiarisation
-    shot = None
+    _drive_run(page, rec, "ArrowRight")  # familiarisation
     for n in range(6):
-        _drive_run(page, "ArrowRight", 1.5)
-        if n == 0:
-            page.wait_for_timeout(200)
+        _drive_run(page, rec, "ArrowRight")
         if n % 2 == 1:
-            page.wait_for_selector("#questionnaire.on", timeout=20000)
+            page.wait_for_selector("#questionnaire.on", timeout=40000)
             for q, v in (("Q1", 7), ("Q2", 5 + n // 2), ("Q3", 6)):
                 page.check(f"input[name={q}][value='{v}']")
             page.fill("#q-notes", f"notes {n}")
             page.click("#btn-q")
-    page.wait_for_selector("#final.on", timeout=20000)
+    page.wait_for_selector("#final.on", timeout=40000)
     page.fill("#f-notes", "done")
     page.click("#btn-final")
-    page.wait_for_selector("#done.on", timeout=20000)
+    page.wait_for_selector("#done.on", timeout=40000)
     yield {"rec": rec, "dash": dash, "ctx": ctx, "link": link, "page": page}
     sctx.close()
     ctx.close()
@@ -226,7 +233,18 @@ def test_subject_link_reads_only_its_own_session(server, session):
     assert code == 409
 
 
-def test_run_page_shows_the_scene(server, browser, tmp_path):
+@pytest.fixture(scope="module")
+def long_server(tmp_path_factory):
+    """A server whose practice run lasts 30 s, so the view is caught mid-run even when the
+    machine is loaded (headless Chromium renders in software)."""
+    from .conftest import Server
+    s = Server(tmp_path_factory.mktemp("long"), study_text="familiarisation_s = 30.0\n")
+    yield s
+    s.stop()
+
+
+def test_run_page_shows_the_scene(long_server, browser, tmp_path):
+    server = long_server
     code, body = _get(server.url + "/api/x/studies/1/subjects", TOKEN, "POST", {"code": "P03"})
     link = json.loads(body)["link"]
     ctx = browser.new_context(viewport={"width": 1280, "height": 900})
@@ -235,7 +253,8 @@ def test_run_page_shows_the_scene(server, browser, tmp_path):
     page.click("#btn-consent")
     page.click("#btn-instructions")
     page.click("#btn-start")
-    page.wait_for_function("live && live.phase === 'running' && live.t > 0.5", timeout=20000)
+    page.wait_for_function("live && live.phase === 'running' && live.t > 0.5", polling=100,
+                           timeout=45000)
     # The HUD overlay is translucent; the property here is what the view itself renders.
     page.evaluate("document.getElementById('overlay').style.display = 'none'")
     png = tmp_path / "run.png"
