@@ -83,6 +83,8 @@ class FixedRateScheduler:
         self.k = 0
 
     def _after_wait(self) -> TickInfo:
+        if self.t0 is None:  # paused while waiting: this tick is due now
+            self.resume()
         deadline = self.t0 + self.k * self.dt
         now = self.clock.now()
         late = now - deadline

@@ -114,9 +114,9 @@ class LiveRun:
         if self.phase in ("finished", "ended"):
             return
         if not self.pause_reasons:
+            # The loop may be awaiting its next deadline; it sees the reason when it wakes
+            # and re-anchors the clock (sched.resume) after the countdown.
             self._resume.clear()
-            if self.phase == "running":
-                self.sched.pause()
             st.log_event(store=self.m.store, kind="run_paused", subject_id=self.subject_id,
                          run_id=self.run["id"], detail={"reason": reason, "k": self.loop.k})
         self.pause_reasons.add(reason)
@@ -239,7 +239,22 @@ class SessionManager:
         if subject["id"] not in self.channels:
             lr.set_pause("socket")
         lr.task = asyncio.get_running_loop().create_task(lr.main())
+        lr.task.add_done_callback(self._task_done)
         return lr
+
+    def _task_done(self, task: asyncio.Task) -> None:
+        """A run's task that ends with an exception is reported and its run interrupted."""
+        if task.cancelled() or task.exception() is None:
+            return
+        exc = task.exception()
+        lr = next((r for r in self.runs.values() if r.task is task), None)
+        import traceback
+        traceback.print_exception(exc)
+        if lr is not None:
+            st.log_event(store=self.store, kind="run_crashed", subject_id=lr.subject_id,
+                         run_id=lr.run["id"], detail={"error": repr(exc)})
+            asyncio.get_running_loop().create_task(
+                self.finish(lr, "interrupted", f"internal error: {exc!r}"))
 
     def _release(self, lr: LiveRun) -> None:
         if self.viewer is not None and lr.viewer_key:
