@@ -268,9 +268,8 @@ class SessionManager:
         lr.phase = "ended" if status != "complete" else "finished"
         await asyncio.get_running_loop().run_in_executor(None, self.writer.flush, 10.0)
         if status == "complete":
-            from study.protocol import Protocol
-            Protocol(self.store, lr.study.config).complete_run(
-                lr.run["id"], rmse=lr.loop.rmse(), n_samples=lr.loop.k)
+            lr.study.protocol.complete_run(lr.run["id"], rmse=lr.loop.rmse(),
+                                           n_samples=lr.loop.k)
         elif status in ("aborted", "interrupted"):
             st.finish_run(store=self.store, run_id=lr.run["id"], status=status,
                           n_samples=lr.loop.k, reason=reason)
