@@ -14,7 +14,6 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from typing import Any
 
 from controllers.human_input import HeldInput
 from controllers.loop import ClosedLoop

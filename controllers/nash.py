@@ -284,7 +284,7 @@ def feedback_nash(A, B: Sequence, Q: Sequence, R: Sequence, *, K0: Sequence | No
     A, B, Q, R = _validate(A, B, Q, R)
     N, n = len(B), A.shape[0]
     iterations = 0
-    candidates = []  # (label, method, P) in the order tried
+    P_warm = None  # the Newton solution from K0, tried before the sweeps
 
     if K0 is not None:
         if len(K0) != N:
@@ -299,9 +299,8 @@ def feedback_nash(A, B: Sequence, Q: Sequence, R: Sequence, *, K0: Sequence | No
             P_eval = evaluate_policy(A, B, Q, R, K)
         except DesignError as exc:
             raise DesignError("K0 does not stabilise the closed loop") from exc
-        P_new, it = _newton(A, B, Q, R, P_eval, max_iter=50)
+        P_warm, it = _newton(A, B, Q, R, P_eval, max_iter=50)
         iterations += it
-        candidates.append(("newton", P_new))
     else:
         start = "lqr"
         Bt = np.hstack(B)
@@ -333,12 +332,11 @@ def feedback_nash(A, B: Sequence, Q: Sequence, R: Sequence, *, K0: Sequence | No
                 return None
         return Kc, Ac
 
-    if candidates:
-        ok = accept(candidates[0][1])
+    if P_warm is not None:
+        ok = accept(P_warm)
         if ok is not None:
-            P = candidates[0][1]
-            return NashResult(K=ok[0], P=P, A_cl=ok[1], iterations=iterations,
-                              residual=coupled_residual(A, B, Q, R, P), start=start,
+            return NashResult(K=ok[0], P=P_warm, A_cl=ok[1], iterations=iterations,
+                              residual=coupled_residual(A, B, Q, R, P_warm), start=start,
                               method="newton")
 
     # Gauss-Seidel best-response sweeps, stopped once the coupled residual is well below tol.

@@ -16,6 +16,7 @@ from controllers.references import TRAJECTORY_TYPES, TrackConfig, make_track
 from controllers.runtime import CONDITIONS, make_controller
 
 from .blinding import assign_labels
+from .store import list_subjects
 from .latin_square import williams_design
 from .virtual_subject import SubjectTraits, VirtualSubject, draw_cohort
 
@@ -138,8 +139,7 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
     tracks = {k: make_track(TrackConfig(kind=k, duration=cfg.run_s, v=params.v))
               for k in cfg.trajectories}
     fam = make_track(TrackConfig(kind="step", duration=cfg.familiarisation_s, v=params.v))
-    existing = len(__import__("study.store", fromlist=["x"]).list_subjects(store=store,
-                                                                          study_id=study.id))
+    existing = len(list_subjects(store=store, study_id=study.id))
     total = n_subjects * (1 + len(cfg.conditions) * len(cfg.trajectories))
     done, codes = 0, []
     for i, traits in enumerate(cohort):

@@ -197,6 +197,18 @@ def _row(r):
     return None if r is None else dict(r)
 
 
+def _event(c, kind: str, *, study_id=None, subject_id=None, run_id=None, detail=None,
+           at=None) -> None:
+    """Append an audit event inside the caller's transaction; the study comes from the
+    subject when not given."""
+    if study_id is None and subject_id is not None:
+        row = c.execute("SELECT study_id FROM subjects WHERE id = ?", (subject_id,)).fetchone()
+        study_id = row[0] if row else None
+    c.execute("INSERT INTO events (study_id, subject_id, run_id, kind, detail_json, at) "
+              "VALUES (?,?,?,?,?,?)", (study_id, subject_id, run_id, kind,
+                                       json.dumps(detail or {}), time.time() if at is None else at))
+
+
 # -- studies ---------------------------------------------------------------------------
 
 def create_study(*, store: Store, name: str, seed: int, config: dict, config_toml: str | None,
@@ -207,8 +219,7 @@ def create_study(*, store: Store, name: str, seed: int, config: dict, config_tom
                         (name, seed, json.dumps(config), config_toml, json.dumps(controllers),
                          json.dumps(params), time.time()))
         sid = cur.lastrowid
-        c.execute("INSERT INTO events (study_id, kind, detail_json, at) VALUES (?,?,?,?)",
-                  (sid, "study_created", json.dumps({"name": name}), time.time()))
+        _event(c, "study_created", study_id=sid, detail={"name": name})
     return sid
 
 
@@ -250,9 +261,8 @@ def add_subject(*, store: Store, study_id: int, code: str, plan_for, age: int | 
             (study_id, code, idx, seq, json.dumps(order), json.dumps(labels), json.dumps(trajs),
              token, age, gender, time.time()))
         sid = cur.lastrowid
-        c.execute("INSERT INTO events (study_id, subject_id, kind, detail_json, at) "
-                  "VALUES (?,?,?,?,?)", (study_id, sid, "subject_added",
-                                         json.dumps({"code": code, "idx": idx}), time.time()))
+        _event(c, "subject_added", study_id=study_id, subject_id=sid,
+               detail={"code": code, "idx": idx})
         return dict(c.execute("SELECT * FROM subjects WHERE id = ?", (sid,)).fetchone())
 
 
@@ -284,11 +294,8 @@ def set_subject_step(*, store: Store, subject_id: int, expected: int, step: int,
                         (step, subject_id, expected))
         if cur.rowcount != 1:
             raise StoreError(f"subject {subject_id} is not at step {expected}")
-        study = c.execute("SELECT study_id FROM subjects WHERE id = ?", (subject_id,)).fetchone()[0]
-        c.execute("INSERT INTO events (study_id, subject_id, kind, detail_json, at) "
-                  "VALUES (?,?,?,?,?)", (study, subject_id, event,
-                                         json.dumps({"from": expected, "to": step, **(detail or {})}),
-                                         time.time()))
+        _event(c, event, subject_id=subject_id,
+               detail={"from": expected, "to": step, **(detail or {})})
 
 
 def set_final_notes(*, store: Store, subject_id: int, notes: str) -> None:
@@ -314,10 +321,8 @@ def create_run(*, store: Store, subject_id: int, step: int, kind: str, condition
                         " status, started_at) VALUES (?,?,?,?,?,?, 'running', ?)",
                         (subject_id, step, kind, condition, trajectory, attempt, now))
         rid = cur.lastrowid
-        study = c.execute("SELECT study_id FROM subjects WHERE id = ?", (subject_id,)).fetchone()[0]
-        c.execute("INSERT INTO events (study_id, subject_id, run_id, kind, detail_json, at) "
-                  "VALUES (?,?,?,?,?,?)", (study, subject_id, rid, "run_started",
-                                           json.dumps({"step": step, "attempt": attempt}), now))
+        _event(c, "run_started", subject_id=subject_id, run_id=rid,
+               detail={"step": step, "attempt": attempt}, at=now)
         return dict(c.execute("SELECT * FROM runs WHERE id = ?", (rid,)).fetchone())
 
 
@@ -332,12 +337,8 @@ def finish_run(*, store: Store, run_id: int, status: str, rmse: float | None = N
         c.execute("UPDATE runs SET status = ?, ended_at = ?, rmse = COALESCE(?, rmse), "
                   "n_samples = COALESCE(?, n_samples), reason = COALESCE(?, reason) WHERE id = ?",
                   (status, time.time(), rmse, n_samples, reason, run_id))
-        study = c.execute("SELECT study_id FROM subjects WHERE id = ?",
-                          (r["subject_id"],)).fetchone()[0]
-        c.execute("INSERT INTO events (study_id, subject_id, run_id, kind, detail_json, at) "
-                  "VALUES (?,?,?,?,?,?)", (study, r["subject_id"], run_id, f"run_{status}",
-                                           json.dumps({"reason": reason, "rmse": rmse}),
-                                           time.time()))
+        _event(c, f"run_{status}", subject_id=r["subject_id"], run_id=run_id,
+               detail={"reason": reason, "rmse": rmse})
 
 
 def get_run(*, store: Store, run_id: int) -> dict:
@@ -373,10 +374,8 @@ def interrupt_running_runs(*, store: Store) -> list:
             c.execute("UPDATE runs SET status = 'interrupted', ended_at = ?, n_samples = ?, "
                       "reason = 'server stopped during the run' WHERE id = ?", (now, n, rid))
             sub = c.execute("SELECT subject_id FROM runs WHERE id = ?", (rid,)).fetchone()[0]
-            study = c.execute("SELECT study_id FROM subjects WHERE id = ?", (sub,)).fetchone()[0]
-            c.execute("INSERT INTO events (study_id, subject_id, run_id, kind, detail_json, at) "
-                      "VALUES (?,?,?,?,?,?)", (study, sub, rid, "run_interrupted",
-                                               json.dumps({"samples_kept": n}), now))
+            _event(c, "run_interrupted", subject_id=sub, run_id=rid,
+                   detail={"samples_kept": n}, at=now)
     return ids
 
 
@@ -407,9 +406,7 @@ def log_event(*, store: Store, kind: str, study_id: int | None = None,
               subject_id: int | None = None, run_id: int | None = None,
               detail: dict | None = None) -> None:
     with store.tx() as c:
-        c.execute("INSERT INTO events (study_id, subject_id, run_id, kind, detail_json, at) "
-                  "VALUES (?,?,?,?,?,?)", (study_id, subject_id, run_id, kind,
-                                           json.dumps(detail or {}), time.time()))
+        _event(c, kind, study_id=study_id, subject_id=subject_id, run_id=run_id, detail=detail)
 
 
 def list_events(*, store: Store, subject_id: int | None = None, run_id: int | None = None) -> list:

@@ -30,8 +30,6 @@ class SampleWriter:
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._pending: list = []       # [(run_id, ndarray)] not yet committed
         self._pending_rows = 0
-        self._lock = threading.Lock()
-        self._flush_waiters: list = []
         self.committed_rows = 0
         self.dropped_rows = 0
         self.error: str | None = None
@@ -108,25 +106,19 @@ class SampleWriter:
             except queue.Empty:
                 item = None
             stop = False
-            if item is not None:
-                if item[0] == "flush":
-                    waiters.append(item[1])
-                elif item[0] == "stop":
+            items = [] if item is None else [item]
+            while items:  # this item, then whatever is already queued, without waiting
+                kind, payload = items.pop()
+                if kind == "flush":
+                    waiters.append(payload)
+                elif kind == "stop":
                     stop = True
                 else:
-                    self._take(item)
-                # Drain what is already queued without waiting.
-                while True:
-                    try:
-                        it = self._q.get_nowait()
-                    except queue.Empty:
-                        break
-                    if it[0] == "flush":
-                        waiters.append(it[1])
-                    elif it[0] == "stop":
-                        stop = True
-                    else:
-                        self._take(it)
+                    self._take((kind, payload))
+                try:
+                    items.append(self._q.get_nowait())
+                except queue.Empty:
+                    pass
             if waiters or stop or time.monotonic() >= next_commit:
                 if conn is None:
                     try:

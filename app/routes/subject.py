@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+from pathlib import Path
 
 from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse
@@ -20,7 +21,7 @@ from ..sessions import SubjectChannel
 
 router = APIRouter()
 _msg = TypeAdapter(ClientMessage)
-STATIC = __import__("pathlib").Path(__file__).resolve().parents[2] / "static"
+STATIC = Path(__file__).resolve().parents[2] / "static"
 
 
 def _subject(store, token: str) -> dict:
