@@ -1,6 +1,7 @@
 """Subcommands for simulation and studies (registered by :mod:`app.cli`)."""
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import sys
@@ -299,7 +300,7 @@ def cmd_serve(args) -> int:
             raise _cli_error(f"--study: {exc}") from None
     settings = Settings(host=args.host, port=args.port, db=args.db, study=args.study,
                         viewer=not args.no_viewer, viewer_port=args.viewer_port,
-                        countdown_s=args.countdown)
+                        countdown_s=args.countdown, state_every=args.state_every)
     try:
         token = experimenter_token(settings)
     except (ValueError, OSError) as exc:
@@ -309,8 +310,18 @@ def cmd_serve(args) -> int:
     print(f"lisc: database {args.db} (token in {Path(args.db).with_name('lisc-token.txt')} "
           f"unless LISC_TOKEN is set)", flush=True)
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="warning",
-                ws_max_size=65536)
+                ws_max_size=65536, ws_per_message_deflate=False)
     return 0
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return n
 
 
 def register(sub) -> None:
@@ -322,6 +333,8 @@ def register(sub) -> None:
     sv.add_argument("--viewer-port", type=int, default=8081)
     sv.add_argument("--no-viewer", action="store_true", help="no 3D view (state only)")
     sv.add_argument("--countdown", type=float, default=3.0, help="seconds before each run")
+    sv.add_argument("--state-every", type=_positive_int, default=5, metavar="N",
+                    help="send the subject's state every N ticks (default 5: 5 Hz)")
     sv.set_defaults(fn=cmd_serve)
 
     si = sub.add_parser("study", help="study configuration")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import gc
+import sys
 from pathlib import Path
 
 from fastapi import FastAPI, Request
@@ -67,6 +69,15 @@ def create_app(settings: Settings = Settings()) -> FastAPI:
                                   sessions=sessions, viewer=hub,
                                   token=experimenter_token(settings), limiter=AuthLimiter(),
                                   replays=Replays(), recovered=recovered)
+        # Everything loaded so far lives as long as the server: keep it out of the GC's
+        # full collections, whose pauses stop every run's loop (measured 150 ms at 300
+        # sessions before this and the per-tick buffers went).
+        gc.collect()
+        gc.freeze()
+        sessions.gc.reset()
+        # The sample writer and viser run in threads of this process; a thread holding the
+        # GIL keeps the loop waiting up to the switch interval (default 5 ms).
+        sys.setswitchinterval(0.001)
         try:
             yield
         finally:
@@ -87,8 +98,19 @@ def create_app(settings: Settings = Settings()) -> FastAPI:
         state = request.app.state.lisc
         w = state.writer.status()
         return {"ok": w["error"] is None, "writer": w, "active_runs": len(state.sessions.runs),
-                "ticks": state.sessions.ticks, "missed": state.sessions.missed,
+                "ticks": state.sessions.stats.ticks, "missed": state.sessions.stats.missed,
+                "skipped": state.sessions.stats.skipped,
                 "rejected_messages": state.rejected}
+
+    @app.get("/api/x/ticks")
+    def ticks(request: Request, _: ExperimenterDep):
+        """Tick counts and the lateness histogram since the server started (for load tests:
+        the difference of two snapshots is a window)."""
+        sessions = request.app.state.lisc.sessions
+        return {**sessions.stats.snapshot(), "gc_count": sessions.gc.count,
+                "gc_total_s": sessions.gc.total_s, "gc_max_s": sessions.gc.max_s,
+                "gc_tracked": len(gc.get_objects()), "gc_max_by_gen_s": sessions.gc.max_by_gen,
+                "gc_count_by_gen": sessions.gc.count_by_gen, "gc_frozen": gc.get_freeze_count()}
 
     app.include_router(viewer.router)
     app.include_router(subject.router)

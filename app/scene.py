@@ -26,13 +26,34 @@ def _wxyz_z(yaw: float):
     return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
 
 
+def _move(handle, position, wxyz=None) -> None:
+    """Queue a node's new pose as viser's own messages, skipping the public setters' per-call
+    casting and comparisons (a third of the tick's cost with 50 views; viser 1.1.1 pinned).
+    The handle's cached pose is kept in step so the public API still reads it right."""
+    from viser import _messages
+    impl = handle._impl
+    impl.position[:] = position
+    impl.api._queue_scene_message(_messages.SetPositionMessage(impl.name, position))
+    if wxyz is not None:
+        impl.wxyz[:] = wxyz
+        impl.api._queue_scene_message(_messages.SetOrientationMessage(impl.name, wxyz))
+
+
 class SceneView:
-    """The scene of one session in one viser client: road, references, tractor, arm, tip."""
+    """The scene of one session in one viser client: road, references, tractor, arm, tip.
+
+    The camera rides with the tractor in both views, so the scene is built in the tractor's
+    frame: the tractor and the camera stand still and the world (road, both references, the
+    tip's trail) moves under them, one frame transform per tick. Moving the camera instead
+    cost 0.7 ms a tick in viser's camera setters (look-at, up vector), more than the rest
+    of the scene; see docs/benchmarks.md.
+    """
 
     def __init__(self, client, track, *, top_down: bool = True):
         self.client = client
         self.track = track
-        self.top_down = top_down
+        self._top_down = None
+        self._length = -1.0
         self._trail: list = []
         sc = client.scene
         with client.atomic():
@@ -41,23 +62,43 @@ class SceneView:
             X, Y = track.X[::step], track.Y[::step]
             pts = np.stack([X, Y, np.full_like(X, 0.01)], axis=1)
             seg = np.stack([pts[:-1], pts[1:]], axis=1)
-            sc.add_line_segments("/road", seg, (205, 205, 200), thickness=7.0)
-            sc.add_line_segments("/ref/vehicle", seg + [0, 0, 0.02], (120, 120, 120),
+            self.world = sc.add_frame("/world", show_axes=False)
+            sc.add_line_segments("/world/road", seg, (205, 205, 200), thickness=7.0)
+            sc.add_line_segments("/world/ref/vehicle", seg + [0, 0, 0.02], (120, 120, 120),
                                  thickness=0.12)
             rx, ry = track.red_line()
             rp = np.stack([rx[::step], ry[::step], np.full(len(rx[::step]), 0.04)], axis=1)
-            sc.add_line_segments("/ref/tip", np.stack([rp[:-1], rp[1:]], axis=1),
+            sc.add_line_segments("/world/ref/tip", np.stack([rp[:-1], rp[1:]], axis=1),
                                  (220, 30, 30), thickness=0.12)
-            self.vehicle = sc.add_box("/vehicle", (40, 110, 60), (4.0, 2.2, 1.0),
-                                      position=(0.0, 0.0, 0.5))
+            self.trail = sc.add_line_segments("/world/trail", np.zeros((1, 2, 3)),
+                                              (20, 60, 220), thickness=0.06)
+            sc.add_box("/vehicle", (40, 110, 60), (4.0, 2.2, 1.0), position=(0.0, 0.0, 0.5))
             self.arm = sc.add_box("/arm", (230, 160, 20), (1.0, 0.15, 0.15),
                                   position=(0.0, -1.0, 0.9))
             self.tip = sc.add_icosphere("/tip", radius=0.25, color=(20, 60, 220),
                                         position=(0.0, -2.56, 0.9))
-            self.trail = sc.add_line_segments("/trail", np.zeros((1, 2, 3)), (20, 60, 220),
-                                              thickness=0.06)
             client.camera.fov = math.radians(20.0)
+        self.top_down = top_down
         self.update(0, (0.0, 0.0, 0.0, 0.0))
+
+    @property
+    def top_down(self) -> bool:
+        return self._top_down
+
+    @top_down.setter
+    def top_down(self, value: bool) -> None:
+        value = bool(value)
+        if value == self._top_down:
+            return
+        self._top_down = value
+        c = self.client.camera
+        with self.client.atomic():  # in the tractor's frame: set once per view, not per tick
+            if value:
+                c.position, c.look_at, c.up_direction = (4.0, -1.3, 60.0), (4.0, -1.3, 0.0), \
+                    (1.0, 0.0, 0.0)
+            else:
+                c.position, c.look_at, c.up_direction = (-9.0, 0.0, 6.0), (6.0, -1.5, 0.0), \
+                    (0.0, 0.0, 1.0)
 
     def update(self, k: int, x) -> None:
         """Move everything to sample k with state x (one atomic update, then flush)."""
@@ -65,35 +106,32 @@ class SceneView:
         k = min(k, len(tr.t) - 1)
         p = poses(tr, k, x)
         vx, vy = p.vehicle_xy
-        bx, by = p.arm_base_xy
-        tx, ty = p.tip_xy
+        h = p.vehicle_heading
+        ch, sh = math.cos(h), math.sin(h)
+
+        def local(px, py):  # world → tractor frame: R(−h)·(p − v)
+            dx, dy = px - vx, py - vy
+            return ch * dx + sh * dy, -sh * dx + ch * dy
+
+        bx, by = local(*p.arm_base_xy)
+        tx, ty = local(*p.tip_xy)
         c = self.client
         if k % 5 == 0:
-            self._trail.append((tx, ty))
+            self._trail.append(p.tip_xy)
             self._trail = self._trail[-120:]
+        length = max(0.1, math.hypot(tx - bx, ty - by))
         with c.atomic():
-            self.vehicle.position = (vx, vy, 0.5)
-            self.vehicle.wxyz = _wxyz_z(p.vehicle_heading)
-            mx, my = (bx + tx) / 2, (by + ty) / 2
-            length = max(0.1, math.hypot(tx - bx, ty - by))
-            self.arm.position = (mx, my, 0.9)
-            self.arm.wxyz = _wxyz_z(math.atan2(ty - by, tx - bx))
-            self.arm.scale = (length, 1.0, 1.0)
-            self.tip.position = (tx, ty, 0.9)
+            _move(self.world, (-(ch * vx + sh * vy), sh * vx - ch * vy, 0.0), _wxyz_z(-h))
+            _move(self.arm, ((bx + tx) / 2, (by + ty) / 2, 0.9),
+                  _wxyz_z(math.atan2(ty - by, tx - bx)))
+            _move(self.tip, (tx, ty, 0.9))
+            if abs(length - self._length) > 0.01:  # a props message: only when it shows
+                self._length = length
+                self.arm.scale = (length, 1.0, 1.0)
             if k % 5 == 0 and len(self._trail) > 1:
                 t = np.array(self._trail)
                 pts = np.concatenate([t, np.full((len(t), 1), 0.05)], axis=1)
                 self.trail.points = np.stack([pts[:-1], pts[1:]], axis=1)
-            cx, cy = vx, vy - 1.3  # centre between tractor and tip
-            h = p.vehicle_heading
-            if self.top_down:
-                c.camera.position = (cx + 4.0 * math.cos(h), cy + 4.0 * math.sin(h), 60.0)
-                c.camera.look_at = (cx + 4.0 * math.cos(h), cy + 4.0 * math.sin(h), 0.0)
-                c.camera.up_direction = (math.cos(h), math.sin(h), 0.0)
-            else:
-                c.camera.position = (vx - 9 * math.cos(h), vy - 9 * math.sin(h), 6.0)
-                c.camera.look_at = (vx + 6 * math.cos(h), vy + 6 * math.sin(h) - 1.5, 0.0)
-                c.camera.up_direction = (0.0, 0.0, 1.0)
         c.flush()
 
 

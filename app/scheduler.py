@@ -17,7 +17,8 @@ import dataclasses
 import math
 import time
 
-__all__ = ["MonotonicClock", "VirtualClock", "TickInfo", "FixedRateScheduler"]
+__all__ = ["MonotonicClock", "VirtualClock", "TickInfo", "FixedRateScheduler", "TickStats",
+           "GcWatch"]
 
 
 class MonotonicClock:
@@ -123,3 +124,85 @@ class FixedRateScheduler:
     def resume(self) -> None:
         """Re-anchor so tick k is due now (a pause is not a miss)."""
         self.t0 = self.clock.now() - self.k * self.dt
+
+
+class TickStats:
+    """Counts of ticks across every live run, and a histogram of their lateness.
+
+    Bins are 0.1 ms wide up to 100 ms (a last bin holds the rest), so percentiles over any
+    window are the difference of two snapshots; recording costs one list increment.
+    """
+
+    BIN_S = 1e-4
+    N_BINS = 1001
+
+    def __init__(self):
+        self.ticks = 0
+        self.missed = 0
+        self.skipped = 0
+        self.max_lateness = 0.0
+        self.hist = [0] * self.N_BINS
+
+    def record(self, info: TickInfo) -> None:
+        self.ticks += 1
+        if info.missed:
+            self.missed += 1
+        self.skipped += info.skipped
+        late = info.lateness
+        if late > self.max_lateness:
+            self.max_lateness = late
+        self.hist[min(int(late / self.BIN_S), self.N_BINS - 1)] += 1
+
+    def snapshot(self) -> dict:
+        """Cumulative counts; the histogram sparse as ``{bin: count}`` (bin × 0.1 ms)."""
+        return {"ticks": self.ticks, "missed": self.missed, "skipped": self.skipped,
+                "max_lateness_s": self.max_lateness, "bin_s": self.BIN_S,
+                "hist": {i: c for i, c in enumerate(self.hist) if c}}
+
+    @staticmethod
+    def percentile(hist: dict, q: float, bin_s: float = BIN_S) -> float | None:
+        """The q-quantile (0..1) of a sparse histogram, at the upper edge of its bin, in s."""
+        total = sum(hist.values())
+        if total == 0:
+            return None
+        need, acc = q * total, 0
+        for i in sorted(hist, key=int):
+            acc += hist[i]
+            if acc >= need:
+                return (int(i) + 1) * bin_s
+        return None
+
+
+class GcWatch:
+    """Time spent in the garbage collector (its pauses stop every loop of the process)."""
+
+    def __init__(self):
+        import gc
+        self.count = 0
+        self.total_s = 0.0
+        self.max_s = 0.0
+        self._t = None
+        self.max_by_gen = [0.0, 0.0, 0.0]
+        self.count_by_gen = [0, 0, 0]
+        gc.callbacks.append(self._cb)
+
+    def _cb(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._t = time.perf_counter()
+        elif self._t is not None:
+            d = time.perf_counter() - self._t
+            self.count += 1
+            self.total_s += d
+            self.max_s = max(self.max_s, d)
+            g = info.get("generation", 2)
+            self.count_by_gen[g] += 1
+            self.max_by_gen[g] = max(self.max_by_gen[g], d)
+
+    def reset(self) -> None:
+        self.count, self.total_s, self.max_s = 0, 0.0, 0.0
+        self.max_by_gen, self.count_by_gen = [0.0, 0.0, 0.0], [0, 0, 0]
+
+    def close(self) -> None:
+        import gc
+        if self._cb in gc.callbacks:
+            gc.callbacks.remove(self._cb)

@@ -18,6 +18,9 @@ class InputMessage(_Strict):
     type: Literal["input"]
     axes: tuple[float, float]
     device: Literal["keyboard", "gamepad", "none"] = "keyboard"
+    # Optional sequence number; the state messages echo the last one applied as ``ack``,
+    # so a client can measure input-to-state latency.
+    seq: int | None = Field(default=None, ge=0, le=2**53)
 
     @field_validator("axes")
     @classmethod

@@ -1,9 +1,10 @@
-"""Live runs: one 25 Hz asyncio task per active run, inside the server's event loop.
+"""Live runs inside the server's event loop: one task per run for its states (countdown,
+pause, finish) and a few shared 25 Hz tick groups (:class:`TickGroups`) for its ticks.
 
 Each tick reads the subject's held input, runs the same :meth:`ClosedLoop.tick` as headless
-runs, hands the row to the sample writer (never waits on the database), updates that
-subject's viser scene and queues a state message for their socket (a slow socket drops old
-state messages instead of slowing the loop).
+runs and hands the row to the sample writer (never waits on the database); after its group
+has ticked, it updates that subject's viser scene and queues a state message for their
+socket (a slow socket drops old state messages instead of slowing the loop).
 
 A run pauses when the subject's socket or their viewer drops, or when the experimenter
 pauses it; it resumes after a countdown once every reason has cleared. Pauses are recorded
@@ -13,7 +14,11 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
+import sqlite3
 import time
+
+import orjson
 
 from controllers.human_input import HeldInput
 from controllers.loop import ClosedLoop
@@ -23,9 +28,9 @@ from controllers.runtime import make_controller
 from study import store as st
 from study.protocol import steps
 
-from .scheduler import FixedRateScheduler
+from .scheduler import FixedRateScheduler, GcWatch, TickInfo, TickStats
 
-__all__ = ["SessionManager", "LiveRun", "SubjectChannel"]
+__all__ = ["SessionManager", "LiveRun", "SubjectChannel", "TickGroups"]
 
 
 class SubjectChannel:
@@ -46,10 +51,22 @@ class SubjectChannel:
                 pass
         self.queue.put_nowait(msg)
 
+    async def send_now(self, msg: dict) -> None:
+        """Send at once from the caller's task (the tick groups): no queue, no task wake.
+        Falls back to the queue while earlier messages are still queued, to keep order. A
+        closed socket is not an error here; its reader sees the disconnect."""
+        if not self.queue.empty():
+            self.send(msg)
+            return
+        try:
+            await self.ws.send_text(orjson.dumps(msg).decode())
+        except Exception:
+            pass
+
     async def pump(self) -> None:
         while True:
             msg = await self.queue.get()
-            await self.ws.send_text(json.dumps(msg))
+            await self.ws.send_text(orjson.dumps(msg).decode())
 
 
 class LiveRun:
@@ -70,13 +87,17 @@ class LiveRun:
                                                            study.controllers),
                                Plant.make(study.params))
         self.held = HeldInput()
-        self.sched = FixedRateScheduler(self.loop.dt)
+        self._seq_in = None            # the newest input's sequence number (optional)
+        self.ack = None                # the one applied in the last tick
         self.phase = "waiting"
         self.countdown = 0
         self.pause_reasons: set = set()
         self._resume = asyncio.Event()
         self._resume.set()
+        self._interrupt = asyncio.Event()
         self._flag_pause = False
+        self._every = max(1, manager.settings.state_every)
+        self.group = None
         self.task: asyncio.Task | None = None
         self.viewer_key: str | None = None
         self.viewer_client = None      # set by the viser thread; the loop builds the scene
@@ -107,18 +128,22 @@ class LiveRun:
                 "t": round(self.loop.k * self.loop.dt, 2), "duration": self.track.n_ticks *
                 self.loop.dt, "run": self.run_number, "n_runs": self.n_runs, "label": self.label,
                 "practice": self.step.kind == "familiarisation",
-                "paused_for": sorted(self.pause_reasons)}
+                "paused_for": sorted(self.pause_reasons), "ack": self.ack,
+                # What the subject sees in the view: d_m, d_alpha, d_v, d_theta.
+                "x": [round(float(v), 4) for v in self.loop.x]}
 
     def set_pause(self, reason: str) -> None:
         if self.phase in ("finished", "ended"):
             return
         if not self.pause_reasons:
-            # The loop may be awaiting its next deadline; it sees the reason when it wakes
-            # and re-anchors the clock (sched.resume) after the countdown.
+            # Leaves its tick group at once; after the countdown it rejoins at the group's
+            # next deadline, so the pause is not counted as missed ticks.
             self._resume.clear()
-            st.log_event(store=self.m.store, kind="run_paused", subject_id=self.subject_id,
-                         run_id=self.run["id"], detail={"reason": reason, "k": self.loop.k})
+            self.m.writer.event("run_paused", subject_id=self.subject_id, run_id=self.run["id"],
+                                detail={"reason": reason, "k": self.loop.k})
         self.pause_reasons.add(reason)
+        self.m.ticker.remove(self)    # no tick between now and the resume
+        self._interrupt.set()
         self.phase = "paused"
         self.m.push(self.subject_id, self.public_state())
 
@@ -127,12 +152,13 @@ class LiveRun:
             return
         self.pause_reasons.discard(reason)
         if not self.pause_reasons:
-            st.log_event(store=self.m.store, kind="run_resumed", subject_id=self.subject_id,
-                         run_id=self.run["id"], detail={"reason": reason, "k": self.loop.k})
+            self.m.writer.event("run_resumed", subject_id=self.subject_id, run_id=self.run["id"],
+                                detail={"reason": reason, "k": self.loop.k})
             self._resume.set()
 
-    def feed(self, axes) -> None:
+    def feed(self, axes, seq=None) -> None:
         self.held.set(axes, time.perf_counter())
+        self._seq_in = seq
 
     async def _countdown(self) -> None:
         n = self.m.settings.countdown_s
@@ -154,40 +180,141 @@ class LiveRun:
                 return
 
     async def main(self) -> None:
+        """The run's states: wait for every pause reason to clear, count down, then hand the
+        run to the manager's tick groups until it pauses or ends; finish it."""
         if self.viewer_key is not None and self.viewer_client is None:
             self.pause_reasons.add("viewer")
             self._resume.clear()
-        await self._wait_until_clear()
-        self.phase = "running"
-        self.sched.start()
-        self.m.push(self.subject_id, self.public_state())
-        writer, run_id = self.m.writer, self.run["id"]
-        every = max(1, self.m.settings.state_every)
+        first = True
         while not self.loop.done:
-            if self.pause_reasons or not self._resume.is_set():
-                await self._wait_until_clear()
-                self.phase = "running"
-                self._flag_pause = True
-                self.sched.resume()
-            info = await self.sched.wait_async()
-            if self.pause_reasons:
-                continue
-            axes, stale = self.held.read(time.perf_counter())
-            row = self.loop.tick(axes, stale=stale, paused=self._flag_pause,
-                                 lateness=info.lateness)
-            self._flag_pause = False
-            writer.submit(run_id, row)
-            if self.viewer_client is not None:
-                if self.scene is None or self.scene.client is not self.viewer_client:
-                    from .scene import SceneView
-                    self.scene = SceneView(self.viewer_client, self.track)
-                self.scene.top_down = self.top_down
-                self.scene.update(self.loop.k, self.loop.x)
-            if self.loop.k % every == 0:
-                self.m.push(self.subject_id, self.public_state())
-            self.m.live_tick(self, row, info)
+            await self._wait_until_clear()
+            self.phase = "running"
+            self._flag_pause = not first
+            first = False
+            self.m.push(self.subject_id, self.public_state())
+            self._interrupt.clear()
+            self.m.ticker.add(self)
+            try:
+                await self._interrupt.wait()   # set by set_pause, or by the last tick
+            finally:
+                self.m.ticker.remove(self)
         self.phase = "finished"
         await self.m.finish(self, "complete")
+
+    def tick(self, deadline: float, group_missed: bool, skipped: int) -> TickInfo:
+        """One 25 Hz tick of this run (called by its tick group): read the held input, step
+        the loop, hand the row to the writer. Sending and the view come after the whole
+        group has ticked (:meth:`publish`), so they never delay another run's tick."""
+        now = time.perf_counter()
+        late = now - deadline
+        info = TickInfo(self.loop.k, deadline, max(late, 0.0),
+                        group_missed or late > self.loop.dt, skipped)
+        axes, stale = self.held.read(now)
+        self.ack = self._seq_in
+        k, samples = self.loop.k, self.loop.samples
+        self.loop.tick(axes, stale=stale, paused=self._flag_pause, lateness=info.lateness)
+        self._flag_pause = False
+        self.m.writer.submit(self.run["id"], samples[k: k + 1], copy=False)
+        self.m.stats.record(info)
+        if self.loop.done:
+            self._interrupt.set()
+        return info
+
+    def publish(self) -> dict | None:
+        """After a tick: move this subject's view; every n ticks, return their state."""
+        if self.viewer_client is not None:
+            if self.scene is None or self.scene.client is not self.viewer_client:
+                from .scene import SceneView
+                self.scene = SceneView(self.viewer_client, self.track)
+            self.scene.top_down = self.top_down
+            self.scene.update(self.loop.k, self.loop.x)
+        if self.loop.k % self._every == 0:
+            return self.public_state()
+        return None
+
+
+class TickGroups:
+    """Every running run of the process, ticked by a few shared 25 Hz tasks.
+
+    One task per run waking 25 times a second costs a timer, a future and a coroutine
+    resume per tick; with hundreds of subjects that overhead, not the 10 µs loop step,
+    filled the event loop. Runs are spread over ``n_groups`` phase groups whose deadlines
+    are ``dt / n_groups`` apart; a group ticks all its runs back to back at its deadline
+    (each run's lateness is measured at its own step) and only then publishes their views
+    and states. Each group keeps the scheduler's policy: catch up ≤ 3 periods, then
+    re-anchor and count the skipped ticks.
+    """
+
+    def __init__(self, manager: "SessionManager", dt: float = 0.04, n_groups: int = 8):
+        self.m = manager
+        self.dt = float(dt)
+        self.n = int(n_groups)
+        self.members: list[dict] = [{} for _ in range(self.n)]
+        self.tasks: list = [None] * self.n
+        self._wake = [None] * self.n
+        self._t0 = time.perf_counter()
+
+    def add(self, lr: LiveRun) -> None:
+        g = min(range(self.n), key=lambda i: len(self.members[i]))
+        self.members[g][id(lr)] = lr
+        lr.group = g
+        if self.tasks[g] is None or self.tasks[g].done():
+            self._wake[g] = asyncio.Event()
+            self.tasks[g] = asyncio.get_running_loop().create_task(self._run(g))
+        self._wake[g].set()
+
+    def remove(self, lr: LiveRun) -> None:
+        g = getattr(lr, "group", None)
+        if g is not None:
+            self.members[g].pop(id(lr), None)
+            lr.group = None
+
+    def _anchor(self, g: int) -> float:
+        """The next deadline of group g on its fixed phase."""
+        phase = self._t0 + g * self.dt / self.n
+        now = time.perf_counter()
+        return phase + math.ceil((now - phase) / self.dt) * self.dt
+
+    async def _run(self, g: int) -> None:
+        members, wake = self.members[g], self._wake[g]
+        sched = FixedRateScheduler(self.dt)
+        sched.start(self._anchor(g))
+        while True:
+            if not members:
+                wake.clear()
+                await wake.wait()
+                sched.start(self._anchor(g))
+            info = await sched.wait_async()
+            ticked = []
+            for lr in list(members.values()):
+                if lr.pause_reasons or lr.ended or lr.group != g:
+                    continue
+                try:
+                    lr.tick(info.deadline, info.missed, info.skipped)
+                    ticked.append(lr)
+                except Exception as exc:  # one run's failure must not stop the others
+                    self.remove(lr)
+                    self.m.run_failed(lr, exc)
+            out = []
+            for lr in ticked:
+                try:
+                    msg = lr.publish()
+                except Exception as exc:
+                    self.remove(lr)
+                    self.m.run_failed(lr, exc)
+                    continue
+                if msg is not None:
+                    out.append((lr.subject_id, msg))
+            channels = self.m.channels
+            for sid, msg in out:
+                ch = channels.get(sid)
+                if ch is not None:
+                    await ch.send_now(msg)
+
+    def cancel(self) -> None:
+        for t in self.tasks:
+            if t is not None:
+                t.cancel()
 
 
 class SessionManager:
@@ -201,9 +328,12 @@ class SessionManager:
         self.runs: dict[int, LiveRun] = {}
         self.channels: dict[int, SubjectChannel] = {}
         self.loop: asyncio.AbstractEventLoop | None = None
-        self.ticks = 0
-        self.missed = 0
-        self.live: dict[int, list] = {}   # subject -> recent rows for the dashboard plot
+        self.stats = TickStats()
+        self.gc = GcWatch()
+        self.ticker = TickGroups(self)
+        # subject -> their newest run, kept after it ends for the dashboard plot. Its samples
+        # are the loop's own preallocated array: no per-tick copies, nothing for the GC.
+        self.last: dict[int, LiveRun] = {}
 
     def bind(self, loop) -> None:
         self.loop = loop
@@ -218,14 +348,13 @@ class SessionManager:
         if ch is not None:
             ch.send(msg)
 
-    def live_tick(self, run: LiveRun, row, info) -> None:
-        self.ticks += 1
-        if info.missed:
-            self.missed += 1
-        buf = self.live.setdefault(run.subject_id, [])
-        buf.append(row.tolist())
-        if len(buf) > 25 * 30:
-            del buf[: len(buf) - 25 * 30]
+    def recent(self, subject_id: int, n: int):
+        """The last ``n`` sample rows of the subject's newest run (an (m, ncols) view)."""
+        lr = self.last.get(subject_id)
+        if lr is None:
+            return None, None
+        k = lr.loop.k
+        return lr, lr.loop.samples[max(0, k - n): k]
 
     def start(self, subject: dict, run: dict, step, study) -> LiveRun:
         old = self.runs.get(subject["id"])
@@ -234,7 +363,7 @@ class SessionManager:
             self._release(old)
         lr = LiveRun(self, subject, run, step, study)
         self.runs[subject["id"]] = lr
-        self.live[subject["id"]] = []
+        self.last[subject["id"]] = lr
         if subject["id"] not in self.channels:
             lr.set_pause("socket")
         lr.task = asyncio.get_running_loop().create_task(lr.main())
@@ -245,15 +374,21 @@ class SessionManager:
         """A run's task that ends with an exception is reported and its run interrupted."""
         if task.cancelled() or task.exception() is None:
             return
-        exc = task.exception()
         lr = next((r for r in self.runs.values() if r.task is task), None)
+        self.run_failed(lr, task.exception())
+
+    def run_failed(self, lr: LiveRun | None, exc: BaseException) -> None:
+        """A run that raised: report it, log it, and end the run as interrupted."""
         import traceback
         traceback.print_exception(exc)
-        if lr is not None:
-            st.log_event(store=self.store, kind="run_crashed", subject_id=lr.subject_id,
-                         run_id=lr.run["id"], detail={"error": repr(exc)})
-            asyncio.get_running_loop().create_task(
-                self.finish(lr, "interrupted", f"internal error: {exc!r}"))
+        if lr is None or lr.ended:
+            return
+        self.writer.event("run_crashed", subject_id=lr.subject_id, run_id=lr.run["id"],
+                          detail={"error": repr(exc)})
+        if lr.task is not None and not lr.task.done():
+            lr.task.cancel()
+        asyncio.get_running_loop().create_task(
+            self.finish(lr, "interrupted", f"internal error: {exc!r}"))
 
     def _release(self, lr: LiveRun) -> None:
         if self.viewer is not None and lr.viewer_key:
@@ -267,11 +402,25 @@ class SessionManager:
         lr.phase = "ended" if status != "complete" else "finished"
         await asyncio.get_running_loop().run_in_executor(None, self.writer.flush, 10.0)
         if status == "complete":
-            lr.study.protocol.complete_run(lr.run["id"], rmse=lr.loop.rmse(),
-                                           n_samples=lr.loop.k)
+            def record():
+                lr.study.protocol.complete_run(lr.run["id"], rmse=lr.loop.rmse(),
+                                               n_samples=lr.loop.k)
         elif status in ("aborted", "interrupted"):
-            st.finish_run(store=self.store, run_id=lr.run["id"], status=status,
-                          n_samples=lr.loop.k, reason=reason)
+            def record():
+                st.finish_run(store=self.store, run_id=lr.run["id"], status=status,
+                              n_samples=lr.loop.k, reason=reason)
+        else:
+            record = None
+        # The database may be locked, read-only or full: keep the run (and the subject's
+        # place) until its end is recorded; the dashboard shows the writer's error meanwhile.
+        while record is not None:
+            try:
+                await asyncio.to_thread(record)
+                break
+            except sqlite3.Error:
+                self.push(lr.subject_id, {"type": "error", "message":
+                                          "Saving the run; please wait a moment."})
+                await asyncio.sleep(2.0)
         self._release(lr)
         self.runs.pop(lr.subject_id, None)
         self.push(lr.subject_id, {"type": "step_changed"})
@@ -307,3 +456,5 @@ class SessionManager:
             if lr.task is not None:
                 lr.task.cancel()
             await self.finish(lr, "interrupted", "server shut down during the run")
+        self.ticker.cancel()
+        self.gc.close()

@@ -427,7 +427,9 @@ _INSERT_SAMPLES = (f'INSERT OR IGNORE INTO samples (run_id, {", ".join(chr(34) +
 
 def insert_samples(conn: sqlite3.Connection, run_id: int, rows) -> None:
     """Insert sample rows (each in :data:`SAMPLE_COLUMNS` order) inside the caller's transaction."""
-    conn.executemany(_INSERT_SAMPLES, ((run_id, int(r[0]), *map(float, r[1:])) for r in rows))
+    # tolist() once: iterating a numpy row makes a scalar object per element (5x slower).
+    listed = rows.tolist() if hasattr(rows, "tolist") else [list(map(float, r)) for r in rows]
+    conn.executemany(_INSERT_SAMPLES, [(run_id, int(r[0]), *r[1:]) for r in listed])
 
 
 def get_samples(*, store: Store, run_id: int):

@@ -133,9 +133,9 @@ def runs(study_id: int, _: ExperimenterDep, store: StoreDep):
 @router.get("/api/x/subjects/{subject_id}/live")
 def live(subject_id: int, request: Request, _: ExperimenterDep):
     state = get_state(request)
-    rows = state.sessions.live.get(subject_id, [])[-25 * 20:]
+    _, rows = state.sessions.recent(subject_id, 25 * 20)
     from controllers.loop import COLUMNS
-    cols = {c: [r[i] for r in rows] for i, c in enumerate(COLUMNS)
+    cols = {c: ([] if rows is None else rows[:, i].tolist()) for i, c in enumerate(COLUMNS)
             if c in ("t", "d_m", "u_a", "uh_a", "uh_alpha", "axis_0", "axis_1")}
     lr = state.sessions.runs.get(subject_id)
     return {"active": lr is not None, "phase": lr.phase if lr else None, **cols}
@@ -148,19 +148,22 @@ def _subject_or_404(store, subject_id):
         raise HTTPException(404, f"no subject {subject_id}") from None
 
 
+# Pause and resume run on the event loop (async def): they change a live run's state, which
+# only the loop may touch; the audit event goes through the writer's queue.
 @router.post("/api/x/subjects/{subject_id}/pause")
-def pause(subject_id: int, body: ReasonIn, request: Request, _: ExperimenterDep):
-    lr = get_state(request).sessions.runs.get(subject_id)
+async def pause(subject_id: int, body: ReasonIn, request: Request, _: ExperimenterDep):
+    state = get_state(request)
+    lr = state.sessions.runs.get(subject_id)
     if lr is None:
         raise HTTPException(409, "no active run")
     lr.set_pause("experimenter")
-    st.log_event(store=get_state(request).store, kind="experimenter_pause",
-                 subject_id=subject_id, run_id=lr.run["id"], detail={"reason": body.reason})
+    state.writer.event("experimenter_pause", subject_id=subject_id, run_id=lr.run["id"],
+                       detail={"reason": body.reason})
     return {"ok": True}
 
 
 @router.post("/api/x/subjects/{subject_id}/resume")
-def resume(subject_id: int, request: Request, _: ExperimenterDep):
+async def resume(subject_id: int, request: Request, _: ExperimenterDep):
     lr = get_state(request).sessions.runs.get(subject_id)
     if lr is None:
         raise HTTPException(409, "no active run")

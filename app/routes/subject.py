@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import sqlite3
 from pathlib import Path
 
 from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
@@ -116,7 +117,9 @@ async def subject_socket(websocket: WebSocket, token: str):
         await websocket.close(code=4409, reason="session open elsewhere")
         return
     ch.task = asyncio.create_task(ch.pump())
-    st.log_event(store=store, kind="socket_connected", study_id=s["study_id"], subject_id=s["id"])
+    # Audit events from the socket go through the writer's queue: never a wait on SQLite here.
+    writer = state.writer
+    writer.event("socket_connected", study_id=s["study_id"], subject_id=s["id"])
     live = state.sessions.runs.get(s["id"])
     if live is not None:
         ch.send(live.public_state())
@@ -142,8 +145,8 @@ async def subject_socket(websocket: WebSocket, token: str):
             if msg is None:
                 state.rejected += 1
                 if bad <= 5 or bad % 100 == 0:
-                    st.log_event(store=store, kind="message_rejected", study_id=s["study_id"],
-                                 subject_id=s["id"], detail={"reason": reason, "count": bad})
+                    writer.event("message_rejected", study_id=s["study_id"], subject_id=s["id"],
+                                 detail={"reason": reason, "count": bad})
                 ch.send({"type": "error", "message": f"rejected: {reason}"})
                 if bad >= 200:
                     await websocket.close(code=1008, reason="too many invalid messages")
@@ -152,7 +155,7 @@ async def subject_socket(websocket: WebSocket, token: str):
             live = state.sessions.runs.get(s["id"])
             if msg.type == "input":
                 if live is not None:
-                    live.feed(msg.axes)
+                    live.feed(msg.axes, msg.seq)
             elif msg.type == "start":
                 if live is None:
                     await _start_run(state, s["id"], ch)
@@ -169,17 +172,20 @@ async def subject_socket(websocket: WebSocket, token: str):
         state.sessions.detach(s["id"], ch)
         if ch.task is not None:
             ch.task.cancel()
-        st.log_event(store=store, kind="socket_disconnected", study_id=s["study_id"],
-                     subject_id=s["id"])
+        writer.event("socket_disconnected", study_id=s["study_id"], subject_id=s["id"])
 
 
 async def _start_run(state, subject_id: int, ch: SubjectChannel) -> None:
     subject = st.get_subject(store=state.store, subject_id=subject_id)
     study = state.study(subject["study_id"])
-    try:
-        run, step = study.protocol.start_run(subject_id)
+    try:  # in a thread: the loop never waits on SQLite (which may be locked)
+        run, step = await asyncio.to_thread(study.protocol.start_run, subject_id)
     except ProtocolError as exc:
         ch.send({"type": "error", "message": str(exc)})
+        return
+    except sqlite3.Error:
+        ch.send({"type": "error", "message": "The run cannot start right now; please tell "
+                                             "the experimenter."})
         return
     subject = st.get_subject(store=state.store, subject_id=subject_id)
     lr = state.sessions.start(subject, run, step, study)

@@ -1,0 +1,249 @@
+"""Load benchmark (issue 6): N concurrent headless subjects against one server. Prints figures.
+
+Modes, each against a fresh server process on this machine, the client processes beside it:
+  state       `lisc serve --no-viewer --state-every 1`: the loop, the database, a state
+              message per tick to each subject (no 3D view)
+  3d          `lisc serve --state-every 1` with each session's viser client connected and
+              reading the scene updates (the subject page's embedded view, headless)
+  bare-orjson bench/load_bare.py: a bare FastAPI websocket server, two ~200-byte messages
+  bare-json   per tick per session, orjson or the stdlib json: the framework's ceiling
+
+Per level: missed ticks (started > 1 period late, or skipped by a re-anchor), tick lateness
+p50/p99/max (server side, every tick of every session in the window), input-to-state
+latency p50/p99 (client side, seq → ack), server CPU (all its threads; 100 % = one core) and
+the clients' CPU. A level passes with 0 missed ticks and p99 lateness < 5 ms.
+
+Run: .venv/bin/python bench/load.py [--duration 120] [--sessions 1,10,50,100,200,300]
+         [--modes state,3d,bare-orjson,bare-json] [--procs 2] [--out bench-load.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from app.scheduler import TickStats  # noqa: E402
+
+TOKEN = "load-bench-token-0123456789abcdef"
+CLK = os.sysconf("SC_CLK_TCK")
+
+
+def free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of a process (all its threads), in s."""
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / CLK
+
+
+def http(url, body=None, token=TOKEN, timeout=30):
+    req = urllib.request.Request(url, method="POST" if body is not None else "GET",
+                                 data=None if body is None else json.dumps(body).encode(),
+                                 headers={"Authorization": f"Bearer {token}",
+                                          "Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=timeout) as r:
+        return json.loads(r.read())
+
+
+def wait_up(url, proc, log, timeout=60):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        try:
+            urllib.request.urlopen(url, timeout=1)
+            return
+        except urllib.error.HTTPError:
+            return
+        except OSError:
+            if proc.poll() is not None:
+                raise RuntimeError(Path(log).read_text())
+            time.sleep(0.2)
+    raise RuntimeError("server did not start")
+
+
+def start_server(mode, tmp: Path, duration: float):
+    port = free_port()
+    log = tmp / f"server-{mode}.log"
+    env = {**os.environ, "LISC_TOKEN": TOKEN}
+    if mode.startswith("bare"):
+        args = [sys.executable, str(ROOT / "bench" / "load_bare.py"), "--port", str(port),
+                "--json", mode.split("-")[1]]
+        probe = f"http://127.0.0.1:{port}/ticks"
+    else:
+        study = tmp / "study.toml"
+        study.write_text(f"name = \"load\"\nseed = 1\nfamiliarisation_s = 1.0\n"
+                         f"run_s = {duration + 90:.0f}.0\n")
+        args = [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--db",
+                str(tmp / "lisc.db"), "--study", str(study), "--countdown", "0.5",
+                "--state-every", "1", "--viewer-port", str(free_port())]
+        if mode == "state":
+            args.append("--no-viewer")
+        probe = f"http://127.0.0.1:{port}/login"
+    fh = open(log, "w")
+    proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT)
+    wait_up(probe, proc, log)
+    return proc, port, fh
+
+
+def ticks(mode, port):
+    if mode.startswith("bare"):
+        return http(f"http://127.0.0.1:{port}/ticks")
+    return http(f"http://127.0.0.1:{port}/api/x/ticks")
+
+
+def hist_diff(a, b) -> dict:
+    out = {}
+    for k, v in b["hist"].items():
+        d = v - a["hist"].get(k, 0)
+        if d:
+            out[int(k)] = d
+    return out
+
+
+def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10) -> dict:
+    tmp = Path(tempfile.mkdtemp(prefix=f"lisc-load-{mode}-{n}-"))
+    proc, port, fh = start_server(mode, tmp, duration)
+    try:
+        if mode.startswith("bare"):
+            targets = [f"ws://127.0.0.1:{port}/ws/{i}" for i in range(n)]
+        else:
+            targets = []
+            for i in range(n):
+                s = http(f"http://127.0.0.1:{port}/api/x/studies/1/subjects",
+                         {"code": f"L{i:04d}"})
+                tok = s["link"].split("/")[-1]
+                for step in ("consent", "instructions"):
+                    http(f"http://127.0.0.1:{port}/api/s/{tok}/{step}", {}, token="")
+                targets.append(f"ws://127.0.0.1:{port}/ws/s/{tok}")
+        per = max(1, procs)
+        stagger = 0.01
+        setup = 6.0 + stagger * n / per + (4.0 if mode == "3d" else 0.0) + 0.04 * n
+        t_start = time.time() + setup
+        t_end = t_start + duration
+        clients = []
+        for j in range(per):
+            ids = list(range(j, n, per))
+            if not ids:
+                continue
+            spec = {"mode": "bare" if mode.startswith("bare") else "lisc", "host": "127.0.0.1",
+                    "ids": ids, "targets": [targets[i] for i in ids], "t_start": t_start,
+                    "t_end": t_end, "stagger_s": stagger}
+            sp, op = tmp / f"spec{j}.json", tmp / f"out{j}.json"
+            sp.write_text(json.dumps(spec))
+            # The clients stand in for browsers on other machines: at a lower CPU priority
+            # they load the server without taking its core when the two cores are full.
+            clients.append((subprocess.Popen(["nice", "-n", str(nice), sys.executable,
+                                              str(ROOT / "bench" / "load_client.py"),
+                                              str(sp), str(op)], cwd=ROOT), op))
+        time.sleep(max(0.0, t_start - time.time()))
+        s0, c0 = ticks(mode, port), cpu_seconds(proc.pid)
+        cc0 = sum(cpu_seconds(c.pid) for c, _ in clients if c.poll() is None)
+        w0 = time.time()
+        time.sleep(max(0.0, t_end - time.time()))
+        s1, c1 = ticks(mode, port), cpu_seconds(proc.pid)
+        cc1 = sum(cpu_seconds(c.pid) for c, _ in clients if c.poll() is None)
+        window = time.time() - w0
+        results = []
+        for c, op in clients:
+            c.wait(timeout=120)
+            results.extend(json.loads(op.read_text()))
+        health = None
+        if not mode.startswith("bare"):
+            health = http(f"http://127.0.0.1:{port}/api/x/health")
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        fh.close()
+    h = hist_diff(s0, s1)
+    lat = np.concatenate([np.asarray(r["lat"]) for r in results]) if results else np.zeros(0)
+    top = max(h) if h else None
+    out = {
+        "mode": mode, "sessions": n, "window_s": round(window, 1),
+        "ticks": s1["ticks"] - s0["ticks"], "expected_ticks": int(round(n * 25 * window)),
+        "missed": s1["missed"] - s0["missed"], "skipped": s1["skipped"] - s0["skipped"],
+        "late_p50_ms": 1e3 * (TickStats.percentile(h, 0.50) or float("nan")),
+        "late_p99_ms": 1e3 * (TickStats.percentile(h, 0.99) or float("nan")),
+        "late_max_ms": (1e3 * (top + 1) * TickStats.BIN_S) if top is not None else float("nan"),
+        "i2s_p50_ms": 1e3 * float(np.percentile(lat, 50)) if lat.size else float("nan"),
+        "i2s_p99_ms": 1e3 * float(np.percentile(lat, 99)) if lat.size else float("nan"),
+        "server_cpu_pct": 100 * (c1 - c0) / window,
+        "clients_cpu_pct": 100 * (cc1 - cc0) / window,
+        "sessions_running": sum(1 for r in results if r["reached_run"] or
+                                mode.startswith("bare")),
+        "errors": sorted({e for r in results for e in r["errors"]})[:5],
+        "gc_max_ms": 1e3 * s1.get("gc_max_s", 0.0),
+        "gc_tracked": s1.get("gc_tracked"),
+        "gc_max_by_gen_ms": [round(1e3 * v, 1) for v in s1.get("gc_max_by_gen_s", [])],
+        "gc_count_by_gen": s1.get("gc_count_by_gen"),
+        "gc_ms_per_s": 1e3 * (s1.get("gc_total_s", 0.0) - s0.get("gc_total_s", 0.0)) / window,
+        "viewer_MB_s": sum(r["viewer_bytes"] for r in results) / 1e6 / max(window, 1e-9),
+    }
+    if health is not None:
+        out["writer"] = {k: health["writer"][k] for k in ("error", "pending_rows",
+                                                          "dropped_rows", "committed_rows")}
+    out["pass"] = (out["missed"] == 0 and out["skipped"] == 0 and out["late_p99_ms"] < 5.0
+                   and out["ticks"] >= 0.98 * out["expected_ticks"])
+    return out
+
+
+def fmt(r: dict) -> str:
+    return (f"{r['mode']:<12}{r['sessions']:>5}  ticks {r['ticks']:>7}/{r['expected_ticks']:<7}"
+            f" missed {r['missed']:>5} skipped {r['skipped']:>5}  late p50 {r['late_p50_ms']:5.2f}"
+            f" p99 {r['late_p99_ms']:6.2f} max {r['late_max_ms']:6.1f} ms  in→state p50"
+            f" {r['i2s_p50_ms']:6.1f} p99 {r['i2s_p99_ms']:6.1f} ms  cpu srv"
+            f" {r['server_cpu_pct']:4.0f}% cli {r['clients_cpu_pct']:4.0f}%"
+            + (f" gc max {r['gc_max_ms']:.0f} ms" if r['mode'] in ('state', '3d') else "")
+            + f"  {'PASS' if r['pass'] else 'fail'}"
+            + (f"  errors {r['errors']}" if r['errors'] else ""))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=120.0, help="measured window per level, s")
+    ap.add_argument("--sessions", default="1,10,50,100,200,300")
+    ap.add_argument("--modes", default="state,3d,bare-orjson,bare-json")
+    ap.add_argument("--procs", type=int, default=2, help="client processes per level")
+    ap.add_argument("--nice", type=int, default=10, help="the client processes' nice value")
+    ap.add_argument("--stop-after", type=int, default=2,
+                    help="stop a mode after this many failing levels in a row")
+    ap.add_argument("--out", default=None, help="append the results as JSON lines")
+    a = ap.parse_args()
+    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"Python {platform.python_version()}, window {a.duration:.0f} s per level, "
+          f"{a.procs} client processes at nice {a.nice}", flush=True)
+    for mode in a.modes.split(","):
+        fails = 0
+        for n in [int(v) for v in a.sessions.split(",")]:
+            r = run_level(mode, n, a.duration, a.procs, a.nice)
+            print(fmt(r), flush=True)
+            if a.out:
+                with open(a.out, "a") as f:
+                    f.write(json.dumps(r) + "\n")
+            fails = 0 if r["pass"] else fails + 1
+            if fails >= a.stop_after:
+                break
+
+
+if __name__ == "__main__":
+    main()
