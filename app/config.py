@@ -20,6 +20,8 @@ class Settings:
     token: str | None = None          # experimenter token; None: LISC_TOKEN or the token file
     countdown_s: float = 3.0
     state_every: int = 5              # the HUD state every n ticks (5 Hz: a clock and a bar)
+    max_messages_per_s: int = 250     # a subject socket sending more is closed (1008); the
+                                      # page sends 30 input messages a second
 
 
 def experimenter_token(settings: Settings) -> str:

@@ -5,13 +5,13 @@ import hmac
 import time
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import Depends, HTTPException, Path, Request
 
 from study.store import Store
 
 from .config import Settings
 
-__all__ = ["get_state", "StoreDep", "require_experimenter", "ExperimenterDep", "AuthLimiter"]
+__all__ = ["get_state", "StoreDep", "RowId", "require_experimenter", "ExperimenterDep", "AuthLimiter"]
 
 
 def get_state(request: Request):
@@ -23,6 +23,9 @@ def get_store(request: Request) -> Store:
 
 
 StoreDep = Annotated[Store, Depends(get_store)]
+
+#: A row id in a path: SQLite's integers end at 2**63 - 1 (larger ones raised a 500).
+RowId = Annotated[int, Path(ge=1, le=2**63 - 1)]
 
 
 class AuthLimiter:

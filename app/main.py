@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
@@ -88,6 +89,14 @@ def create_app(settings: Settings = Settings()) -> FastAPI:
             store.close()
 
     app = FastAPI(title="lisc", lifespan=lifespan)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError):
+        # FastAPI's own handler echoes each bad input back; a NaN in it made the reply
+        # itself fail (500), and a huge field would come back whole. Say where and what.
+        errors = [{"loc": [str(p) for p in e.get("loc", ())], "msg": str(e.get("msg", "")),
+                   "type": str(e.get("type", ""))} for e in exc.errors()]
+        return JSONResponse({"detail": errors}, status_code=422)
 
     @app.exception_handler(st.StoreError)
     async def _store_error(request: Request, exc: st.StoreError):

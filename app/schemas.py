@@ -11,7 +11,8 @@ __all__ = ["InputMessage", "StartMessage", "PingMessage", "ClientMessage", "Ques
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # Strict: no coercion of wrong types ("0.5" or true for a number); unknown keys refused.
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class InputMessage(_Strict):

@@ -167,8 +167,14 @@ class SampleWriter:
                         conn = self._connect(self.path)
                     except sqlite3.Error as exc:
                         self.error = f"cannot open {self.path}: {exc}"
-                if conn is not None:
-                    self._commit(conn)
+                if conn is not None and not self._commit(conn):
+                    # Reopen for the next attempt: the file may come back read-write, be
+                    # remounted or replaced; an old handle would keep failing.
+                    try:
+                        conn.close()
+                    except sqlite3.Error:
+                        pass
+                    conn = None
                 next_commit = time.monotonic() + self.flush_interval
                 for w in waiters:
                     w.set()

@@ -20,7 +20,7 @@ from study.protocol import ProtocolError, steps
 from study.report import build_report
 from study.service import create_study, enrol
 
-from ..deps import ExperimenterDep, StoreDep, check_token, get_state
+from ..deps import ExperimenterDep, RowId, StoreDep, check_token, get_state
 from ..schemas import LoginIn, ReasonIn, SeekIn, StudyCreate, SubjectCreate
 
 router = APIRouter()
@@ -99,7 +99,7 @@ def _subject_row(request, s, study, sessions):
 
 
 @router.get("/api/x/studies/{study_id}/subjects")
-def subjects(study_id: int, request: Request, _: ExperimenterDep, store: StoreDep):
+def subjects(study_id: RowId, request: Request, _: ExperimenterDep, store: StoreDep):
     state = get_state(request)
     study = _study_or_404(state, study_id)
     return [_subject_row(request, s, study, state.sessions)
@@ -114,7 +114,7 @@ def _study_or_404(state, study_id):
 
 
 @router.post("/api/x/studies/{study_id}/subjects")
-def add_subject(study_id: int, body: SubjectCreate, request: Request, _: ExperimenterDep,
+def add_subject(study_id: RowId, body: SubjectCreate, request: Request, _: ExperimenterDep,
                 store: StoreDep):
     state = get_state(request)
     study = _study_or_404(state, study_id)
@@ -126,12 +126,12 @@ def add_subject(study_id: int, body: SubjectCreate, request: Request, _: Experim
 
 
 @router.get("/api/x/studies/{study_id}/runs")
-def runs(study_id: int, _: ExperimenterDep, store: StoreDep):
+def runs(study_id: RowId, _: ExperimenterDep, store: StoreDep):
     return st.list_runs(store=store, study_id=study_id)
 
 
 @router.get("/api/x/subjects/{subject_id}/live")
-def live(subject_id: int, request: Request, _: ExperimenterDep):
+def live(subject_id: RowId, request: Request, _: ExperimenterDep):
     state = get_state(request)
     _, rows = state.sessions.recent(subject_id, 25 * 20)
     from controllers.loop import COLUMNS
@@ -151,7 +151,7 @@ def _subject_or_404(store, subject_id):
 # Pause and resume run on the event loop (async def): they change a live run's state, which
 # only the loop may touch; the audit event goes through the writer's queue.
 @router.post("/api/x/subjects/{subject_id}/pause")
-async def pause(subject_id: int, body: ReasonIn, request: Request, _: ExperimenterDep):
+async def pause(subject_id: RowId, body: ReasonIn, request: Request, _: ExperimenterDep):
     state = get_state(request)
     lr = state.sessions.runs.get(subject_id)
     if lr is None:
@@ -163,7 +163,7 @@ async def pause(subject_id: int, body: ReasonIn, request: Request, _: Experiment
 
 
 @router.post("/api/x/subjects/{subject_id}/resume")
-async def resume(subject_id: int, request: Request, _: ExperimenterDep):
+async def resume(subject_id: RowId, request: Request, _: ExperimenterDep):
     lr = get_state(request).sessions.runs.get(subject_id)
     if lr is None:
         raise HTTPException(409, "no active run")
@@ -172,7 +172,7 @@ async def resume(subject_id: int, request: Request, _: ExperimenterDep):
 
 
 @router.post("/api/x/subjects/{subject_id}/abort")
-async def abort(subject_id: int, body: ReasonIn, request: Request, _: ExperimenterDep):
+async def abort(subject_id: RowId, body: ReasonIn, request: Request, _: ExperimenterDep):
     state = get_state(request)
     if not await state.sessions.stop_run(subject_id, "aborted", body.reason):
         raise HTTPException(409, "no active run")
@@ -180,7 +180,7 @@ async def abort(subject_id: int, body: ReasonIn, request: Request, _: Experiment
 
 
 @router.post("/api/x/subjects/{subject_id}/restart")
-async def restart(subject_id: int, body: ReasonIn, request: Request, _: ExperimenterDep,
+async def restart(subject_id: RowId, body: ReasonIn, request: Request, _: ExperimenterDep,
                   store: StoreDep):
     state = get_state(request)
     s = _subject_or_404(store, subject_id)
@@ -194,7 +194,7 @@ async def restart(subject_id: int, body: ReasonIn, request: Request, _: Experime
 
 
 @router.get("/api/x/studies/{study_id}/analysis")
-def analysis(study_id: int, _: ExperimenterDep, store: StoreDep):
+def analysis(study_id: RowId, _: ExperimenterDep, store: StoreDep):
     try:
         return analyze(store=store, study_id=study_id)
     except (AnalysisError, st.StoreError) as exc:
@@ -202,7 +202,7 @@ def analysis(study_id: int, _: ExperimenterDep, store: StoreDep):
 
 
 @router.get("/api/x/studies/{study_id}/report")
-def report(study_id: int, _: ExperimenterDep, store: StoreDep):
+def report(study_id: RowId, _: ExperimenterDep, store: StoreDep):
     try:
         text = build_report(store=store, study_id=study_id)
     except (AnalysisError, st.StoreError) as exc:
@@ -212,7 +212,7 @@ def report(study_id: int, _: ExperimenterDep, store: StoreDep):
 
 
 @router.get("/api/x/studies/{study_id}/export")
-def export(study_id: int, _: ExperimenterDep, store: StoreDep):
+def export(study_id: RowId, _: ExperimenterDep, store: StoreDep):
     try:
         st.get_study(store=store, study_id=study_id)
     except st.StoreError:
@@ -229,7 +229,7 @@ def export(study_id: int, _: ExperimenterDep, store: StoreDep):
 
 
 @router.get("/api/x/runs/{run_id}/samples")
-def samples(run_id: int, _: ExperimenterDep, store: StoreDep):
+def samples(run_id: RowId, _: ExperimenterDep, store: StoreDep):
     try:
         run = st.get_run(store=store, run_id=run_id)
     except st.StoreError:
@@ -239,7 +239,7 @@ def samples(run_id: int, _: ExperimenterDep, store: StoreDep):
 
 
 @router.post("/api/x/runs/{run_id}/replay")
-def replay(run_id: int, request: Request, _: ExperimenterDep, store: StoreDep):
+def replay(run_id: RowId, request: Request, _: ExperimenterDep, store: StoreDep):
     """Open a viser replay of a recorded run: returns the viewer key for the iframe."""
     state = get_state(request)
     if state.viewer is None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import json
 import sqlite3
+import time
 from pathlib import Path
 
 from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
@@ -124,10 +125,22 @@ async def subject_socket(websocket: WebSocket, token: str):
     if live is not None:
         ch.send(live.public_state())
     bad = 0
+    rate_limit = state.settings.max_messages_per_s
+    win_t, win_n = time.monotonic(), 0
     try:
         while True:
             raw = await websocket.receive()
             if raw.get("type") == "websocket.disconnect":
+                break
+            now = time.monotonic()
+            if now - win_t >= 1.0:
+                win_t, win_n = now, 0
+            win_n += 1
+            if win_n > rate_limit:  # a flood: protect the other subjects' loops
+                writer.event("socket_flood", study_id=s["study_id"], subject_id=s["id"],
+                             detail={"limit_per_s": rate_limit})
+                await websocket.close(code=1008, reason=f"too many messages (over "
+                                                        f"{rate_limit} a second)")
                 break
             text = raw.get("text")
             if text is None or len(text) > 4096:

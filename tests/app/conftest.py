@@ -32,11 +32,12 @@ def free_port():
 
 
 class Server:
-    def __init__(self, tmp: Path, *, viewer=True, study_text=SHORT_STUDY):
+    def __init__(self, tmp: Path, *, viewer=True, study_text=SHORT_STUDY, extra_args=(),
+                 db: Path | None = None):
         self.tmp = tmp
         self.port = free_port()
         self.viewer_port = free_port()
-        self.db = tmp / "lisc.db"
+        self.db = db or tmp / "lisc.db"
         study = tmp / "study.toml"
         study.write_text(study_text)
         args = [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port), "--db",
@@ -44,8 +45,9 @@ class Server:
                 "--countdown", "1"]
         if not viewer:
             args.append("--no-viewer")
+        args += list(extra_args)
         env = {**os.environ, "LISC_TOKEN": TOKEN}
-        self.log = open(tmp / "server.log", "w")
+        self.log = open(tmp / "server.log", "a")
         self.proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=self.log,
                                      stderr=subprocess.STDOUT)
         self.url = f"http://127.0.0.1:{self.port}"

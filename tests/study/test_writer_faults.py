@@ -1,0 +1,115 @@
+"""The sample writer when the database cannot be written: read-only, full disk. Rows stay
+in memory up to the bound, the error is reported, everything kept is flushed when the
+database comes back, and what could not be kept is counted and written to the audit log."""
+import sqlite3
+import time
+
+import numpy as np
+import pytest
+
+from study import store as st
+from study.config import StudyConfig
+from study.service import create_study, enrol, load_study
+from study.writer import SampleWriter
+
+
+@pytest.fixture
+def run_db(tmp_path):
+    db = str(tmp_path / "w.db")
+    store = st.open_store(db)
+    study = load_study(store=store, study_id=create_study(store=store, config=StudyConfig()))
+    subj = enrol(store=store, study=study, code="W1")
+    with store.tx() as c:
+        c.execute("INSERT INTO runs (subject_id, step, kind, condition, trajectory, attempt, "
+                  "status, started_at) VALUES (?, 2, 'trial', 'NC', 'step', 1, 'running', ?)",
+                  (subj["id"], time.time()))
+        run_id = c.execute("SELECT max(id) FROM runs").fetchone()[0]
+    store.close()
+    return db, run_id
+
+
+def rows(k0, n, ncols=len(st.SAMPLE_COLUMNS)):
+    r = np.zeros((n, ncols))
+    r[:, 0] = np.arange(k0, k0 + n)
+    return r
+
+
+def wait_for(pred, timeout=10.0):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_read_only_database_buffers_then_flushes(run_db):
+    db, run_id = run_db
+    state = {"ro": True}
+
+    def connect(path):
+        if state["ro"]:
+            c = sqlite3.connect(f"file:{path}?mode=ro", uri=True, check_same_thread=False,
+                                isolation_level=None)
+            return c
+        return st.connect(path)
+
+    w = SampleWriter(db, flush_interval=0.1, connect=connect)
+    try:
+        for i in range(10):
+            w.submit(run_id, rows(25 * i, 25))
+        w.event("run_paused", run_id=run_id, detail={"reason": "socket"})
+        assert wait_for(lambda: w.status()["error"] is not None)
+        s = w.status()
+        assert "readonly" in s["error"] and s["pending_rows"] == 250 and s["dropped_rows"] == 0
+        assert s["pending_events"] == 1
+        state["ro"] = False  # the experimenter fixes the file
+        assert wait_for(lambda: w.status()["error"] is None and w.status()["pending_rows"] == 0)
+        assert w.flush()
+    finally:
+        w.close()
+    store = st.open_store(db)
+    ks = st.get_samples(store=store, run_id=run_id)[:, 0].astype(int)
+    kinds = [e["kind"] for e in st.list_events(store=store)]
+    store.close()
+    assert list(ks) == list(range(250))
+    assert "run_paused" in kinds and "samples_dropped" not in kinds
+
+
+def test_full_disk_keeps_rows_up_to_the_bound_and_reports_the_rest(run_db):
+    db, run_id = run_db
+    holder = {}
+
+    def connect(path):
+        c = st.connect(path)
+        holder["conn"] = c
+        if holder.get("full", True):
+            pages = c.execute("PRAGMA page_count").fetchone()[0]
+            c.execute(f"PRAGMA max_page_count = {pages}")  # the disk is full
+        return c
+
+    w = SampleWriter(db, flush_interval=0.1, connect=connect, max_buffer_rows=1000)
+    try:
+        for i in range(60):  # 1,500 rows against a bound of 1,000
+            w.submit(run_id, rows(25 * i, 25))
+        assert wait_for(lambda: w.status()["error"] is not None and
+                        w.status()["pending_rows"] <= 1000 and w.status()["dropped_rows"] > 0)
+        s = w.status()
+        assert "full" in s["error"], s
+        assert s["pending_rows"] == 1000 and s["dropped_rows"] == 500
+        holder["full"] = False  # space again: the writer reopens and flushes
+        assert wait_for(lambda: w.status()["error"] is None and w.status()["pending_rows"] == 0)
+        assert w.flush()
+        assert w.status()["committed_rows"] == 1000
+    finally:
+        w.close()
+    store = st.open_store(db)
+    ks = st.get_samples(store=store, run_id=run_id)[:, 0].astype(int)
+    dropped = [e for e in st.list_events(store=store) if e["kind"] == "samples_dropped"]
+    store.close()
+    assert list(ks) == list(range(1000))  # the oldest rows kept, the newest counted as lost
+    assert len(dropped) == 1
+    import json
+    d = json.loads(dropped[0]["detail_json"])
+    assert d["rows"] == 500 and d["bound_rows"] == 1000 and "full" in d["error"]
+    assert dropped[0]["run_id"] == run_id
