@@ -228,6 +228,9 @@ def test_generated_raw_frames(hostile):
 def test_binary_and_huge_frames(hostile):
     def errors(out):
         return [m["message"] for m in out or [] if m["type"] == "error"]
+    if hostile.ws is not None:  # a fresh socket: its count of invalid messages starts at 0
+        hostile.run(hostile.ws.close())
+        hostile.ws = None
     out = hostile.run(hostile.exchange(b"\x00\x01binary"))  # a binary frame
     assert errors(out) == ["rejected: binary frame"], out
     out = hostile.run(hostile.exchange('{"type": "ping", "pad": "' + "x" * 10_000 + '"}'))
@@ -270,7 +273,7 @@ def test_bad_tokens_on_the_subject_socket(env):
         except websockets.InvalidStatus as exc:  # refused before the upgrade
             code = exc.response.status_code
         count("websocket bad tokens")
-        assert code in (4404, 403, 404), (tok, code)
+        assert code == 403, (tok, code)  # closed before the upgrade: an HTTP 403
 
 
 # -- HTTP bodies ----------------------------------------------------------------------

@@ -105,3 +105,23 @@ def test_real_time_and_headless_give_identical_samples():
     keep = [i for i, n in enumerate(COLUMNS) if n != "lateness"]
     np.testing.assert_array_equal(live[:, keep], headless[:, keep])
     assert live[:, COLUMNS.index("lateness")].max() > 0  # lateness was really recorded
+
+
+def test_tick_stats_histogram_and_percentiles():
+    from app.scheduler import TickInfo, TickStats
+    s = TickStats()
+    lates = [0.00005] * 90 + [0.00215] * 9 + [0.250]  # 90 at 0.05 ms, 9 at 2.15 ms, a stall
+    for k, late in enumerate(lates):
+        s.record(TickInfo(k, 0.0, late, late > 0.04, 3 if late > 0.12 else 0))
+    snap = s.snapshot()
+    assert (snap["ticks"], snap["missed"], snap["skipped"]) == (100, 1, 3)
+    assert snap["max_lateness_s"] == 0.250
+    h = snap["hist"]
+    assert TickStats.percentile(h, 0.50) == pytest.approx(0.0001)   # upper edge of bin 0
+    assert TickStats.percentile(h, 0.99) == pytest.approx(0.0022)   # bin 21
+    assert TickStats.percentile(h, 1.00) == pytest.approx(0.1001)   # the overflow bin
+    # a window is the difference of two snapshots
+    s.record(TickInfo(100, 0.0, 0.03015, False, 0))
+    later = s.snapshot()["hist"]
+    diff = {k: v - h.get(k, 0) for k, v in later.items() if v - h.get(k, 0)}
+    assert diff == {301: 1}
