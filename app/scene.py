@@ -92,13 +92,10 @@ class SceneView:
             return
         self._top_down = value
         c = self.client.camera
-        with self.client.atomic():  # in the tractor's frame: set once per view, not per tick
-            if value:
-                c.position, c.look_at, c.up_direction = (4.0, -1.3, 60.0), (4.0, -1.3, 0.0), \
-                    (1.0, 0.0, 0.0)
-            else:
-                c.position, c.look_at, c.up_direction = (-9.0, 0.0, 6.0), (6.0, -1.5, 0.0), \
-                    (0.0, 0.0, 1.0)
+        pose = ((4.0, -1.3, 60.0), (4.0, -1.3, 0.0), (1.0, 0.0, 0.0)) if value else \
+            ((-9.0, 0.0, 6.0), (6.0, -1.5, 0.0), (0.0, 0.0, 1.0))
+        with self.client.atomic():  # in the tractor's frame: once per view, not per tick
+            c.position, c.look_at, c.up_direction = pose
 
     def update(self, k: int, x) -> None:
         """Move everything to sample k with state x (one atomic update, then flush)."""

@@ -58,6 +58,9 @@ def test_pause_resume_abort_restart(srv):
         async with websockets.connect(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
             await ws.send(json.dumps({"type": "start"}))
             await states(ws, lambda m: m.get("phase") == "running" and m["t"] > 0.5)
+            live = api(srv, f"/api/x/subjects/{sid}/live")  # the dashboard's live plot
+            assert live["active"] and live["phase"] == "running" and len(live["t"]) >= 10
+            assert live["t"] == sorted(live["t"]) and len(live["d_m"]) == len(live["t"])
             api(srv, f"/api/x/subjects/{sid}/pause", {"reason": "subject asked a question"})
             s = await states(ws, lambda m: m.get("phase") == "paused")
             assert s[-1]["paused_for"] == ["experimenter"]
