@@ -1,9 +1,11 @@
 """A real `lisc serve` in a subprocess, on free ports, with a short study."""
+import json
 import os
 import socket
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -21,6 +23,38 @@ seed = 3
 familiarisation_s = 4.0
 run_s = 4.0
 """
+
+
+def http(url, *, method="GET", data: bytes | None = None, token: str | None = None):
+    """``(status, body)`` of one request; HTTP errors are returned, not raised."""
+    headers = {"Content-Type": "application/json"}
+    if token:
+        headers["Authorization"] = f"Bearer {token}"
+    req = urllib.request.Request(url, method=method, data=data, headers=headers)
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, r.read()
+    except urllib.error.HTTPError as exc:
+        return exc.code, exc.read()
+
+
+def api(url, path, body=None, token=TOKEN):
+    """JSON in and out; raises on an HTTP error (for steps that must work)."""
+    req = urllib.request.Request(url + path, method="POST" if body is not None else "GET",
+                                 data=None if body is None else json.dumps(body).encode(),
+                                 headers={"Authorization": f"Bearer {token}",
+                                          "Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=10) as r:
+        return json.loads(r.read())
+
+
+def new_subject(url, code):
+    """A subject added by the experimenter who has consented and read the instructions."""
+    s = api(url, "/api/x/studies/1/subjects", {"code": code})
+    tok = s["link"].split("/")[-1]
+    for step in ("consent", "instructions"):
+        api(url, f"/api/s/{tok}/{step}", {}, token="")
+    return s["id"], tok
 
 
 def free_port():

@@ -7,33 +7,15 @@ import json
 import os
 import signal
 import time
-import urllib.request
 from pathlib import Path
 
 import websockets
 
 from study import store as st
 
-from .conftest import TOKEN, Server
+from .conftest import Server, api, new_subject
 
 DT = 0.04
-
-
-def api(url, path, body=None, token=TOKEN):
-    req = urllib.request.Request(url + path, method="POST" if body is not None else "GET",
-                                 data=None if body is None else json.dumps(body).encode(),
-                                 headers={"Authorization": f"Bearer {token}",
-                                          "Content-Type": "application/json"})
-    with urllib.request.urlopen(req, timeout=10) as r:
-        return json.loads(r.read())
-
-
-def new_subject(url, code):
-    s = api(url, "/api/x/studies/1/subjects", {"code": code})
-    tok = s["link"].split("/")[-1]
-    for step in ("consent", "instructions"):
-        api(url, f"/api/s/{tok}/{step}", {}, token="")
-    return s["id"], tok
 
 
 async def _drive_until_kill(srv: Server, tok: str, kill_at_s: float) -> dict:

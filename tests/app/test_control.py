@@ -4,14 +4,13 @@ import asyncio
 import urllib.error
 import json
 import time
-import urllib.request
 
 import pytest
 import websockets
 
 from study import store as st
 
-from .conftest import TOKEN, Server
+from .conftest import Server, api, new_subject
 
 
 @pytest.fixture(scope="module")
@@ -20,23 +19,6 @@ def srv(tmp_path_factory):
                study_text="familiarisation_s = 20.0\nrun_s = 20.0\n")
     yield s
     s.stop()
-
-
-def api(srv, path, body=None, token=TOKEN):
-    req = urllib.request.Request(srv.url + path, method="POST" if body is not None else "GET",
-                                 data=None if body is None else json.dumps(body).encode(),
-                                 headers={"Authorization": f"Bearer {token}",
-                                          "Content-Type": "application/json"})
-    with urllib.request.urlopen(req, timeout=10) as r:
-        return json.loads(r.read())
-
-
-def new_subject(srv, code):
-    s = api(srv, "/api/x/studies/1/subjects", {"code": code})
-    tok = s["link"].split("/")[-1]
-    for step in ("consent", "instructions"):
-        api(srv, f"/api/s/{tok}/{step}", {}, token="")
-    return s["id"], tok
 
 
 async def states(ws, until, timeout=15.0):
@@ -52,28 +34,28 @@ async def states(ws, until, timeout=15.0):
 
 
 def test_pause_resume_abort_restart(srv):
-    sid, tok = new_subject(srv, "C1")
+    sid, tok = new_subject(srv.url, "C1")
 
     async def go():
         async with websockets.connect(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
             await ws.send(json.dumps({"type": "start"}))
             await states(ws, lambda m: m.get("phase") == "running" and m["t"] > 0.5)
-            live = api(srv, f"/api/x/subjects/{sid}/live")  # the dashboard's live plot
+            live = api(srv.url, f"/api/x/subjects/{sid}/live")  # the dashboard's live plot
             assert live["active"] and live["phase"] == "running" and len(live["t"]) >= 10
             assert live["t"] == sorted(live["t"]) and len(live["d_m"]) == len(live["t"])
-            api(srv, f"/api/x/subjects/{sid}/pause", {"reason": "subject asked a question"})
+            api(srv.url, f"/api/x/subjects/{sid}/pause", {"reason": "subject asked a question"})
             s = await states(ws, lambda m: m.get("phase") == "paused")
             assert s[-1]["paused_for"] == ["experimenter"]
             t_paused = s[-1]["t"]
             await asyncio.sleep(1.0)
-            api(srv, f"/api/x/subjects/{sid}/resume", {})
+            api(srv.url, f"/api/x/subjects/{sid}/resume", {})
             s = await states(ws, lambda m: m.get("phase") == "running" and m["t"] > t_paused)
             assert s[-1]["t"] < t_paused + 0.6  # the clock stood still while paused
-            api(srv, f"/api/x/subjects/{sid}/abort", {"reason": "wrong device"})
+            api(srv.url, f"/api/x/subjects/{sid}/abort", {"reason": "wrong device"})
             await states(ws, lambda m: m["type"] == "step_changed")
             await ws.send(json.dumps({"type": "start"}))
             await states(ws, lambda m: m.get("phase") == "running")
-            api(srv, f"/api/x/subjects/{sid}/restart", {"reason": "sneezed"})
+            api(srv.url, f"/api/x/subjects/{sid}/restart", {"reason": "sneezed"})
             await states(ws, lambda m: m["type"] == "step_changed")
     asyncio.run(go())
     store = st.open_store(str(srv.db))
@@ -89,7 +71,7 @@ def test_pause_resume_abort_restart(srv):
 
 
 def test_socket_drop_pauses_and_resumes(srv):
-    sid, tok = new_subject(srv, "C2")
+    sid, tok = new_subject(srv.url, "C2")
     url = f"ws://127.0.0.1:{srv.port}/ws/s/{tok}"
 
     async def go():
@@ -118,7 +100,7 @@ def test_socket_drop_pauses_and_resumes(srv):
 
 
 def test_invalid_messages_are_rejected_and_the_loop_keeps_ticking(srv):
-    sid, tok = new_subject(srv, "C3")
+    sid, tok = new_subject(srv.url, "C3")
     bad = ['{"type": "input", "axes": [NaN, 0]}', '{"type": "input", "axes": [5, 0]}',
            '{"type": "input", "axes": "left"}', '{"type": "teleport"}', 'not json',
            '{"type": "input", "axes": [0.1, 0.2], "extra": 1}', "x" * 10000]
@@ -141,7 +123,7 @@ def test_invalid_messages_are_rejected_and_the_loop_keeps_ticking(srv):
             assert errors == len(bad) + 1
             assert last_t > 1.5  # still ticking
     asyncio.run(go())
-    health = api(srv, "/api/x/health")
+    health = api(srv.url, "/api/x/health")
     assert health["rejected_messages"] >= len(bad) + 1
     store = st.open_store(str(srv.db))
     run = st.list_runs(store=store, subject_id=sid)[0]
@@ -155,7 +137,7 @@ def test_invalid_messages_are_rejected_and_the_loop_keeps_ticking(srv):
 def test_replay_needs_the_viewer(srv):
     code = None
     try:
-        api(srv, "/api/x/runs/1/replay", {})
+        api(srv.url, "/api/x/runs/1/replay", {})
     except urllib.error.HTTPError as e:
         code = e.code
     assert code == 409

@@ -11,8 +11,8 @@ import websockets
 
 from study import store as st
 
-from .conftest import TOKEN, Server
-from .faults import api, kill_cycle, new_subject
+from .conftest import TOKEN, Server, api, new_subject
+from .faults import kill_cycle
 
 
 @pytest.mark.parametrize("kill_at_s", [0.9, 3.3])

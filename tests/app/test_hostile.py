@@ -8,8 +8,6 @@ import json
 import math
 import threading
 import time
-import urllib.error
-import urllib.request
 
 import pytest
 import websockets
@@ -18,8 +16,7 @@ from hypothesis import strategies as hs
 
 from study import store as st
 
-from .conftest import TOKEN, Server
-from .faults import api, new_subject
+from .conftest import TOKEN, Server, api, http, new_subject
 
 CASES: dict = {}
 FUZZ = settings(max_examples=300, deadline=None, derandomize=True,
@@ -279,23 +276,11 @@ def test_bad_tokens_on_the_subject_socket(env):
 # -- HTTP bodies ----------------------------------------------------------------------
 
 def post(url, path, raw: bytes, token=TOKEN):
-    req = urllib.request.Request(url + path, method="POST", data=raw,
-                                 headers={"Authorization": f"Bearer {token}",
-                                          "Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(req, timeout=10) as r:
-            return r.status, r.read()
-    except urllib.error.HTTPError as exc:
-        return exc.code, exc.read()
+    return http(url + path, method="POST", data=raw, token=token)
 
 
 def get(url, path, token=TOKEN):
-    req = urllib.request.Request(url + path, headers={"Authorization": f"Bearer {token}"})
-    try:
-        with urllib.request.urlopen(req, timeout=10) as r:
-            return r.status, r.read()
-    except urllib.error.HTTPError as exc:
-        return exc.code, exc.read()
+    return http(url + path, token=token)
 
 
 def _body(status, raw):

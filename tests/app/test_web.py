@@ -3,8 +3,6 @@ session driven by held keys, the blinding scan, authentication and the run page'
 import json
 import re
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +11,7 @@ import pytest
 from controllers.loop import COLUMNS
 from study import store as st
 
-from .conftest import TOKEN
+from .conftest import TOKEN, http
 
 FORBIDDEN_CODES = re.compile(r"(?<![A-Za-z0-9_])(NC|FISC|LISC|FI|LI)(?![A-Za-z0-9_])")
 FORBIDDEN_PHRASES = re.compile(r"non-cooperative|full information|limited information", re.I)
@@ -202,15 +200,8 @@ def test_report_downloads_from_dashboard(session, server):
 
 
 def _get(url, token=None, method="GET", body=None):
-    req = urllib.request.Request(url, method=method, data=None if body is None else
-                                 json.dumps(body).encode(),
-                                 headers={"Content-Type": "application/json",
-                                          **({"Authorization": f"Bearer {token}"} if token else {})})
-    try:
-        with urllib.request.urlopen(req, timeout=10) as r:
-            return r.status, r.read()
-    except urllib.error.HTTPError as e:
-        return e.code, e.read()
+    return http(url, method=method, token=token,
+                data=None if body is None else json.dumps(body).encode())
 
 
 def test_subject_link_reads_only_its_own_session(server, session):
