@@ -118,8 +118,8 @@ def create_app(settings: Settings = Settings()) -> FastAPI:
         sessions = request.app.state.lisc.sessions
         return {**sessions.stats.snapshot(), "gc_count": sessions.gc.count,
                 "gc_total_s": sessions.gc.total_s, "gc_max_s": sessions.gc.max_s,
-                "gc_tracked": len(gc.get_objects()), "gc_max_by_gen_s": sessions.gc.max_by_gen,
-                "gc_count_by_gen": sessions.gc.count_by_gen, "gc_frozen": gc.get_freeze_count()}
+                "gc_max_by_gen_s": sessions.gc.max_by_gen,
+                "gc_count_by_gen": sessions.gc.count_by_gen}
 
     app.include_router(viewer.router)
     app.include_router(subject.router)

@@ -193,7 +193,6 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10) ->
                                 mode.startswith("bare")),
         "errors": sorted({e for r in results for e in r["errors"]})[:5],
         "gc_max_ms": 1e3 * s1.get("gc_max_s", 0.0),
-        "gc_tracked": s1.get("gc_tracked"),
         "gc_max_by_gen_ms": [round(1e3 * v, 1) for v in s1.get("gc_max_by_gen_s", [])],
         "gc_count_by_gen": s1.get("gc_count_by_gen"),
         "gc_ms_per_s": 1e3 * (s1.get("gc_total_s", 0.0) - s0.get("gc_total_s", 0.0)) / window,
