@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import gc
 import math
 import time
 
@@ -177,7 +178,6 @@ class GcWatch:
     """Time spent in the garbage collector (its pauses stop every loop of the process)."""
 
     def __init__(self):
-        import gc
         self.count = 0
         self.total_s = 0.0
         self.max_s = 0.0
@@ -203,6 +203,5 @@ class GcWatch:
         self.max_by_gen, self.count_by_gen = [0.0, 0.0, 0.0], [0, 0, 0]
 
     def close(self) -> None:
-        import gc
         if self._cb in gc.callbacks:
             gc.callbacks.remove(self._cb)

@@ -201,7 +201,7 @@ class LiveRun:
         self.phase = "finished"
         await self.m.finish(self, "complete")
 
-    def tick(self, deadline: float, group_missed: bool, skipped: int) -> TickInfo:
+    def tick(self, deadline: float, group_missed: bool, skipped: int) -> None:
         """One 25 Hz tick of this run (called by its tick group): read the held input, step
         the loop, hand the row to the writer. Sending and the view come after the whole
         group has ticked (:meth:`publish`), so they never delay another run's tick."""
@@ -218,7 +218,6 @@ class LiveRun:
         self.m.stats.record(info)
         if self.loop.done:
             self._interrupt.set()
-        return info
 
     def publish(self) -> dict | None:
         """After a tick: move this subject's view; every n ticks, return their state."""
@@ -264,7 +263,7 @@ class TickGroups:
         self._wake[g].set()
 
     def remove(self, lr: LiveRun) -> None:
-        g = getattr(lr, "group", None)
+        g = lr.group
         if g is not None:
             self.members[g].pop(id(lr), None)
             lr.group = None
@@ -349,12 +348,13 @@ class SessionManager:
             ch.send(msg)
 
     def recent(self, subject_id: int, n: int):
-        """The last ``n`` sample rows of the subject's newest run (an (m, ncols) view)."""
+        """The last ``n`` sample rows of the subject's newest run (an (m, ncols) view), or
+        None before their first run."""
         lr = self.last.get(subject_id)
         if lr is None:
-            return None, None
+            return None
         k = lr.loop.k
-        return lr, lr.loop.samples[max(0, k - n): k]
+        return lr.loop.samples[max(0, k - n): k]
 
     def start(self, subject: dict, run: dict, step, study) -> LiveRun:
         old = self.runs.get(subject["id"])

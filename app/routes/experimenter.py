@@ -133,7 +133,7 @@ def runs(study_id: RowId, _: ExperimenterDep, store: StoreDep):
 @router.get("/api/x/subjects/{subject_id}/live")
 def live(subject_id: RowId, request: Request, _: ExperimenterDep):
     state = get_state(request)
-    _, rows = state.sessions.recent(subject_id, 25 * 20)
+    rows = state.sessions.recent(subject_id, 25 * 20)
     from controllers.loop import COLUMNS
     cols = {c: ([] if rows is None else rows[:, i].tolist()) for i, c in enumerate(COLUMNS)
             if c in ("t", "d_m", "u_a", "uh_a", "uh_alpha", "axis_0", "axis_1")}
