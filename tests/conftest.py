@@ -18,3 +18,27 @@ def paper_design():
     """The full design pipeline at the paper set (computed once per session)."""
     from controllers import run_design
     return run_design()
+
+
+def _work_tree_status():
+    """``git status --porcelain`` of the checkout, or None outside one."""
+    import subprocess
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    try:
+        r = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"], cwd=root,
+                           capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return set(r.stdout.splitlines()) if r.returncode == 0 else None
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _leaves_the_work_tree_as_it_was():
+    """A test that writes into the work tree (a database named ``-q`` once went into the
+    repository this way) fails the session: tests write under ``tmp_path`` only."""
+    before = _work_tree_status()
+    yield
+    after = _work_tree_status()
+    if before is not None and after is not None and after - before:
+        pytest.fail(f"the tests left files in the work tree: {sorted(after - before)}")
