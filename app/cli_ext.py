@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -298,6 +299,15 @@ def cmd_serve(args) -> int:
             load_config(args.study)
         except ConfigError as exc:
             raise _cli_error(f"--study: {exc}") from None
+    from study.store import DatabaseInUse, lock_database
+    try:
+        # Held until the process ends (the kernel drops it on kill -9): a second server on
+        # the same database would mark this one's live runs interrupted under it.
+        db_lock = lock_database(args.db)
+    except DatabaseInUse as exc:
+        raise _cli_error(str(exc)) from None
+    except OSError as exc:
+        raise _cli_error(f"--db: cannot use {args.db}: {exc.strerror}") from None
     settings = Settings(host=args.host, port=args.port, db=args.db, study=args.study,
                         viewer=not args.no_viewer, viewer_port=args.viewer_port,
                         countdown_s=args.countdown, state_every=args.state_every)
@@ -309,8 +319,14 @@ def cmd_serve(args) -> int:
     print(f"lisc: dashboard http://{shown}:{args.port}/login?token={token}", flush=True)
     print(f"lisc: database {args.db} (token in {Path(args.db).with_name('lisc-token.txt')} "
           f"unless LISC_TOKEN is set)", flush=True)
+    # uvicorn re-raises a captured SIGTERM after its graceful shutdown, with the handler
+    # found at start: make that one a no-op, so a stop that was asked for and done exits 0.
+    signal.signal(signal.SIGTERM, lambda *_: None)
+    # A SIGTERM waits at most 0.5 s for open connections before the app's own bounded
+    # shutdown (the viewer's and subjects' sockets would otherwise hold it for seconds).
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="warning",
-                ws_max_size=65536, ws_per_message_deflate=False)
+                ws_max_size=65536, ws_per_message_deflate=False, timeout_graceful_shutdown=0.5)
+    db_lock.release()
     return 0
 
 

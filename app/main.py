@@ -6,7 +6,9 @@ import asyncio
 import contextlib
 import dataclasses
 import gc
+import sqlite3
 import sys
+import threading
 from pathlib import Path
 
 from fastapi import FastAPI, Request
@@ -59,13 +61,14 @@ def create_app(settings: Settings = Settings()) -> FastAPI:
             cfg = load_config(settings.study) if settings.study else StudyConfig()
             create_study(store=store, config=cfg,
                          config_toml=Path(settings.study).read_text() if settings.study else None)
-        writer = SampleWriter(settings.db)
+        writer = SampleWriter(settings.db, store=store)
         hub = None
         if settings.viewer:
             from .scene import ViewerHub
             hub = ViewerHub(settings.host, settings.viewer_port)
         sessions = SessionManager(store, writer, settings, hub)
         sessions.bind(asyncio.get_running_loop())
+        writer.on_fatal = lambda msg: sessions.call_soon(sessions.database_lost, msg)
         app.state.lisc = AppState(settings=settings, store=store, writer=writer,
                                   sessions=sessions, viewer=hub,
                                   token=experimenter_token(settings), limiter=AuthLimiter(),
@@ -82,11 +85,15 @@ def create_app(settings: Settings = Settings()) -> FastAPI:
         try:
             yield
         finally:
-            await sessions.shutdown()
-            writer.close()
+            # Bounded whatever the database or the viewer's clients do: a SIGTERM ends the
+            # process in well under 2 s (runs: 0.6 s, writer: 0.6 s, viewer: 0.3 s).
+            await sessions.shutdown(timeout=0.6)
+            await asyncio.to_thread(writer.close, 0.6)
             if hub is not None:
-                hub.stop()
-            store.close()
+                t = threading.Thread(target=hub.stop, name="lisc-viewer-stop", daemon=True)
+                t.start()
+                await asyncio.to_thread(t.join, 0.3)
+            store.close(timeout=0.2)
 
     app = FastAPI(title="lisc", lifespan=lifespan)
 
@@ -97,6 +104,13 @@ def create_app(settings: Settings = Settings()) -> FastAPI:
         errors = [{"loc": [str(p) for p in e.get("loc", ())], "msg": str(e.get("msg", "")),
                    "type": str(e.get("type", ""))} for e in exc.errors()]
         return JSONResponse({"detail": errors}, status_code=422)
+
+    @app.exception_handler(sqlite3.Error)
+    async def _db_busy(request: Request, exc: sqlite3.Error):
+        # Locked by another program for longer than the busy timeout, read-only, full: the
+        # request can be repeated; nothing of it was half-written (each is one transaction).
+        return JSONResponse({"detail": f"the database cannot be used right now ({exc}); "
+                                       "try again in a moment"}, status_code=503)
 
     @app.exception_handler(st.StoreError)
     async def _store_error(request: Request, exc: st.StoreError):

@@ -6,9 +6,18 @@ runs and hands the row to the sample writer (never waits on the database); after
 has ticked, it updates that subject's viser scene and queues a state message for their
 socket (a slow socket drops old state messages instead of slowing the loop).
 
-A run pauses when the subject's socket or their viewer drops, or when the experimenter
-pauses it; it resumes after a countdown once every reason has cleared. Pauses are recorded
-in the audit log and as the ``paused`` flag on the first sample after each resume.
+A run pauses when the subject's socket or their viewer drops, when no input message has
+arrived for the study's ``input_timeout_s`` (a frozen page, a sleeping laptop, a network
+stall without FIN or RST), when the database is lost, or when the experimenter pauses it; it
+resumes after a countdown once every reason has cleared. Pauses are recorded in the audit
+log and as the ``paused`` flag on the first sample after each resume.
+
+The end of a run has one owner: the tick that fills the last sample takes the run out of
+its tick group at once (nothing ticks a finished run), and :meth:`SessionManager.finish`
+records it. A run that has all its samples is recorded ``complete`` whatever asked to end
+it (an abort, a crash report or the shutdown racing the last tick), or ``invalid`` when more
+than ``max_stale_fraction`` of its samples had stale input; every run row records its
+stale samples, time paused, missed ticks and dropped (out-of-order) input messages.
 """
 from __future__ import annotations
 
@@ -16,6 +25,7 @@ import asyncio
 import json
 import math
 import sqlite3
+import threading
 import time
 
 import orjson
@@ -89,6 +99,14 @@ class LiveRun:
         self.held = HeldInput()
         self._seq_in = None            # the newest input's sequence number (optional)
         self.ack = None                # the one applied in the last tick
+        self.input_timeout = cfg.input_timeout_s
+        self.max_stale_fraction = cfg.max_stale_fraction
+        self._last_input = -math.inf   # perf_counter of the newest input message
+        self._running_since = -math.inf
+        self._paused_at: float | None = None
+        self.paused_s = 0.0
+        self.missed_ticks = 0
+        self.dropped_inputs = 0
         self.phase = "waiting"
         self.countdown = 0
         self.pause_reasons: set = set()
@@ -133,12 +151,14 @@ class LiveRun:
                 "x": [round(float(v), 4) for v in self.loop.x]}
 
     def set_pause(self, reason: str) -> None:
-        if self.phase in ("finished", "ended"):
+        if self.phase in ("finished", "ended") or self.loop.done:
             return
         if not self.pause_reasons:
             # Leaves its tick group at once; after the countdown it rejoins at the group's
             # next deadline, so the pause is not counted as missed ticks.
             self._resume.clear()
+            if self._paused_at is None:
+                self._paused_at = time.perf_counter()
             self.m.writer.event("run_paused", subject_id=self.subject_id, run_id=self.run["id"],
                                 detail={"reason": reason, "k": self.loop.k})
         self.pause_reasons.add(reason)
@@ -157,8 +177,30 @@ class LiveRun:
             self._resume.set()
 
     def feed(self, axes, seq=None) -> None:
-        self.held.set(axes, time.perf_counter())
+        """A new input message. A ``seq`` not above the last one (a reordered or repeated
+        message) is dropped and counted, never applied."""
+        if seq is not None and self._seq_in is not None and seq <= self._seq_in:
+            self.dropped_inputs += 1
+            return
+        now = time.perf_counter()
+        self.held.set(axes, now)
+        self._last_input = now
         self._seq_in = seq
+        if "input" in self.pause_reasons:
+            self.clear_pause("input")
+
+    def new_connection(self) -> None:
+        """The subject's socket was (re)opened: its sequence numbers start afresh."""
+        self._seq_in = None
+
+    def quality(self) -> dict:
+        """The run's data-quality figures (the run row's :data:`study.store.RUN_QUALITY`)."""
+        paused = self.paused_s
+        if self._paused_at is not None:
+            paused += time.perf_counter() - self._paused_at
+        return {"stale_samples": int(self.loop.column("stale").sum()),
+                "paused_s": round(paused, 3), "missed_ticks": self.missed_ticks,
+                "dropped_inputs": self.dropped_inputs}
 
     async def _countdown(self) -> None:
         n = self.m.settings.countdown_s
@@ -191,6 +233,11 @@ class LiveRun:
             self.phase = "running"
             self._flag_pause = not first
             first = False
+            now = time.perf_counter()
+            self._running_since = now   # the page has input_timeout_s from now to send
+            if self._paused_at is not None:
+                self.paused_s += now - self._paused_at
+                self._paused_at = None
             self.m.push(self.subject_id, self.public_state())
             self._interrupt.clear()
             self.m.ticker.add(self)
@@ -201,14 +248,22 @@ class LiveRun:
         self.phase = "finished"
         await self.m.finish(self, "complete")
 
-    def tick(self, deadline: float, group_missed: bool, skipped: int) -> None:
+    def tick(self, deadline: float, group_missed: bool, skipped: int) -> bool:
         """One 25 Hz tick of this run (called by its tick group): read the held input, step
-        the loop, hand the row to the writer. Sending and the view come after the whole
+        the loop, hand the row to the writer; False if the run did not tick (it is over, or
+        its input fell silent and it paused). Sending and the view come after the whole
         group has ticked (:meth:`publish`), so they never delay another run's tick."""
+        if self.loop.done:
+            return False
         now = time.perf_counter()
+        if now - max(self._last_input, self._running_since) > self.input_timeout:
+            self.set_pause("input")
+            return False
         late = now - deadline
         info = TickInfo(self.loop.k, deadline, max(late, 0.0),
                         group_missed or late > self.loop.dt, skipped)
+        if info.missed:
+            self.missed_ticks += 1
         axes, stale = self.held.read(now)
         self.ack = self._seq_in
         k, samples = self.loop.k, self.loop.samples
@@ -217,7 +272,12 @@ class LiveRun:
         self.m.writer.submit(self.run["id"], samples[k: k + 1], copy=False)
         self.m.stats.record(info)
         if self.loop.done:
+            # This tick filled the last sample: the run leaves its group now, so no catch-up
+            # tick of the same group can reach it; its task records the end.
+            self.m.ticker.remove(self)
+            self.phase = "finished"
             self._interrupt.set()
+        return True
 
     def publish(self) -> dict | None:
         """After a tick: move this subject's view; every n ticks, return their state."""
@@ -289,8 +349,8 @@ class TickGroups:
                 if lr.pause_reasons or lr.ended or lr.group != g:
                     continue
                 try:
-                    lr.tick(info.deadline, info.missed, info.skipped)
-                    ticked.append(lr)
+                    if lr.tick(info.deadline, info.missed, info.skipped):
+                        ticked.append(lr)
                 except Exception as exc:  # one run's failure must not stop the others
                     self.remove(lr)
                     self.m.run_failed(lr, exc)
@@ -330,6 +390,7 @@ class SessionManager:
         self.stats = TickStats()
         self.gc = GcWatch()
         self.ticker = TickGroups(self)
+        self.db_lost: str | None = None   # set when the database file is lost
         # subject -> their newest run, kept after it ends for the dashboard plot. Its samples
         # are the loop's own preallocated array: no per-tick copies, nothing for the GC.
         self.last: dict[int, LiveRun] = {}
@@ -366,6 +427,8 @@ class SessionManager:
         self.last[subject["id"]] = lr
         if subject["id"] not in self.channels:
             lr.set_pause("socket")
+        if self.db_lost:
+            lr.set_pause("database")
         lr.task = asyncio.get_running_loop().create_task(lr.main())
         lr.task.add_done_callback(self._task_done)
         return lr
@@ -394,23 +457,86 @@ class SessionManager:
         if self.viewer is not None and lr.viewer_key:
             self.viewer.drop_key(lr.viewer_key)
 
-    async def finish(self, lr: LiveRun, status: str, reason: str | None = None) -> None:
-        """End a run: flush its samples (in a thread: the loop must not wait on SQLite)."""
+    async def _in_thread(self, fn, timeout: float | None):
+        """``fn()`` off the loop. With a timeout, in a daemon thread: a shutdown must not
+        wait at interpreter exit for a thread stuck on a locked database."""
+        if timeout is None:
+            return await asyncio.to_thread(fn)
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+
+        def done(res, exc):
+            if not fut.done():
+                fut.set_exception(exc) if exc is not None else fut.set_result(res)
+
+        def work():
+            try:
+                res, exc = fn(), None
+            except BaseException as e:  # handed to the awaiting task
+                res, exc = None, e
+            try:
+                loop.call_soon_threadsafe(done, res, exc)
+            except RuntimeError:        # the loop is gone: nobody waits any more
+                pass
+        threading.Thread(target=work, name="lisc-finish", daemon=True).start()
+        return await asyncio.wait_for(fut, max(0.0, timeout))
+
+    async def finish(self, lr: LiveRun, status: str, reason: str | None = None, *,
+                     deadline: float | None = None) -> None:
+        """End a run: flush its samples, then record its end (both off the loop).
+
+        A run with all its samples is ``complete`` whatever asked to end it, or ``invalid``
+        (a trial run with too much stale input). With a ``deadline`` (the shutdown's, on the
+        loop's clock) each step waits only until then; a run whose end could not be recorded
+        in time stays 'running' with its samples, and the next start marks it interrupted.
+        """
         if lr.ended:
             return
+        if lr.loop.done and status in ("interrupted", "aborted", "restarted"):
+            status, reason = "complete", None
+        quality = lr.quality()
+        n = lr.loop.k
+        if status == "complete" and lr.step.kind == "run" and n and \
+                quality["stale_samples"] > lr.max_stale_fraction * n:
+            status = "invalid"
+            reason = (f"stale input in {quality['stale_samples']} of {n} samples "
+                      f"({quality['stale_samples'] / n:.1%}, limit "
+                      f"{lr.max_stale_fraction:.1%}): the run is repeated")
         lr.ended = status
+        self.ticker.remove(lr)
         lr.phase = "ended" if status != "complete" else "finished"
-        await asyncio.get_running_loop().run_in_executor(None, self.writer.flush, 10.0)
+        loop = asyncio.get_running_loop()
+
+        def left():
+            return None if deadline is None else deadline - loop.time()
+        try:
+            flushed = await self._in_thread(
+                lambda: self.writer.flush(10.0 if deadline is None else max(0.0, left())),
+                None if deadline is None else left())
+        except asyncio.TimeoutError:
+            flushed = False
         if status == "complete":
             def record():
                 lr.study.protocol.complete_run(lr.run["id"], rmse=lr.loop.rmse(),
-                                               n_samples=lr.loop.k)
-        elif status in ("aborted", "interrupted"):
+                                               n_samples=n, quality=quality)
+        elif status in ("aborted", "interrupted", "invalid"):
+            rmse = lr.loop.rmse() if status == "invalid" else None
+
             def record():
-                st.finish_run(store=self.store, run_id=lr.run["id"], status=status,
-                              n_samples=lr.loop.k, reason=reason)
+                st.finish_run(store=self.store, run_id=lr.run["id"], status=status, rmse=rmse,
+                              n_samples=n, reason=reason, quality=quality)
         else:
             record = None
+        if deadline is not None:
+            # Shutting down: one bounded attempt, and only once the samples are in (the
+            # run's status and its samples must agree; the startup recovery counts them).
+            if record is not None and flushed:
+                try:
+                    await self._in_thread(record, left())
+                except (asyncio.TimeoutError, sqlite3.Error) as exc:
+                    print(f"lisc: run {lr.run['id']} left 'running' for the next start to "
+                          f"mark interrupted ({exc!r})", flush=True)
+            return
         # The database may be locked, read-only or full: keep the run (and the subject's
         # place) until its end is recorded; the dashboard shows the writer's error meanwhile.
         while record is not None:
@@ -422,7 +548,8 @@ class SessionManager:
                                           "Saving the run; please wait a moment."})
                 await asyncio.sleep(2.0)
         self._release(lr)
-        self.runs.pop(lr.subject_id, None)
+        if self.runs.get(lr.subject_id) is lr:
+            self.runs.pop(lr.subject_id, None)
         self.push(lr.subject_id, {"type": "step_changed"})
 
     async def stop_run(self, subject_id: int, status: str, reason: str | None) -> bool:
@@ -434,6 +561,13 @@ class SessionManager:
         await self.finish(lr, status, reason)
         return True
 
+    def database_lost(self, message: str) -> None:
+        """The writer found the database file removed or replaced (it saved everything to a
+        rescue file): every run pauses and no new run starts until the server restarts."""
+        self.db_lost = message
+        for lr in list(self.runs.values()):
+            lr.set_pause("database")
+
     def attach(self, subject_id: int, channel: SubjectChannel) -> bool:
         """Register the subject's socket; False if another one is open (a second tab)."""
         if subject_id in self.channels:
@@ -441,6 +575,7 @@ class SessionManager:
         self.channels[subject_id] = channel
         lr = self.runs.get(subject_id)
         if lr is not None:
+            lr.new_connection()
             lr.clear_pause("socket")
         return True
 
@@ -451,10 +586,16 @@ class SessionManager:
             if lr is not None:
                 lr.set_pause("socket")
 
-    async def shutdown(self) -> None:
-        for lr in list(self.runs.values()):
+    async def shutdown(self, timeout: float = 1.0) -> None:
+        """End every live run as interrupted (complete if it has all its samples), within
+        ``timeout`` s whatever the database does."""
+        self.ticker.cancel()
+        deadline = asyncio.get_running_loop().time() + timeout
+        runs = list(self.runs.values())
+        for lr in runs:
             if lr.task is not None:
                 lr.task.cancel()
-            await self.finish(lr, "interrupted", "server shut down during the run")
-        self.ticker.cancel()
+        await asyncio.gather(*(self.finish(lr, "interrupted", "server shut down during the run",
+                                           deadline=deadline) for lr in runs),
+                             return_exceptions=True)
         self.gc.close()

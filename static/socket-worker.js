@@ -5,12 +5,14 @@
 "use strict";
 let ws = null, url = null, backoff = 250, stop = false;
 let axes = [0, 0], device = "keyboard", active = false;
+let seq = 0;  // per connection: the server drops an input whose seq is not above the last
 const outbox = [];  // messages the page sent before the socket was open
 
 function open() {
   ws = new WebSocket(url);
   ws.onopen = () => {
     backoff = 250;
+    seq = 0;
     while (outbox.length) ws.send(outbox.shift());
     postMessage({type: "open"});
   };
@@ -34,5 +36,5 @@ onmessage = (e) => {
 };
 
 setInterval(() => {
-  if (active && ws && ws.readyState === 1) ws.send(JSON.stringify({type: "input", axes, device}));
+  if (active && ws && ws.readyState === 1) ws.send(JSON.stringify({type: "input", axes, device, seq: seq++}));
 }, 33);

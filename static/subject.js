@@ -78,7 +78,10 @@ function onState(m) {
   else if (m.phase === "running") overlay("", "", false);
   else if (m.phase === "paused") {
     const why = m.paused_for.includes("socket") ? "Connection lost: reconnecting…" :
-      m.paused_for.includes("viewer") ? "Loading the view…" : "Paused by the experimenter.";
+      m.paused_for.includes("viewer") ? "Loading the view…" :
+      m.paused_for.includes("database") ? "Paused: please tell the experimenter." :
+      m.paused_for.includes("input") ? "Paused: no input from this page. It resumes by itself." :
+      "Paused by the experimenter.";
     overlay(why, "", false);
     if (m.paused_for.includes("viewer") && viewerKey) setViewer(viewerKey, viewerPort);
   }

@@ -11,7 +11,7 @@ from . import store as st
 from .protocol import steps
 from .service import load_study
 
-__all__ = ["collect", "analyze", "AnalysisError"]
+__all__ = ["collect", "analyze", "AnalysisError", "data_quality"]
 
 
 class AnalysisError(ValueError):
@@ -119,6 +119,8 @@ def analyze(*, store: st.Store, study_id: int | None = None) -> dict:
         "alpha_h1_corrected": cfg.alpha_h1_corrected, "alpha_h2": cfg.alpha_h2,
         "tost_bounds": {"rmse": list(cfg.tost_rmse), "items": list(cfg.tost_items)},
         "descriptives": desc,
+        "data_quality": data_quality(store=store, study_id=study_id,
+                                     max_stale_fraction=cfg.max_stale_fraction),
     }
     if n >= 3:
         out.update(_tests(rmse_ok, better="less", alpha1=cfg.alpha_h1_corrected,
@@ -139,6 +141,29 @@ def analyze(*, store: st.Store, study_id: int | None = None) -> dict:
         q[it.id] = entry
     out["questionnaire"] = q
     return _finite(out)
+
+
+def data_quality(*, store: st.Store, study_id: int, max_stale_fraction: float) -> dict:
+    """Trial attempts by status (only 'complete' ones enter the analysis), the attempts that
+    do not count with their reasons, and the stale, paused and missed figures of all."""
+    runs = [r for r in st.list_runs(store=store, study_id=study_id) if r["kind"] == "trial"]
+    by = {}
+    for r in runs:
+        by[r["status"]] = by.get(r["status"], 0) + 1
+
+    def total(key):
+        return sum(r[key] or 0 for r in runs)
+    return {
+        "attempts": len(runs), "by_status": by,
+        "not_counted": [{"subject": r["subject_code"], "condition": r["condition"],
+                         "trajectory": r["trajectory"], "attempt": r["attempt"],
+                         "status": r["status"], "reason": r["reason"],
+                         "samples": r["n_samples"], "stale_samples": r["stale_samples"]}
+                        for r in runs if r["status"] not in ("complete", "running")],
+        "stale_samples": total("stale_samples"), "samples": total("n_samples"),
+        "paused_s": round(total("paused_s"), 3), "missed_ticks": total("missed_ticks"),
+        "dropped_inputs": total("dropped_inputs"), "max_stale_fraction": max_stale_fraction,
+    }
 
 
 def _finite(o):

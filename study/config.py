@@ -52,6 +52,8 @@ class StudyConfig:
     alpha_h2: float = 0.05
     tost_rmse: tuple = (-0.1, 0.1)          # m, FISC − LISC
     tost_items: tuple = (-1.0, 1.0)         # points, FISC − LISC
+    input_timeout_s: float = 0.5            # no input message for this long pauses the run
+    max_stale_fraction: float = 0.02        # a trial run with more stale samples is invalid
 
     @property
     def alpha_h1_corrected(self) -> float:
@@ -83,6 +85,13 @@ controllers = "published"
 trajectories = ["step", "v"]
 familiarisation_s = 250.0   # free practice before the first condition
 run_s = 100.0               # one run; each condition has one run per trajectory type
+# Data quality. The subject's page sends its input 30 times a second: a run pauses when no
+# input has arrived for input_timeout_s (a frozen page, a sleeping laptop, a stalled
+# network) and resumes after the countdown. A trial run in which more than
+# max_stale_fraction of the samples had stale input (older than 0.2 s, recorded as zero) is
+# marked invalid and repeated; the analysis uses valid runs only.
+input_timeout_s = 0.5
+max_stale_fraction = 0.02
 
 [hypotheses]
 # H1: LISC better than NC, one-tailed paired t-test, alpha Bonferroni-corrected.
@@ -140,7 +149,8 @@ def parse_config(data: dict) -> StudyConfig:
     """A :class:`StudyConfig` from a parsed TOML document."""
     base = StudyConfig()
     known = {"name", "seed", "conditions", "controllers", "v", "trajectories",
-             "familiarisation_s", "run_s", "hypotheses", "items"}
+             "familiarisation_s", "run_s", "hypotheses", "items", "input_timeout_s",
+             "max_stale_fraction"}
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"unknown field(s) {sorted(unknown)}")
@@ -199,7 +209,23 @@ def parse_config(data: dict) -> StudyConfig:
         alpha_h1=_num(h, "alpha_h1", base.alpha_h1, prob=True), bonferroni=bonf,
         alpha_h2=_num(h, "alpha_h2", base.alpha_h2, prob=True),
         tost_rmse=_bounds(h, "tost_rmse", base.tost_rmse),
-        tost_items=_bounds(h, "tost_items", base.tost_items))
+        tost_items=_bounds(h, "tost_items", base.tost_items),
+        input_timeout_s=_input_timeout(data, base.input_timeout_s),
+        max_stale_fraction=_stale_fraction(data, base.max_stale_fraction))
+
+
+def _input_timeout(d, default) -> float:
+    val = _num(d, "input_timeout_s", default, positive=True)
+    if not 0.1 <= val <= 60:
+        raise ConfigError(f"input_timeout_s: expected 0.1 ≤ input_timeout_s ≤ 60 s, got {val}")
+    return val
+
+
+def _stale_fraction(d, default) -> float:
+    val = _num(d, "max_stale_fraction", default)
+    if not 0 <= val <= 1:
+        raise ConfigError(f"max_stale_fraction: expected 0 ≤ max_stale_fraction ≤ 1, got {val}")
+    return val
 
 
 def load_config(path) -> StudyConfig:

@@ -57,11 +57,13 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
     with p.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["run_id", "subject", "kind", "condition", "trajectory", "step", "attempt",
-                    "status", "rmse", "n_samples", "started_at", "ended_at", "reason"])
+                    "status", "rmse", "n_samples", "started_at", "ended_at", "reason",
+                    *st.RUN_QUALITY])
         for r in runs:
             w.writerow([r["id"], r["subject_code"], r["kind"], r["condition"], r["trajectory"],
                         r["step"], r["attempt"], r["status"], r["rmse"], r["n_samples"],
-                        r["started_at"], r["ended_at"], r["reason"]])
+                        r["started_at"], r["ended_at"], r["reason"],
+                        *[r[k] for k in st.RUN_QUALITY]])
     paths.append(p)
 
     p = out / "questionnaires.csv"

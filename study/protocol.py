@@ -81,9 +81,6 @@ class Protocol:
         s = self.subject(subject_id)
         return steps(s)[s["step"]]
 
-    def n_trial_runs(self, subject: dict) -> int:
-        return sum(1 for x in steps(subject) if x.kind == "run")
-
     # -- transitions ------------------------------------------------------------------
     def _advance(self, subject: dict, expect_kind: str, event: str, detail=None) -> Step:
         sp = steps(subject)
@@ -111,18 +108,17 @@ class Protocol:
                             condition=cur.condition, trajectory=cur.trajectory or "step")
         return run, cur
 
-    def complete_run(self, run_id: int, *, rmse: float, n_samples: int) -> Step:
+    def complete_run(self, run_id: int, *, rmse: float, n_samples: int,
+                     quality: dict | None = None) -> Step:
+        """The run is complete: record it and advance the subject, in one transaction."""
         run = st.get_run(store=self.store, run_id=run_id)
         s = self.subject(run["subject_id"])
         if run["step"] != s["step"]:
             raise ProtocolError("this run is not the subject's current step")
-        st.finish_run(store=self.store, run_id=run_id, status="complete",
-                      rmse=None if not math.isfinite(rmse) else float(rmse), n_samples=n_samples)
-        kind = steps(s)[s["step"]].kind
-        return self._advance(s, kind, "run_done", {"run_id": run_id})
-
-    def abort_run(self, run_id: int, *, reason: str) -> None:
-        st.finish_run(store=self.store, run_id=run_id, status="aborted", reason=reason)
+        st.complete_run(store=self.store, run_id=run_id, subject_id=s["id"], step=s["step"],
+                        rmse=None if not math.isfinite(rmse) else float(rmse),
+                        n_samples=n_samples, quality=quality)
+        return steps(s)[s["step"] + 1]
 
     def restart_run(self, subject_id: int, *, reason: str) -> Step:
         """Repeat the current run, or the one just completed (if nothing came after it).

@@ -181,6 +181,24 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
                          "H1 p", "H2 p (lower, upper)"], qrows))
     parts.append('<div class="figs">' + "".join(f"<div>{f}</div>" for f in qfigs) + "</div>")
 
+    dq = res["data_quality"]
+    parts.append("<h2>Data quality</h2>")
+    counts = ", ".join(f"{html.escape(str(k))} {v}" for k, v in sorted(dq["by_status"].items()))
+    parts.append(f"<p>{dq['attempts']} trial attempts ({counts}); only complete attempts "
+                 f"enter the analysis (the latest of each subject, condition and track). A "
+                 f"run with stale input in more than {dq['max_stale_fraction']:.1%} of its "
+                 f"samples is invalid and was repeated. Over all attempts: "
+                 f"{dq['stale_samples']} of {dq['samples']} samples had stale input, "
+                 f"{_f(dq['paused_s'], 1)} s paused, {dq['missed_ticks']} missed ticks, "
+                 f"{dq['dropped_inputs']} out-of-order input messages dropped.</p>")
+    if dq["not_counted"]:
+        parts.append(_table(["subject", "condition", "track", "attempt", "status", "reason",
+                             "samples", "stale"],
+                            [[html.escape(str(r[k] if r[k] is not None else "–"))
+                              for k in ("subject", "condition", "trajectory", "attempt",
+                                        "status", "reason", "samples", "stale_samples")]
+                             for r in dq["not_counted"]]))
+
     parts.append("<h2>Example trajectories</h2>")
     first = next((c for c, s in sorted(subs.items(), key=lambda kv: kv[1]["idx"])
                   if s["rmse_complete"]), None)

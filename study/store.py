@@ -9,6 +9,7 @@ restarted run keeps its row and its samples.
 from __future__ import annotations
 
 import json
+import os
 import secrets
 import sqlite3
 import threading
@@ -22,11 +23,15 @@ __all__ = ["Store", "open_store", "StoreError", "SCHEMA_VERSION", "SAMPLE_COLUMN
            "get_subject_by_token", "list_subjects", "set_subject_step", "create_run",
            "finish_run", "get_run", "list_runs", "interrupt_running_runs", "save_questionnaire",
            "list_questionnaires", "log_event", "list_events", "insert_samples", "get_samples",
-           "set_final_notes", "DEFAULT_DB"]
+           "set_final_notes", "DEFAULT_DB", "complete_run", "RUN_QUALITY", "DatabaseInUse", "lock_database",
+           "file_identity"]
 
 DEFAULT_DB = "data/lisc.db"
 SAMPLE_COLUMNS = tuple(c for c in COLUMNS)
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+
+#: What each finished run records about its own quality (schema v2).
+RUN_QUALITY = ("stale_samples", "paused_s", "missed_ticks", "dropped_inputs")
 
 
 class StoreError(RuntimeError):
@@ -109,6 +114,39 @@ MIGRATIONS = {
     CREATE INDEX events_subject ON events(subject_id);
     CREATE INDEX runs_subject ON runs(subject_id);
     """,
+    # v2: a run records its data quality, and a run with too much stale input is 'invalid'
+    # (repeated like an interrupted one). SQLite cannot change a CHECK in place: the table is
+    # rebuilt (the documented create-copy-drop-rename sequence, foreign keys off meanwhile).
+    2: """
+    CREATE TABLE runs_v2 (
+        id INTEGER PRIMARY KEY,
+        subject_id INTEGER NOT NULL REFERENCES subjects(id),
+        step INTEGER NOT NULL,
+        kind TEXT NOT NULL CHECK (kind IN ('familiarisation', 'trial')),
+        condition TEXT,
+        trajectory TEXT NOT NULL,
+        attempt INTEGER NOT NULL,
+        status TEXT NOT NULL CHECK (status IN ('running', 'complete', 'interrupted',
+                                               'restarted', 'aborted', 'invalid')),
+        reason TEXT,
+        started_at REAL NOT NULL,
+        ended_at REAL,
+        n_samples INTEGER,
+        rmse REAL,
+        stale_samples INTEGER,
+        paused_s REAL,
+        missed_ticks INTEGER,
+        dropped_inputs INTEGER,
+        UNIQUE (subject_id, step, attempt)
+    );
+    INSERT INTO runs_v2 (id, subject_id, step, kind, condition, trajectory, attempt, status,
+                         reason, started_at, ended_at, n_samples, rmse)
+        SELECT id, subject_id, step, kind, condition, trajectory, attempt, status, reason,
+               started_at, ended_at, n_samples, rmse FROM runs;
+    DROP TABLE runs;
+    ALTER TABLE runs_v2 RENAME TO runs;
+    CREATE INDEX runs_subject ON runs(subject_id);
+    """,
 }
 
 
@@ -125,9 +163,28 @@ class Store:
         self.conn = connect(self.path)
         migrate(self.conn)
 
-    def close(self) -> None:
-        with self.lock:
+    def close(self, timeout: float = -1) -> bool:
+        """Close the connection; with a ``timeout`` (s), give up if another thread still holds
+        the store (e.g. waiting on a locked database) and return False."""
+        if not self.lock.acquire(timeout=timeout):
+            return False
+        try:
             self.conn.close()
+        finally:
+            self.lock.release()
+        return True
+
+    def reopen(self, path: str) -> None:
+        """Point the store at another file (the rescue copy after the database file was
+        removed or replaced under the server): later reads and writes go there."""
+        with self.lock:
+            try:
+                self.conn.close()
+            except sqlite3.Error:
+                pass
+            self.path = str(path)
+            self.conn = connect(self.path)
+            migrate(self.conn)
 
     def tx(self):
         """``with store.tx() as c:`` — one locked transaction."""
@@ -154,6 +211,52 @@ class _Tx:
         return False
 
 
+class DatabaseInUse(StoreError):
+    """Another lisc server holds the database."""
+
+
+class DatabaseLock:
+    """An exclusive OS lock on ``<db>.lock``, held while this object lives (the kernel drops
+    it when the process dies, kill -9 included, so a crash never blocks the restart)."""
+
+    def __init__(self, fd: int, path: Path):
+        self.fd, self.path = fd, path
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+def lock_database(path: str) -> DatabaseLock:
+    """Take the database for this process, or raise :class:`DatabaseInUse` naming the pid
+    of the process that has it."""
+    import fcntl
+    db = Path(path)
+    db.parent.mkdir(parents=True, exist_ok=True)
+    lock = db.with_name(db.name + ".lock")
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise DatabaseInUse(f"database {path} is in use by another lisc server "
+                            f"(pid {pid})") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return DatabaseLock(fd, lock)
+
+
+def file_identity(path: str):
+    """``(device, inode)`` of the file at ``path``, or None if there is none."""
+    try:
+        st_ = os.stat(path)
+    except OSError:
+        return None
+    return (st_.st_dev, st_.st_ino)
+
+
 def connect(path: str) -> sqlite3.Connection:
     """A connection in autocommit mode (transactions are explicit), WAL, foreign keys on."""
     if path != ":memory:":
@@ -172,17 +275,27 @@ def migrate(conn: sqlite3.Connection) -> int:
     v = conn.execute("PRAGMA user_version").fetchone()[0]
     if v > SCHEMA_VERSION:
         raise StoreError(f"database schema v{v} is newer than this lisc (v{SCHEMA_VERSION})")
-    for target in range(v + 1, SCHEMA_VERSION + 1):
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            for stmt in MIGRATIONS[target].split(";"):
-                if stmt.strip():
-                    conn.execute(stmt)
-            conn.execute(f"PRAGMA user_version = {target}")
-            conn.execute("COMMIT")
-        except Exception:
-            conn.execute("ROLLBACK")
-            raise
+    if v == SCHEMA_VERSION:
+        return v
+    # A table rebuild must not cascade or fail on the references into it; the pragma only
+    # takes effect outside a transaction.
+    conn.execute("PRAGMA foreign_keys=OFF")
+    try:
+        for target in range(v + 1, SCHEMA_VERSION + 1):
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                for stmt in MIGRATIONS[target].split(";"):
+                    if stmt.strip():
+                        conn.execute(stmt)
+                if conn.execute("PRAGMA foreign_key_check").fetchone() is not None:
+                    raise StoreError(f"migration to v{target} broke a foreign key")
+                conn.execute(f"PRAGMA user_version = {target}")
+                conn.execute("COMMIT")
+            except Exception:
+                conn.execute("ROLLBACK")
+                raise
+    finally:
+        conn.execute("PRAGMA foreign_keys=ON")
     return SCHEMA_VERSION
 
 
@@ -327,18 +440,49 @@ def create_run(*, store: Store, subject_id: int, step: int, kind: str, condition
 
 
 def finish_run(*, store: Store, run_id: int, status: str, rmse: float | None = None,
-               n_samples: int | None = None, reason: str | None = None) -> None:
+               n_samples: int | None = None, reason: str | None = None,
+               quality: dict | None = None) -> None:
+    """End a running run. ``quality`` holds the run's :data:`RUN_QUALITY` figures."""
     with store.tx() as c:
-        r = c.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone()
-        if r is None:
-            raise StoreError(f"no run {run_id}")
-        if r["status"] != "running" and not (status == "restarted" and r["status"] == "complete"):
-            raise StoreError(f"run {run_id} is {r['status']}, not running")
-        c.execute("UPDATE runs SET status = ?, ended_at = ?, rmse = COALESCE(?, rmse), "
-                  "n_samples = COALESCE(?, n_samples), reason = COALESCE(?, reason) WHERE id = ?",
-                  (status, time.time(), rmse, n_samples, reason, run_id))
-        _event(c, f"run_{status}", subject_id=r["subject_id"], run_id=run_id,
-               detail={"reason": reason, "rmse": rmse})
+        _finish_run(c, run_id=run_id, status=status, rmse=rmse, n_samples=n_samples,
+                    reason=reason, quality=quality)
+
+
+def _finish_run(c, *, run_id: int, status: str, rmse=None, n_samples=None, reason=None,
+                quality=None) -> dict:
+    r = c.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone()
+    if r is None:
+        raise StoreError(f"no run {run_id}")
+    if r["status"] != "running" and not (status == "restarted" and r["status"] == "complete"):
+        raise StoreError(f"run {run_id} is {r['status']}, not running")
+    q = {k: (quality or {}).get(k) for k in RUN_QUALITY}
+    c.execute("UPDATE runs SET status = ?, ended_at = ?, rmse = COALESCE(?, rmse), "
+              "n_samples = COALESCE(?, n_samples), reason = COALESCE(?, reason), "
+              "stale_samples = COALESCE(?, stale_samples), paused_s = COALESCE(?, paused_s), "
+              "missed_ticks = COALESCE(?, missed_ticks), "
+              "dropped_inputs = COALESCE(?, dropped_inputs) WHERE id = ?",
+              (status, time.time(), rmse, n_samples, reason, *q.values(), run_id))
+    _event(c, f"run_{status}", subject_id=r["subject_id"], run_id=run_id,
+           detail={"reason": reason, "rmse": rmse,
+                   **{k: v for k, v in q.items() if v is not None}})
+    return dict(r)
+
+
+def complete_run(*, store: Store, run_id: int, subject_id: int, step: int,
+                 rmse: float | None, n_samples: int, quality: dict | None = None) -> None:
+    """Record a run complete and move its subject from ``step`` to the next one, in one
+    transaction: a crash can never leave a complete run whose subject repeats it."""
+    with store.tx() as c:
+        r = _finish_run(c, run_id=run_id, status="complete", rmse=rmse, n_samples=n_samples,
+                        quality=quality)
+        if r["subject_id"] != subject_id or r["step"] != step:
+            raise StoreError(f"run {run_id} is not subject {subject_id}'s step {step}")
+        cur = c.execute("UPDATE subjects SET step = ? WHERE id = ? AND step = ?",
+                        (step + 1, subject_id, step))
+        if cur.rowcount != 1:
+            raise StoreError(f"subject {subject_id} is not at step {step}")
+        _event(c, "run_done", subject_id=subject_id,
+               detail={"from": step, "to": step + 1, "run_id": run_id})
 
 
 def get_run(*, store: Store, run_id: int) -> dict:
@@ -370,9 +514,11 @@ def interrupt_running_runs(*, store: Store) -> list:
         ids = [r[0] for r in c.execute("SELECT id FROM runs WHERE status = 'running'")]
         now = time.time()
         for rid in ids:
-            n = c.execute("SELECT COUNT(*) FROM samples WHERE run_id = ?", (rid,)).fetchone()[0]
+            n, stale = c.execute("SELECT COUNT(*), COALESCE(SUM(stale), 0) FROM samples "
+                                 "WHERE run_id = ?", (rid,)).fetchone()
             c.execute("UPDATE runs SET status = 'interrupted', ended_at = ?, n_samples = ?, "
-                      "reason = 'server stopped during the run' WHERE id = ?", (now, n, rid))
+                      "stale_samples = ?, reason = 'server stopped during the run' "
+                      "WHERE id = ?", (now, n, int(stale), rid))
             sub = c.execute("SELECT subject_id FROM runs WHERE id = ?", (rid,)).fetchone()[0]
             _event(c, "run_interrupted", subject_id=sub, run_id=rid,
                    detail={"samples_kept": n}, at=now)

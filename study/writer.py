@@ -10,28 +10,51 @@ database takes writes again, each run's dropped rows are written to the audit lo
 
 Audit events raised on the server's event loop (pauses, sockets, rejected messages) go
 through the same queue (:meth:`event`), so the loop never waits on a locked database.
+
+The database file removed or replaced under the server (``rm``, ``mv other.db lisc.db``, a
+copy over it in place) is noticed at the next commit interval: the path no longer names the
+file the writer opened (device + inode), or SQLite finds the file is not the database it was.
+The writer then saves everything its open connection still sees (``VACUUM INTO``) and the
+rows in its buffer into a new file beside the path, ``<name>.rescued-<UTC time>.db``, moves the
+study's store there (if it was given one) and from then on writes there; the error, which
+names that file, stays in ``status()`` until the server is restarted, and ``on_fatal`` is
+called once (the server pauses every run and starts no new ones).
 """
 from __future__ import annotations
 
 import queue
 import sqlite3
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
 from . import store as _store
-from .store import connect, insert_samples
+from .store import connect, file_identity, insert_samples, migrate
 
 __all__ = ["SampleWriter"]
 
 
 class SampleWriter:
+    #: The writer's own wait for SQLite's lock (ms). It retries every interval with the rows
+    #: buffered, so a long wait only delays the error report and a shutdown.
+    BUSY_MS = 1000
+
     def __init__(self, path: str, *, flush_interval: float = 0.5,
                  max_buffer_rows: int = 100 * 25 * 600, connect=connect,
-                 max_events: int = 100_000):
+                 max_events: int = 100_000, store=None, on_fatal=None):
         # Default bound: 10 minutes of 100 sessions at 25 Hz (1.5 M rows, ~200 MB).
         self.path = str(path)
+        self.store = store               # moved to the rescue file with the writer
+        self.on_fatal = on_fatal         # called once, from this thread, with the message
+        self.fatal: str | None = None    # the database file was lost: sticky until restart
+        self.rescue_path: str | None = None
+        self.unsaved_path: str | None = None
+        self._identity = None            # (device, inode) of the file first opened
+        self._origin = Path(path)        # rescue files are named after it
+        self._lost: str | None = None    # why the file is no longer the database (thread)
         self._connect = connect          # path -> sqlite3.Connection (tests inject faults)
         self.max_events = int(max_events)
         self._events: list = []          # audit events not yet committed
@@ -71,21 +94,28 @@ class SampleWriter:
         ev = threading.Event()
         self._q.put(("flush", ev))
         self._wake.set()
-        return ev.wait(timeout) and self.error is None and self._pending_rows == 0
+        # After a lost database the (sticky) error names the rescue file the rows went to.
+        return (ev.wait(timeout) and self._pending_rows == 0
+                and (self.error is None or self.error == self.fatal))
 
     def status(self) -> dict:
-        return {"error": self.error, "pending_rows": self._pending_rows + self._q.qsize(),
+        return {"error": self.fatal or self.error, "fatal": self.fatal is not None,
+                "rescue_path": self.rescue_path, "unsaved_path": self.unsaved_path, "pending_rows": self._pending_rows + self._q.qsize(),
                 "committed_rows": self.committed_rows, "dropped_rows": self.dropped_rows,
                 "pending_events": len(self._events), "dropped_events": self.dropped_events,
                 "seconds_since_commit": time.monotonic() - self.last_commit,
                 "max_buffer_rows": self.max_buffer_rows}
 
     def close(self, timeout: float = 10.0) -> None:
-        self.flush(timeout)
+        """Commit what is queued and stop, within about ``timeout`` s whatever the database
+        does; rows that still cannot be written go to ``<name>.unsaved-<UTC time>.db``."""
+        t_end = time.monotonic() + timeout
+        self.flush(max(0.0, timeout * 0.5))
+        self._stop_deadline = t_end
         self._stop.set()
         self._q.put(("stop", None))
         self._wake.set()
-        self._thread.join(timeout)
+        self._thread.join(max(0.0, t_end - time.monotonic()))
 
     def _take(self, item) -> None:
         run_id, rows = item
@@ -124,15 +154,109 @@ class SampleWriter:
             except sqlite3.Error:
                 pass
             self.error = f"cannot write samples to {self.path}: {exc}"
+            # Not a lock, a full disk or a read-only file, but a file that is no longer this
+            # database (overwritten in place): the same fault as a removed one.
+            if type(exc) is sqlite3.DatabaseError:
+                self._lost = f"the database file was changed by another program ({exc})"
             return False
         self.committed_rows += self._pending_rows
         self._pending.clear()
         self._pending_rows = 0
         self._events.clear()
         self._dropped_by_run.clear()
-        self.error = None
+        self.error = self.fatal
         self.last_commit = time.monotonic()
         return True
+
+    def _open(self):
+        """The connection to ``self.path``, or None (the error is recorded). Never creates a
+        new, empty database where the one the writer had has disappeared."""
+        if self._identity is not None and file_identity(self.path) != self._identity:
+            self._lost = "the database file was removed or replaced"
+            return None
+        try:
+            conn = self._connect(self.path)
+            try:
+                conn.execute(f"PRAGMA busy_timeout={self.BUSY_MS}")
+            except (sqlite3.Error, AttributeError):
+                pass
+        except sqlite3.Error as exc:
+            self.error = f"cannot open {self.path}: {exc}"
+            return None
+        if self._identity is None:
+            self._identity = file_identity(self.path)
+        return conn
+
+    def _stamped(self, what: str) -> Path:
+        p = self._origin
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        out = p.with_name(f"{p.name}.{what}-{stamp}.db")
+        n = 1
+        while out.exists():
+            out, n = p.with_name(f"{p.name}.{what}-{stamp}-{n}.db"), n + 1
+        return out
+
+    def _fresh(self, path: Path) -> sqlite3.Connection:
+        """A new database file with the schema, for rows whose runs' rows may be missing."""
+        conn = connect(str(path))
+        migrate(conn)
+        conn.execute("PRAGMA foreign_keys=OFF")
+        return conn
+
+    def _rescue(self, conn, why: str):
+        """The database file is gone (see the module docstring): save everything to a new
+        file and carry on there. Returns the connection to that file."""
+        target = self._stamped("rescued")
+        lock = self.store.lock if self.store is not None else None
+        got = lock.acquire(timeout=15.0) if lock is not None else False
+        try:
+            saved = False
+            if conn is not None:
+                self._commit(conn)   # the buffer first: the copy then holds it too
+                try:
+                    conn.execute("VACUUM INTO ?", (str(target),))
+                    saved = True
+                except sqlite3.Error as exc:
+                    print(f"lisc: VACUUM INTO {target} failed: {exc}", file=sys.stderr)
+                    target.unlink(missing_ok=True)
+                try:
+                    conn.close()
+                except sqlite3.Error:
+                    pass
+            self.path, self.rescue_path = str(target), str(target)
+            new = self._fresh(target) if not saved else self._connect(str(target))
+            self._identity = file_identity(str(target))
+            if self.store is not None:
+                self.store.reopen(str(target))
+        finally:
+            if got:
+                lock.release()
+        self.fatal = (f"{why}; everything recorded is saved to {target}"
+                      + ("" if saved else " (the old file could not be read: only what was "
+                                          "not yet written is in it)"))
+        self.error = self.fatal
+        print(f"lisc: DATABASE ERROR: {self.fatal}", file=sys.stderr, flush=True)
+        if self.on_fatal is not None:
+            try:
+                self.on_fatal(self.fatal)
+            except Exception as exc:  # the callback must not stop the writer
+                print(f"lisc: on_fatal failed: {exc!r}", file=sys.stderr)
+        return new
+
+    def _save_unsaved(self) -> None:
+        """At stop, rows and events the database would not take go to a file of their own."""
+        if not (self._pending or self._events):
+            return
+        target = self._stamped("unsaved")
+        try:
+            conn = self._fresh(target)
+            if self._commit(conn):
+                self.unsaved_path = str(target)
+                print(f"lisc: the database did not take the last rows; saved to {target}",
+                      file=sys.stderr, flush=True)
+            conn.close()
+        except sqlite3.Error as exc:
+            print(f"lisc: could not save the last rows to {target}: {exc}", file=sys.stderr)
 
     def _run(self) -> None:
         # The writer sleeps until the next commit is due or a flush/stop is asked for; it
@@ -162,12 +286,20 @@ class SampleWriter:
                 else:
                     self._take((kind, payload))
             if waiters or stop or time.monotonic() >= next_commit:
-                if conn is None:
+                if stop and conn is not None:
+                    # A shutdown must end in time whatever holds the database's lock.
+                    left = getattr(self, "_stop_deadline", time.monotonic() + 1) - time.monotonic()
                     try:
-                        conn = self._connect(self.path)
-                    except sqlite3.Error as exc:
-                        self.error = f"cannot open {self.path}: {exc}"
-                if conn is not None and not self._commit(conn):
+                        conn.execute(f"PRAGMA busy_timeout={int(max(50, min(left * 600, self.BUSY_MS)))}")
+                    except sqlite3.Error:
+                        pass
+                if (self.fatal is None and self._identity is not None
+                        and file_identity(self.path) != self._identity):
+                    self._lost = "the database file was removed or replaced"
+                if conn is None and self._lost is None:
+                    conn = self._open()
+                if conn is not None and self._lost is None and not self._commit(conn) \
+                        and self._lost is None:
                     # Reopen for the next attempt: the file may come back read-write, be
                     # remounted or replaced; an old handle would keep failing.
                     try:
@@ -175,10 +307,16 @@ class SampleWriter:
                     except sqlite3.Error:
                         pass
                     conn = None
+                if self._lost is not None and self.fatal is None:
+                    conn = self._rescue(conn, self._lost)
+                    self._lost = None
+                    self._commit(conn)
                 next_commit = time.monotonic() + self.flush_interval
                 for w in waiters:
                     w.set()
             if stop:
+                if self._pending or self._events:
+                    self._save_unsaved()
                 if conn is not None:
                     conn.close()
                 return

@@ -1,6 +1,7 @@
 """The experimenter's dashboard and API; every route needs the token."""
 from __future__ import annotations
 
+import asyncio
 import io
 import json
 import tempfile
@@ -117,6 +118,8 @@ def _study_or_404(state, study_id):
 def add_subject(study_id: RowId, body: SubjectCreate, request: Request, _: ExperimenterDep,
                 store: StoreDep):
     state = get_state(request)
+    if state.sessions.db_lost:
+        raise HTTPException(503, f"no new subjects: {state.sessions.db_lost}")
     study = _study_or_404(state, study_id)
     try:
         s = enrol(store=store, study=study, code=body.code, age=body.age, gender=body.gender)
@@ -183,10 +186,14 @@ async def abort(subject_id: RowId, body: ReasonIn, request: Request, _: Experime
 async def restart(subject_id: RowId, body: ReasonIn, request: Request, _: ExperimenterDep,
                   store: StoreDep):
     state = get_state(request)
-    s = _subject_or_404(store, subject_id)
+    # The database calls run in threads: this route runs on the loop every run ticks on.
+    s = await asyncio.to_thread(_subject_or_404, store, subject_id)
     await state.sessions.stop_run(subject_id, "restarted", body.reason)
+
+    def protocol_restart():
+        return state.study(s["study_id"]).protocol.restart_run(subject_id, reason=body.reason)
     try:
-        step = state.study(s["study_id"]).protocol.restart_run(subject_id, reason=body.reason)
+        step = await asyncio.to_thread(protocol_restart)
     except ProtocolError as exc:
         raise HTTPException(409, str(exc)) from None
     state.sessions.push(subject_id, {"type": "step_changed"})

@@ -105,7 +105,10 @@ def final(token: str, body: FinalIn, request: Request, store: StoreDep):
 async def subject_socket(websocket: WebSocket, token: str):
     state = websocket.app.state.lisc
     store = state.store
-    s = st.get_subject_by_token(store=store, token=token) if len(token) < 100 else None
+    # Every database call from the loop runs in a thread: the database may be locked by
+    # another program for seconds, and every subject's 25 Hz tick shares this loop.
+    s = await asyncio.to_thread(st.get_subject_by_token, store=store, token=token) \
+        if len(token) < 100 else None
     if s is None:
         await websocket.close(code=4404, reason="unknown link")
         return
@@ -125,6 +128,11 @@ async def subject_socket(websocket: WebSocket, token: str):
     if live is not None:
         ch.send(live.public_state())
     bad = 0
+    starting = None
+
+    def _clear_starting():
+        nonlocal starting
+        starting = None
     rate_limit = state.settings.max_messages_per_s
     win_t, win_n = time.monotonic(), 0
     try:
@@ -170,8 +178,11 @@ async def subject_socket(websocket: WebSocket, token: str):
                 if live is not None:
                     live.feed(msg.axes, msg.seq)
             elif msg.type == "start":
-                if live is None:
-                    await _start_run(state, s["id"], ch)
+                if live is None and not starting:
+                    # The start runs as its own task: the socket keeps reading (input, pings)
+                    # while the protocol waits on the database.
+                    starting = asyncio.create_task(_start_run(state, s["id"], ch))
+                    starting.add_done_callback(lambda _t: _clear_starting())
                 else:
                     ch.send(live.public_state())
             elif msg.type == "ping":
@@ -189,10 +200,18 @@ async def subject_socket(websocket: WebSocket, token: str):
 
 
 async def _start_run(state, subject_id: int, ch: SubjectChannel) -> None:
-    subject = st.get_subject(store=state.store, subject_id=subject_id)
-    study = state.study(subject["study_id"])
-    try:  # in a thread: the loop never waits on SQLite (which may be locked)
-        run, step = await asyncio.to_thread(study.protocol.start_run, subject_id)
+    if state.sessions.db_lost:
+        ch.send({"type": "error", "message": "The run cannot start right now; please tell "
+                                             "the experimenter."})
+        return
+
+    def begin():  # in a thread: the loop never waits on SQLite (which may be locked)
+        subject = st.get_subject(store=state.store, subject_id=subject_id)
+        study = state.study(subject["study_id"])
+        run, step = study.protocol.start_run(subject_id)
+        return st.get_subject(store=state.store, subject_id=subject_id), study, run, step
+    try:
+        subject, study, run, step = await asyncio.to_thread(begin)
     except ProtocolError as exc:
         ch.send({"type": "error", "message": str(exc)})
         return
@@ -200,7 +219,8 @@ async def _start_run(state, subject_id: int, ch: SubjectChannel) -> None:
         ch.send({"type": "error", "message": "The run cannot start right now; please tell "
                                              "the experimenter."})
         return
-    subject = st.get_subject(store=state.store, subject_id=subject_id)
+    if state.sessions.runs.get(subject_id) is not None:
+        return
     lr = state.sessions.start(subject, run, step, study)
     ch.send({"type": "viewer", "key": lr.viewer_key,
              "port": state.viewer.port if state.viewer else None})

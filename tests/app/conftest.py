@@ -25,14 +25,15 @@ run_s = 4.0
 """
 
 
-def http(url, *, method="GET", data: bytes | None = None, token: str | None = None):
+def http(url, *, method="GET", data: bytes | None = None, token: str | None = None,
+         timeout: float = 10):
     """``(status, body)`` of one request; HTTP errors are returned, not raised."""
     headers = {"Content-Type": "application/json"}
     if token:
         headers["Authorization"] = f"Bearer {token}"
     req = urllib.request.Request(url, method=method, data=data, headers=headers)
     try:
-        with urllib.request.urlopen(req, timeout=10) as r:
+        with urllib.request.urlopen(req, timeout=timeout) as r:
             return r.status, r.read()
     except urllib.error.HTTPError as exc:
         return exc.code, exc.read()
@@ -119,3 +120,58 @@ def browser():
         b = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
         yield b
         b.close()
+
+
+class SubjectSocket:
+    """A scripted subject page: the socket, plus what the page's worker does (the held axes
+    sent 30 times a second with an increasing ``seq``), so runs never pause for silent input.
+    ``async with SubjectSocket(url) as ws``: ``ws.send``/``ws.recv`` as on the socket;
+    set ``ws.axes`` to move the stick, ``ws.silent = True`` to freeze the page."""
+
+    def __init__(self, url: str, axes=(0.0, 0.0), hz: float = 30.0):
+        self.url, self.axes, self.hz = url, list(axes), hz
+        self.silent = False
+        self.seq = 0
+        self.ws = None
+        self._task = None
+
+    async def __aenter__(self):
+        import asyncio
+        import websockets
+        self.ws = await websockets.connect(self.url)
+        self._task = asyncio.create_task(self._pump())
+        return self
+
+    async def _pump(self):
+        import asyncio
+        while True:
+            if not self.silent:
+                self.seq += 1
+                try:
+                    await self.ws.send(json.dumps({"type": "input", "axes": self.axes,
+                                                   "seq": self.seq}))
+                except Exception:
+                    return
+            await asyncio.sleep(1.0 / self.hz)
+
+    async def send(self, text):
+        await self.ws.send(text)
+
+    async def recv(self):
+        return await self.ws.recv()
+
+    async def close(self):
+        self._task.cancel()
+        await self.ws.close()
+
+    def abort(self):
+        """The network is cut: no close frame."""
+        self._task.cancel()
+        self.ws.transport.abort()
+
+    async def __aexit__(self, *exc):
+        self._task.cancel()
+        try:
+            await self.ws.close()
+        except Exception:
+            pass

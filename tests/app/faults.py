@@ -9,11 +9,10 @@ import signal
 import time
 from pathlib import Path
 
-import websockets
 
 from study import store as st
 
-from .conftest import Server, api, new_subject
+from .conftest import Server, SubjectSocket, api, new_subject
 
 DT = 0.04
 
@@ -23,7 +22,7 @@ async def _drive_until_kill(srv: Server, tok: str, kill_at_s: float) -> dict:
     clock passes ``kill_at_s``. Returns the last state seen before the kill."""
     url = f"ws://127.0.0.1:{srv.port}/ws/s/{tok}"
     last = during = None
-    async with websockets.connect(url) as ws:
+    async with SubjectSocket(url, axes=(0.3, -0.2)) as ws:
         await ws.send('{"type": "start"}')
         practice_done = False
         while True:
@@ -32,7 +31,6 @@ async def _drive_until_kill(srv: Server, tok: str, kill_at_s: float) -> dict:
                 practice_done = True
                 await ws.send('{"type": "start"}')
             elif m["type"] == "state" and practice_done and m["phase"] == "running":
-                await ws.send(json.dumps({"type": "input", "axes": [0.3, -0.2]}))
                 if during is None:  # what the subject's page shows during the run
                     during = await asyncio.to_thread(api, srv.url, f"/api/s/{tok}/state",
                                                      None, "")
@@ -77,7 +75,7 @@ def kill_cycle(tmp: Path, kill_at_s: float, code: str = "K1") -> dict:
         after = api(srv2.url, f"/api/s/{tok}/state", token="")
 
         async def resume():
-            async with websockets.connect(f"ws://127.0.0.1:{srv2.port}/ws/s/{tok}") as ws:
+            async with SubjectSocket(f"ws://127.0.0.1:{srv2.port}/ws/s/{tok}") as ws:
                 await ws.send('{"type": "start"}')
                 while True:
                     m = json.loads(await asyncio.wait_for(ws.recv(), 30))

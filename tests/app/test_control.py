@@ -10,7 +10,7 @@ import websockets
 
 from study import store as st
 
-from .conftest import Server, api, new_subject
+from .conftest import SubjectSocket, Server, api, new_subject
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,7 @@ def test_pause_resume_abort_restart(srv):
     sid, tok = new_subject(srv.url, "C1")
 
     async def go():
-        async with websockets.connect(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
+        async with SubjectSocket(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
             await ws.send(json.dumps({"type": "start"}))
             await states(ws, lambda m: m.get("phase") == "running" and m["t"] > 0.5)
             live = api(srv.url, f"/api/x/subjects/{sid}/live")  # the dashboard's live plot
@@ -75,12 +75,12 @@ def test_socket_drop_pauses_and_resumes(srv):
     url = f"ws://127.0.0.1:{srv.port}/ws/s/{tok}"
 
     async def go():
-        ws = await websockets.connect(url)
+        ws = await SubjectSocket(url).__aenter__()
         await ws.send(json.dumps({"type": "start"}))
         await states(ws, lambda m: m.get("phase") == "running" and m["t"] > 0.5)
         await ws.close()  # the network drops
         await asyncio.sleep(1.5)
-        async with websockets.connect(url) as ws2:
+        async with SubjectSocket(url) as ws2:
             s = await states(ws2, lambda m: m.get("phase") == "running")
             assert any(m["phase"] == "countdown" for m in s)  # resumed after a countdown
             # a second socket for the same subject is refused, not a second loop
@@ -106,7 +106,7 @@ def test_invalid_messages_are_rejected_and_the_loop_keeps_ticking(srv):
            '{"type": "input", "axes": [0.1, 0.2], "extra": 1}', "x" * 10000]
 
     async def go():
-        async with websockets.connect(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
+        async with SubjectSocket(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
             await ws.send(json.dumps({"type": "start"}))
             await states(ws, lambda m: m.get("phase") == "running" and m["t"] > 0.3)
             errors = 0

@@ -11,7 +11,7 @@ import websockets
 
 from study import store as st
 
-from .conftest import TOKEN, Server, api, new_subject
+from .conftest import SubjectSocket, TOKEN, Server, api, new_subject
 from .faults import kill_cycle
 
 
@@ -38,7 +38,7 @@ def test_locked_database_is_reported_buffered_and_flushed(tmp_path):
         sid, tok = new_subject(srv.url, "D1")
 
         async def go():
-            async with websockets.connect(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
+            async with SubjectSocket(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
                 await ws.send('{"type": "start"}')
                 while True:
                     m = json.loads(await ws.recv())
@@ -103,17 +103,17 @@ def test_tab_closed_and_reopened_and_network_cut(tmp_path):
                     return seen
 
         async def go():
-            ws = await websockets.connect(url)
+            ws = await SubjectSocket(url).__aenter__()
             await ws.send('{"type": "start"}')
             await until_running(ws, 0.5)
             await ws.close()                      # the tab is closed
             await asyncio.sleep(2.0)
-            ws = await websockets.connect(url)    # and opened again
+            ws = await SubjectSocket(url).__aenter__()    # and opened again
             s1 = await until_running(ws, 0.0)
             await asyncio.sleep(1.0)
-            ws.transport.abort()                  # the network is cut: no close frame
+            ws.abort()                  # the network is cut: no close frame
             await asyncio.sleep(3.0)
-            ws = await websockets.connect(url)
+            ws = await SubjectSocket(url).__aenter__()
             s2 = await until_running(ws, 0.0)
             await asyncio.sleep(0.5)
             await asyncio.to_thread(api, srv.url, f"/api/x/subjects/{sid}/abort",
@@ -151,7 +151,7 @@ def test_dashboard_shows_the_database_error(tmp_path, browser):
         sid, tok = new_subject(srv.url, "D2")
 
         async def subject():  # a live run keeps rows flowing to the writer
-            async with websockets.connect(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
+            async with SubjectSocket(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
                 await ws.send('{"type": "start"}')
                 while not stop.is_set():
                     try:

@@ -1,0 +1,196 @@
+"""The live run in-process (the server's own SessionManager on a real store and writer, no
+HTTP): the end of a run, the input-silence pause, the input sequence, the run's quality
+figures. Deterministic: the tick groups run on a virtual clock where they need to."""
+import asyncio
+import json
+
+import pytest
+
+from app.config import Settings
+from app import sessions as sess
+from app.scheduler import FixedRateScheduler, VirtualClock
+from study import store as st
+from study.config import StudyConfig
+from study.service import create_study, enrol, load_study
+from study.writer import SampleWriter
+
+
+class FakeSocket:
+    def __init__(self):
+        self.sent = []
+
+    async def send_text(self, text):
+        self.sent.append(json.loads(text))
+
+
+@pytest.fixture
+def env(tmp_path):
+    db = str(tmp_path / "live.db")
+    store = st.open_store(db)
+
+    def make(**cfg):
+        sid = create_study(store=store, config=StudyConfig(**cfg))
+        study = load_study(store=store, study_id=sid)
+        subj = enrol(store=store, study=study, code=f"S{sid}")
+        study.protocol.consent(subj["id"])
+        study.protocol.instructions_done(subj["id"])
+        return study, subj
+    writer = SampleWriter(db, flush_interval=0.05, store=store)
+    yield store, writer, make
+    writer.close()
+    store.close()
+
+
+async def _start(store, writer, study, subj, *, settings=Settings(viewer=False, countdown_s=0)):
+    m = sess.SessionManager(store, writer, settings, None)
+    m.bind(asyncio.get_running_loop())
+    ws = FakeSocket()
+    ch = sess.SubjectChannel(ws)
+    m.attach(subj["id"], ch)
+    ch.task = asyncio.get_running_loop().create_task(ch.pump())
+    run, step = study.protocol.start_run(subj["id"])
+    lr = m.start(st.get_subject(store=store, subject_id=subj["id"]), run, step, study)
+    return m, lr, ws
+
+
+def test_catch_up_ticks_never_tick_a_finished_run(env, monkeypatch):
+    """Catch-up ticks run back to back without yielding (here: a virtual clock, where every
+    deadline is already due). The tick that fills the last sample must end the run; on the
+    old code the next catch-up tick hit the finished loop ('the run is over') and the
+    complete run was stored as interrupted."""
+    store, writer, make = env
+    study, subj = make(familiarisation_s=0.4, run_s=0.4)
+    monkeypatch.setattr(sess, "FixedRateScheduler",
+                        lambda dt: FixedRateScheduler(dt, VirtualClock()))
+    failures = []
+    monkeypatch.setattr(sess.SessionManager, "run_failed",
+                        lambda self, lr, exc: failures.append(exc))
+
+    async def go():
+        m, lr, _ = await _start(store, writer, study, subj)
+        lr.feed((0.2, 0.0))
+        await asyncio.wait_for(lr.task, 10)
+        return m, lr
+    m, lr = asyncio.run(go())
+    assert failures == []
+    run = st.list_runs(store=store, subject_id=subj["id"])[0]
+    assert (run["status"], run["n_samples"]) == ("complete", 10)
+    assert st.get_subject(store=store, subject_id=subj["id"])["step"] == 3  # advanced once
+    done = [e for e in st.list_events(store=store, subject_id=subj["id"])
+            if e["kind"] == "run_done"]
+    assert len(done) == 1 and json.loads(done[0]["detail_json"])["run_id"] == run["id"]
+
+
+@pytest.mark.parametrize("status", ["interrupted", "aborted"])
+def test_a_run_with_all_its_samples_is_complete_whatever_ends_it(env, status):
+    """An abort, a crash report or the shutdown that races the last tick: the run has every
+    sample, so it is complete (and the subject advanced), never interrupted."""
+    store, writer, make = env
+    study, subj = make(familiarisation_s=0.4, run_s=0.4)
+
+    async def go():
+        m, lr, _ = await _start(store, writer, study, subj)
+        lr.feed((0.0, 0.0))
+        while not lr.loop.done:
+            lr.feed((0.0, 0.0))
+            await asyncio.sleep(0.005)
+        await m.finish(lr, status, "too late")   # before the run's own task got to it
+        await asyncio.sleep(0.1)
+        return lr
+    asyncio.run(go())
+    run = st.list_runs(store=store, subject_id=subj["id"])[0]
+    assert run["status"] == "complete" and run["n_samples"] == 10
+    assert st.get_subject(store=store, subject_id=subj["id"])["step"] == 3
+
+
+def test_silent_input_pauses_the_run_and_input_resumes_it(env):
+    store, writer, make = env
+    study, subj = make(familiarisation_s=3.0, run_s=3.0, input_timeout_s=0.3)
+
+    async def go():
+        m, lr, ws = await _start(store, writer, study, subj)
+        for _ in range(20):                      # 0.4 s of input at 50 Hz
+            lr.feed((0.5, 0.0))
+            await asyncio.sleep(0.02)
+        k_stall = lr.loop.k
+        await asyncio.sleep(0.8)                 # the page freezes
+        paused = (lr.phase, sorted(lr.pause_reasons), lr.loop.k)
+        while not lr.loop.done:                  # and comes back
+            lr.feed((0.5, 0.0))
+            await asyncio.sleep(0.02)
+        await asyncio.wait_for(lr.task, 10)
+        return k_stall, paused, ws
+    k_stall, paused, ws = asyncio.run(go())
+    assert paused[0] == "paused" and paused[1] == ["input"]
+    # the run stopped ticking within the timeout: ≤ 0.3 s of silence + one tick
+    assert paused[2] - k_stall <= int(0.3 / 0.04) + 2
+    assert any(m.get("paused_for") == ["input"] for m in ws.sent if m["type"] == "state")
+    run = st.list_runs(store=store, subject_id=subj["id"])[0]
+    ev = [e for e in st.list_events(store=store, subject_id=subj["id"])]
+    reasons = [json.loads(e["detail_json"])["reason"] for e in ev if e["kind"] == "run_paused"]
+    assert reasons == ["input"] and any(e["kind"] == "run_resumed" for e in ev)
+    # stale ticks: between 0.2 s (stale) and 0.3 s (pause) of silence
+    assert 1 <= run["stale_samples"] <= 4
+    assert 0.35 <= run["paused_s"] <= 1.0     # 0.8 s of silence less the 0.3 s timeout
+    assert run["missed_ticks"] is not None and run["dropped_inputs"] == 0
+
+
+def test_older_or_repeated_seq_is_dropped_and_counted(env):
+    store, writer, make = env
+    study, subj = make(familiarisation_s=1.0, run_s=1.0)
+
+    async def go():
+        m, lr, _ = await _start(store, writer, study, subj)
+        lr.feed((0.5, 0.0), seq=10)
+        lr.feed((-0.9, 0.9), seq=9)     # older: dropped
+        lr.feed((-0.9, 0.9), seq=10)    # repeated: dropped
+        held = lr.held.axes
+        seq = 11
+        while not lr.loop.done:
+            lr.feed((0.5, 0.0), seq=seq)
+            seq += 1
+            await asyncio.sleep(0.02)
+        lr.new_connection()             # a new socket numbers from 0 again
+        lr.feed((0.1, 0.0), seq=0)
+        after = lr.held.axes
+        await asyncio.wait_for(lr.task, 10)
+        return held, after
+    held, after = asyncio.run(go())
+    assert held == (0.5, 0.0) and after == (0.1, 0.0)
+    run = [r for r in st.list_runs(store=store, subject_id=subj["id"])][0]
+    assert run["dropped_inputs"] == 2
+    axes = st.get_samples(store=store, run_id=run["id"])[:, 12]
+    assert not (axes == -0.9).any()
+
+
+def test_too_much_stale_input_makes_a_trial_run_invalid_and_repeated(env):
+    store, writer, make = env
+    study, subj = make(familiarisation_s=0.4, run_s=2.0, input_timeout_s=0.45,
+                       max_stale_fraction=0.02)
+
+    async def go():
+        m, lr, _ = await _start(store, writer, study, subj)   # familiarisation
+        while not lr.task.done():
+            lr.feed((0.0, 0.0))
+            await asyncio.sleep(0.02)
+        run, step = study.protocol.start_run(subj["id"])       # the first trial run
+        lr = m.start(st.get_subject(store=store, subject_id=subj["id"]), run, step, study)
+        n = 0
+        while not lr.task.done():
+            n += 1
+            if n % 20 < 15:          # 0.1 s gaps: with 0.04 s ticks, some read stale
+                lr.feed((0.3, 0.0))
+            else:
+                await asyncio.sleep(0.04)
+            await asyncio.sleep(0.02)
+        return lr
+    asyncio.run(go())
+    trial = [r for r in st.list_runs(store=store, subject_id=subj["id"]) if r["kind"] == "trial"]
+    assert len(trial) == 1 and trial[0]["status"] == "invalid"
+    assert trial[0]["stale_samples"] > 0.02 * trial[0]["n_samples"]
+    assert "stale input" in trial[0]["reason"]
+    # repeated like an interrupted run: the subject is still at that run
+    s = st.get_subject(store=store, subject_id=subj["id"])
+    assert s["step"] == trial[0]["step"]
+    run2, _ = study.protocol.start_run(subj["id"])
+    assert run2["attempt"] == 2 and run2["step"] == trial[0]["step"]

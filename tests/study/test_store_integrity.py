@@ -1,0 +1,109 @@
+"""The store's integrity pieces: the v1 → v2 migration keeps every row, one process per
+database (the OS lock), the writer noticing its file removed and saving everything."""
+import os
+import sqlite3
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from study import store as st
+from study.writer import SampleWriter
+
+
+def _v1_database(path):
+    c = sqlite3.connect(path, isolation_level=None)
+    c.executescript(st.MIGRATIONS[1])
+    c.execute("PRAGMA user_version = 1")
+    c.execute("INSERT INTO studies VALUES (1, 'old', 1, '{}', NULL, '{}', '{}', 0)")
+    c.execute("INSERT INTO subjects (id, study_id, code, idx, sequence_index, order_json, "
+              "labels_json, trajectories_json, token, created_at) "
+              "VALUES (1, 1, 'S1', 0, 0, '[]', '{}', '{}', 'tok', 0)")
+    c.execute("INSERT INTO runs (id, subject_id, step, kind, condition, trajectory, attempt, "
+              "status, started_at, n_samples, rmse) VALUES "
+              "(7, 1, 3, 'trial', 'NC', 'step', 1, 'complete', 0, 2, 0.25)")
+    cols = ", ".join(f'"{x}"' for x in st.SAMPLE_COLUMNS)
+    for k in range(2):
+        c.execute(f"INSERT INTO samples (run_id, {cols}) VALUES (7, {k}"
+                  + ", 0" * (len(st.SAMPLE_COLUMNS) - 1) + ")")
+    c.close()
+
+
+def test_v1_database_migrates_with_every_row(tmp_path):
+    db = str(tmp_path / "v1.db")
+    _v1_database(db)
+    store = st.open_store(db)
+    try:
+        assert store.conn.execute("PRAGMA user_version").fetchone()[0] == st.SCHEMA_VERSION
+        run = st.get_run(store=store, run_id=7)
+        assert (run["status"], run["n_samples"], run["rmse"]) == ("complete", 2, 0.25)
+        assert all(k in run for k in st.RUN_QUALITY)
+        assert len(st.get_samples(store=store, run_id=7)) == 2
+        assert store.conn.execute("PRAGMA foreign_key_check").fetchall() == []
+        assert store.conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
+        # the new status is allowed, the old CHECK still refuses nonsense
+        with store.tx() as c:
+            c.execute("UPDATE runs SET status = 'invalid' WHERE id = 7")
+        with pytest.raises(sqlite3.IntegrityError):
+            with store.tx() as c:
+                c.execute("UPDATE runs SET status = 'whatever' WHERE id = 7")
+    finally:
+        store.close()
+
+
+def test_one_process_per_database(tmp_path):
+    db = str(tmp_path / "a.db")
+    lock = st.lock_database(db)
+    code = ("import sys\nfrom study import store as st\n"
+            f"try:\n    st.lock_database({db!r})\nexcept st.DatabaseInUse as e:\n"
+            "    print(e)\n    sys.exit(3)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 3
+    assert r.stdout.strip() == f"database {db} is in use by another lisc server (pid {os.getpid()})"
+    lock.release()
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_writer_notices_a_removed_file_and_saves_everything(tmp_path):
+    db = str(tmp_path / "w.db")
+    store = st.open_store(db)
+    with store.tx() as c:
+        c.execute("INSERT INTO studies VALUES (1, 'x', 1, '{}', NULL, '{}', '{}', 0)")
+        c.execute("INSERT INTO subjects (id, study_id, code, idx, sequence_index, order_json, "
+                  "labels_json, trajectories_json, token, created_at) "
+                  "VALUES (1, 1, 'S1', 0, 0, '[]', '{}', '{}', 'tok', 0)")
+        c.execute("INSERT INTO runs (id, subject_id, step, kind, condition, trajectory, "
+                  "attempt, status, started_at) VALUES (1, 1, 2, 'familiarisation', NULL, "
+                  "'step', 1, 'running', 0)")
+    fatal = []
+    w = SampleWriter(db, flush_interval=0.05, store=store, on_fatal=fatal.append)
+    rows = np.zeros((50, len(st.SAMPLE_COLUMNS)))
+    rows[:, 0] = np.arange(50)
+    try:
+        w.submit(1, rows[:25])
+        assert w.flush()
+        os.unlink(db)
+        t0 = time.monotonic()
+        w.submit(1, rows[25:])
+        while not fatal and time.monotonic() - t0 < 5:
+            time.sleep(0.02)
+        detect = time.monotonic() - t0
+        assert fatal and detect < 1.0
+        assert w.flush()
+        # the store follows: a protocol write after the loss lands in the rescue file
+        st.finish_run(store=store, run_id=1, status="interrupted", n_samples=50, reason="x")
+    finally:
+        w.close()
+    rescue = w.status()["rescue_path"]
+    assert rescue and os.path.dirname(rescue) == str(tmp_path) and rescue in fatal[0]
+    assert fatal[0].startswith("the database file was removed or replaced")
+    assert not os.path.exists(db)              # no new, empty database at the old path
+    store.close()
+    s2 = st.open_store(rescue)
+    ks = st.get_samples(store=s2, run_id=1)[:, 0].astype(int).tolist()
+    assert ks == list(range(50))
+    assert st.get_run(store=s2, run_id=1)["status"] == "interrupted"
+    s2.close()
