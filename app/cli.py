@@ -16,6 +16,16 @@ __all__ = ["main"]
 
 from app.errors import CLIError  # noqa: E402
 
+#: BLAS threads for every command (see :func:`main`).
+BLAS_THREADS = 1
+
+
+def blas_setting() -> list:
+    """The BLAS libraries loaded and their thread counts now (for the design JSON)."""
+    from threadpoolctl import threadpool_info
+    return [{k: i.get(k) for k in ("internal_api", "version", "num_threads", "prefix")}
+            for i in threadpool_info() if i.get("user_api") == "blas"]
+
 
 def _load_params(spec: str, v: float | None):
     from controllers import PAPER_PARAMS, VMParams
@@ -54,10 +64,12 @@ def cmd_design(args) -> int:
     from app.versions import library_versions
     params = _load_params(args.params, args.v)
     t0 = time.perf_counter()
-    design = run_design(params, progress=lambda s: print(f"[design] {s} …", file=sys.stderr))
+    design = run_design(params, xi_method=args.xi,
+                        progress=lambda s: print(f"[design] {s} …", file=sys.stderr))
     total = time.perf_counter() - t0
     d = design.to_dict()
     d["library_versions"] = library_versions()
+    d["blas"] = {"libraries": blas_setting(), "threads_limit": BLAS_THREADS}
     d["timings_s"]["total"] = total
     out = Path(args.out)
     try:
@@ -75,10 +87,13 @@ def cmd_design(args) -> int:
         ("2 NPDG", f"β = {n.beta:.3f}  Δ = {n.delta:g}  gain error {n.gain_error:.1e}  "
                    f"(f) {'ok' if n.constraint_f_ok else 'VIOLATED'}",
          f"{d['timings_s']['npdg']:.3f} s"),
-        ("3 coop. state", f"Ξ_a = {_fmt(design.coop.Xi_a.ravel())}  Ξ_h = {_fmt(design.coop.Xi_h)}",
-         f"{d['timings_s']['cooperation']:.3f} s"),
-        ("4 LISC", f"K_LI = {_fmt(li.K_LI, 2)}  mismatch {li.mismatch:.3f} (rel.)",
-         f"{d['timings_s']['lisc']:.3f} s"),
+        ("3 coop. state", f"Ξ ({design.coop.method}): Ξ_a = {_fmt(design.coop.Xi_a.ravel())}"
+                          f"  Ξ_h = {_fmt(design.coop.Xi_h)}", f"{d['timings_s']['cooperation']:.3f} s"),
+        ("", "reconstruction error of [d_m, dα] along the FISC loop (rel. RMS; Ξ = 0: 1): "
+             + ", ".join(f"{m} {e:.3f}" for m, e in design.xi_errors.items()), ""),
+        ("4 LISC", f"K_LI = {_fmt(li.K_LI, 2)}  mismatch {li.mismatch:.3f} at 25 Hz "
+                   f"({li.mismatch_continuous:.3f} continuous), rel.; ρ = {li.rho:g}, "
+                   f"{li.iterations} BFGS it, converged", f"{d['timings_s']['lisc']:.3f} s"),
     ]
     w = max(len(r[0]) for r in rows)
     for name, val, tm in rows:
@@ -143,6 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--params", default="paper", help="'paper' or a JSON file of VMParams")
     d.add_argument("--v", type=float, default=None, help="override the velocity (m/s)")
     d.add_argument("--out", default="design.json")
+    from controllers import XI_METHODS
+    d.add_argument("--xi", choices=XI_METHODS, default="paper",
+                   help="how the cooperation state's Ξ is formed (default: paper, which "
+                        "reproduces the printed Ξ; see docs/paper-errata.md erratum 10)")
     d.set_defaults(fn=cmd_design)
 
     r = sub.add_parser("paper", help="every printed number of the paper beside ours")
@@ -167,8 +186,12 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from controllers import DesignError
+    from threadpoolctl import threadpool_limits
     try:
-        return args.fn(args)
+        # The matrices here are at most 9×9: BLAS threads only fight each other (and the
+        # 25 Hz loop) over them; on 2 loaded cores they made `lisc design` 10× slower.
+        with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):
+            return args.fn(args)
     except CLIError as exc:
         print(f"lisc: error: {exc}", file=sys.stderr)
         return 2

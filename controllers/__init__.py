@@ -4,7 +4,7 @@ Pure numerics (numpy, scipy, python-control, cvxpy); nothing here does I/O or kn
 web server.
 """
 from ._validation import DesignError
-from .cooperation import CooperationState, cooperation_state
+from .cooperation import XI_METHODS, CooperationState, cooperation_state, reconstruction_error
 from .fisc import FISCDesign, design_fisc
 from .game import (GlobalCost, HumanModel, PAPER_GLOBAL_COST, PAPER_HUMAN, global_cost,
                    vm_game_nash)
@@ -22,7 +22,7 @@ from .published import PUBLISHED
 from .riccati import LQRResult, lqr
 
 __all__ = [
-    "DesignError", "CooperationState", "cooperation_state", "FISCDesign", "design_fisc",
+    "DesignError", "CooperationState", "cooperation_state", "reconstruction_error", "XI_METHODS", "FISCDesign", "design_fisc",
     "GlobalCost", "HumanModel", "PAPER_GLOBAL_COST", "PAPER_HUMAN", "global_cost",
     "vm_game_nash", "LISCController", "LISCDesign", "design_lisc", "extended_system",
     "lisc_closed_loop", "lisc_mismatch", "PAPER_PARAMS", "DiscreteSystem", "SystemMatrices",

@@ -14,11 +14,14 @@ no stabilising solution. We change coordinates to ``[x_c, z]`` with ``x_c = [d_v
 * the gain on ``z`` is a feed-forward of the human's contribution, ``K_z`` (1×2), which no
   Riccati equation determines; it is fitted, together with q, by the nested optimisation
   eq. optim_varga_k: the LISC closed loop with the human model must reproduce u_a of the FISC
-  closed loop.
+  closed loop, as both run at 25 Hz, with a gain regulariser that makes the problem well
+  posed (:func:`design_lisc`).
 
 In the original coordinates ``K_LI = [K_c[0], K_c[1], K_c[2] − K_z Ξ_a, K_z]``. The mismatch is
 ``‖u_a^FI − u_a^LI‖`` in L2 over t ∈ [0, ∞), averaged over x0 ~ N(0, I) with u_a(0) = 0
-(the same x0 distribution as J_g, SPEC erratum 9), computed exactly from a Lyapunov equation.
+(the same x0 distribution as J_g, SPEC erratum 9), computed exactly from a Lyapunov equation:
+on the sampled loops the runtime runs (:func:`lisc_mismatch_sampled`, the design's figure)
+and on the continuous ones (:func:`lisc_mismatch`, beside it).
 """
 from __future__ import annotations
 
@@ -32,8 +35,9 @@ from ._validation import DesignError, as_matrix, check_shape
 from .model import SystemMatrices
 from .riccati import lqr
 
-__all__ = ["LISCDesign", "extended_system", "lisc_closed_loop", "lisc_mismatch", "design_lisc",
-           "LISCController", "MEASURED_STATES"]
+__all__ = ["LISCDesign", "extended_system", "lisc_closed_loop", "lisc_mismatch",
+           "lisc_mismatch_sampled", "design_lisc", "LISCController", "MEASURED_STATES",
+           "LISC_STARTS"]
 
 #: Indices of the states LISC may measure: d_v, dθ.
 MEASURED_STATES = (2, 3)
@@ -112,6 +116,67 @@ def lisc_mismatch(sys: SystemMatrices, K_LI, K_FI, K_h, Xi_a, Xi_h, *, Sigma0=No
     return err / np.sqrt(ref2), err
 
 
+def _sampled_loops(sys: SystemMatrices, K_LI, K_FI, K_h, Xi_a, Xi_h, dt: float, disc=None):
+    """The FISC and LISC loops as the runtime runs them at ``dt``: ``(F, M)``, (4, 4), (5, 5).
+
+    The plant is the exact ZOH of (A, B) with every input held over the tick; the human
+    plays ``u_h[k] = −K_h x[k]``; FISC applies ``u_a[k] = −K_FI x[k]``; LISC applies its
+    held ``u_a[k]`` and integrates ``u̇_a = −K_LI x_e`` over the tick exactly in its own
+    feedback ``k_s = K_LI[2] + K_LI[3:]·Ξ_a`` (as :class:`LISCController`):
+    ``u_a[k+1] = e^{−k_s dt} u_a[k] + (1 − e^{−k_s dt})/k_s · r[k]``.
+    """
+    from .model import discretize
+    d = disc if disc is not None else discretize(sys.A, sys.B, dt)
+    Bda, Bdh = d.Bd[:, :1], d.Bd[:, 1:]
+    k = np.asarray(K_LI, dtype=float).reshape(5)
+    ks = float(k[2] + k[3:] @ np.asarray(Xi_a).reshape(2))
+    kh = (k[3:] @ np.asarray(Xi_h)).reshape(1, 2)
+    a = float(np.exp(-ks * dt))
+    b = dt if abs(ks * dt) < 1e-9 else (1.0 - a) / ks
+    M = np.zeros((5, 5))
+    M[:4, :4] = d.Ad - Bdh @ K_h
+    M[:4, 4:5] = Bda
+    k_meas = np.array([[0.0, 0.0, k[0], k[1]]])
+    M[4:5, :4] = -b * (k_meas - kh @ K_h)
+    M[4, 4] = a
+    F = d.Ad - Bda @ K_FI - Bdh @ K_h
+    return F, M
+
+
+def lisc_mismatch_sampled(sys: SystemMatrices, K_LI, K_FI, K_h, Xi_a, Xi_h, *,
+                          dt: float = 0.04) -> tuple:
+    r"""``(relative, absolute)`` mismatch of u_a between FISC and LISC as run at ``dt``.
+
+    .. math::
+        \text{absolute}^2 = \mathbb{E}_{x_0}\sum_{k \ge 0}
+            \big(u_a^{FI}[k] - u_a^{LI}[k]\big)^2\,dt,\quad
+        \text{relative} = \text{absolute}\big/\big(\mathbb{E}\textstyle\sum (u_a^{FI}[k])^2 dt\big)^{1/2}
+
+    with both sampled loops of :func:`_sampled_loops` from x0 ~ N(0, I), LISC from
+    u_a[0] = 0 (discrete Lyapunov equations). The continuous figure is :func:`lisc_mismatch`.
+    Returns ``(inf, inf)`` when the sampled LISC loop is not stable.
+    """
+    K_FI = as_matrix(K_FI, "K_FI")
+    F, M = _sampled_loops(sys, K_LI, K_FI, K_h, Xi_a, Xi_h, dt)
+    if np.abs(np.linalg.eigvals(M)).max() >= 1:
+        return float("inf"), float("inf")
+    return _sampled_error(F, M, K_FI, dt, _sampled_reference(F, K_FI, dt))
+
+
+def _sampled_reference(F, K_FI, dt) -> float:
+    W = scipy.linalg.solve_discrete_lyapunov(F.T, K_FI.T @ K_FI * dt)
+    return float(np.trace(W))
+
+
+def _sampled_error(F, M, K_FI, dt, ref2) -> tuple:
+    big = scipy.linalg.block_diag(F, M)
+    C = np.hstack([-K_FI, np.zeros((1, 4)), -np.ones((1, 1))])
+    W = scipy.linalg.solve_discrete_lyapunov(big.T, C.T @ C * dt)
+    T = np.vstack([np.eye(4), np.eye(4), np.zeros((1, 4))])
+    err = float(np.sqrt(max(float(np.trace(T.T @ W @ T)), 0.0)))
+    return err / np.sqrt(ref2), err
+
+
 @dataclasses.dataclass(frozen=True)
 class LISCDesign:
     """Result of :func:`design_lisc`.
@@ -123,11 +188,19 @@ class LISCDesign:
     R_LI : (1, 1) ndarray
     K_c : (1, 3) ndarray, the LQR gain on the controllable part
     K_z : (1, 2) ndarray, the fitted gain on z = x_κ − Ξ_a u_a
-    mismatch : float, relative L2 mismatch of u_a to FISC (see :func:`lisc_mismatch`)
-    mismatch_abs : float
-    closed_loop_eigs : (5,) ndarray, LISC with the human model
+    mismatch : float, relative mismatch of u_a to FISC on the sampled loop the runtime runs
+        (:func:`lisc_mismatch_sampled`, at ``dt``)
+    mismatch_abs : float, the same, absolute
+    mismatch_continuous : float, relative, on the continuous loops (:func:`lisc_mismatch`)
+    objective : float, the minimised ``mismatch² + ρ‖K_LI‖²``
+    rho : float, the gain regulariser ρ
+    dt : float, the tick the design was made for (s)
+    closed_loop_eigs : (5,) ndarray, continuous LISC loop with the human model
+    sampled_eigs : (5,) ndarray, eigenvalues of the sampled loop, as s = log(z)/dt (1/s)
     iterations : int
     optimizer_message : str
+    converged : bool, every accepted start converged (always True: otherwise DesignError)
+    starts : tuple of float, the objective each start reached (a spread flags local minima)
     """
 
     K_LI: np.ndarray
@@ -137,34 +210,86 @@ class LISCDesign:
     K_z: np.ndarray
     mismatch: float
     mismatch_abs: float
+    mismatch_continuous: float
+    objective: float
+    rho: float
+    dt: float
     closed_loop_eigs: np.ndarray
+    sampled_eigs: np.ndarray
     iterations: int
     optimizer_message: str
+    converged: bool
+    starts: tuple
 
 
 def _assemble(K_c, K_z, Xi_a):
     return np.hstack([K_c[:, :2], K_c[:, 2:3] - K_z @ Xi_a, K_z])
 
 
-def design_lisc(sys: SystemMatrices, K_FI, K_h, Xi_a, Xi_h, *, q0=(1.0, 1.0, 1.0),
-                K_z0=(0.0, 0.0), omega_max: float = 20.0, k_max: float = 50.0,
-                maxiter: int = 600) -> LISCDesign:
-    """Design K_LI by eq. optim_varga_k on the controllable part (module docstring).
+_WALL = 30.0   # |log q| beyond this is numerically meaningless; an optimum there raises
+
+
+def _objective(sys, K_FI, K_h, Xi_a, Xi_h, *, rho, dt):
+    """``(objective(p), gains(p))`` of :func:`design_lisc` over p = (log q, K_z)."""
+    from .model import discretize
+    A_e, B_e = extended_system(sys, Xi_a)
+    A_c, B_c = A_e[:3, :3], B_e[:3]
+    R = np.eye(1)
+    disc = discretize(sys.A, sys.B, dt)   # once: the objective runs thousands of times
+    F, _ = _sampled_loops(sys, np.zeros((1, 5)), K_FI, K_h, Xi_a, Xi_h, dt, disc)
+    ref2 = _sampled_reference(F, K_FI, dt)
+
+    def gains(p):
+        K_c = lqr(A_c, B_c, np.diag(np.exp(p[:3])), R).K
+        return K_c, p[3:5].reshape(1, 2)
+
+    def objective(p):
+        if np.any(np.abs(p[:3]) > _WALL):
+            return 1e6
+        try:
+            K_c, K_z = gains(p)
+        except DesignError:
+            return 1e6
+        K_LI = _assemble(K_c, K_z, Xi_a)
+        _, M = _sampled_loops(sys, K_LI, K_FI, K_h, Xi_a, Xi_h, dt, disc)
+        if np.abs(np.linalg.eigvals(M)).max() >= 1:
+            return 1e6
+        rel, _ = _sampled_error(F, M, K_FI, dt, ref2)
+        return rel * rel + rho * float((K_LI * K_LI).sum())
+    return objective, gains
+
+
+#: Starts of the nested optimisation, in (log q, K_z); the best converged one is kept.
+LISC_STARTS = ((0.0, 0.0, 0.0, 0.0, 0.0), (2.0, 4.0, 2.0, 0.0, 0.0))
+
+
+def design_lisc(sys: SystemMatrices, K_FI, K_h, Xi_a, Xi_h, *, rho: float = 1e-4,
+                dt: float = 0.04, starts=LISC_STARTS, maxiter: int = 2000) -> LISCDesign:
+    r"""Design K_LI by eq. optim_varga_k on the controllable part (module docstring).
 
     .. math::
-        \\min_{q, K_z}\\ \\lVert u_a^{FI} - u_a^{LI}\\rVert_{L_2}\\quad\\text{s.t.}\\quad
-        K_c = \\mathrm{LQR}\\big(A_c, B_c, \\operatorname{diag}(q), 1\\big)
+        \min_{q, K_z}\ m_s(K_{LI})^2 + ρ\,\lVert K_{LI}\rVert_F^2\quad\text{s.t.}\quad
+        K_c = \mathrm{LQR}\big(A_c, B_c, \operatorname{diag}(q), 1\big),\
+        K_{LI} = [K_c[0], K_c[1], K_c[2] - K_z Ξ_a, K_z]
 
-    Nelder–Mead over ``(log q, K_z)`` (5 parameters). Because LISC starts at u_a(0) = 0
-    while FISC jumps to ``−K_FI x0``, the unconstrained optimum is an infinitely fast loop;
-    the LISC closed loop is therefore constrained to poles with ``|λ| ≤ omega_max`` rad/s
-    (default 20: the published K_LI has its fastest pole at 15.3 rad/s, and a 25 Hz
-    integrator should not be asked for much more), and every gain to ``|K_LI| ≤ k_max``
-    (default 50; the published maximum is 30.5): the gain on x_κ multiplies the human's
-    motor noise. Raises DesignError if no stable LISC loop within these bounds is found.
+    ``m_s`` is the relative u_a mismatch to FISC on the sampled loops the runtime runs at
+    ``dt`` (:func:`lisc_mismatch_sampled`). Without the regulariser the problem is not
+    well posed: LISC starts at u_a(0) = 0 while FISC jumps to −K_FI x0, so the mismatch
+    falls towards an infinitely fast loop and the optimum runs off to infinite gains (with
+    bounds it sits on whichever bound is chosen). ``ρ = 1e-4`` prices a gain of 10 like a
+    mismatch of 0.1. BFGS over ``(log q, K_z)`` (central-difference gradients, gradient
+    tolerance 1e-9) from each of ``starts``; a start that does not converge is not used, the
+    best converged one is kept, and every start's objective is reported (a spread flags a
+    local minimum).
+
+    Raises
+    ------
+    DesignError : no start converged to a stable sampled LISC loop
     """
-    if not (omega_max > 0 and k_max > 0):
-        raise ValueError(f"omega_max, k_max: expected > 0, got {omega_max}, {k_max}")
+    if not (rho > 0 and np.isfinite(rho)):
+        raise ValueError(f"rho: expected a positive number, got {rho}")
+    if not (dt > 0 and np.isfinite(dt)):
+        raise ValueError(f"dt: expected a positive number, got {dt}")
     K_FI = as_matrix(K_FI, "K_FI")
     check_shape(K_FI, (1, 4), "K_FI")
     K_h = as_matrix(K_h, "K_h")
@@ -173,52 +298,38 @@ def design_lisc(sys: SystemMatrices, K_FI, K_h, Xi_a, Xi_h, *, q0=(1.0, 1.0, 1.0
     check_shape(Xi_a, (2, 1), "Xi_a")
     Xi_h = as_matrix(Xi_h, "Xi_h")
     check_shape(Xi_h, (2, 2), "Xi_h")
-    A_e, B_e = extended_system(sys, Xi_a)
-    A_c, B_c = A_e[:3, :3], B_e[:3]
+    objective, gains = _objective(sys, K_FI, K_h, Xi_a, Xi_h, rho=rho, dt=dt)
+    wall = _WALL
     R = np.eye(1)
-
-    def gains(p):
-        K_c = lqr(A_c, B_c, np.diag(np.exp(p[:3])), R).K
-        K_z = p[3:5].reshape(1, 2)
-        return K_c, K_z
-
-    def objective(p):
-        if np.any(np.abs(p[:3]) > 25):
-            return 1e6
-        try:
-            K_c, K_z = gains(p)
-        except DesignError:
-            return 1e6
-        K_LI = _assemble(K_c, K_z, Xi_a)
-        fastest = np.abs(np.linalg.eigvals(lisc_closed_loop(sys, K_LI, K_h, Xi_a, Xi_h))).max()
-        excess = max(fastest / omega_max, np.abs(K_LI).max() / k_max)
-        if excess > 1:
-            return 1e3 * excess  # outside the bounds: a wall that still points back
-        rel, _ = lisc_mismatch(sys, K_LI, K_FI, K_h, Xi_a, Xi_h)
-        return rel if np.isfinite(rel) else 1e6
-
-    p0 = np.concatenate([np.log(np.asarray(q0, dtype=float)), np.asarray(K_z0, dtype=float)])
-    best = None
-    for _ in range(2):  # a restart: Nelder–Mead stalls on this landscape otherwise
-        opt = scipy.optimize.minimize(objective, p0 if best is None else best.x,
-                                      method="Nelder-Mead",
-                                      options={"maxiter": maxiter, "xatol": 1e-8,
-                                               "fatol": 1e-12, "adaptive": True})
-        if best is not None and opt.fun >= best.fun - 1e-12:
-            best = opt if opt.fun < best.fun else best
-            break
-        best = opt
-    if not np.isfinite(best.fun) or best.fun >= 1e3:
-        raise DesignError("LISC: no stabilising gain within the bandwidth "
-                          f"{omega_max:g} rad/s and |K| ≤ {k_max:g} found by the nested "
-                          "optimisation")
+    # BFGS on central-difference gradients: the objective is smooth, and the gradient to
+    # ~1e-10 pins the optimum far tighter than a simplex's function values can (the
+    # landscape is flat along K_z: Nelder–Mead left 1e-5 between runs).
+    opts = {"maxiter": maxiter, "gtol": 1e-9, "finite_diff_rel_step": 1e-5}
+    results = [scipy.optimize.minimize(objective, np.asarray(p0, dtype=float), method="BFGS",
+                                       jac="3-point", options=opts) for p0 in starts]
+    ok = [r for r in results if r.success and r.fun < 1e3]
+    if not ok:
+        raise DesignError("LISC: the nested optimisation did not converge from any start ("
+                          + "; ".join(f"{r.message} at objective {r.fun:.4g}" for r in results)
+                          + ")")
+    best = min(ok, key=lambda r: r.fun)
+    if np.any(np.abs(best.x[:3]) > wall - 1):
+        raise DesignError(f"LISC: the optimum sits at the |log q| ≤ {wall:g} wall "
+                          f"(log q = {np.round(best.x[:3], 2).tolist()})")
     K_c, K_z = gains(best.x)
     K_LI = _assemble(K_c, K_z, Xi_a)
-    rel, ab = lisc_mismatch(sys, K_LI, K_FI, K_h, Xi_a, Xi_h)
+    rel, ab = lisc_mismatch_sampled(sys, K_LI, K_FI, K_h, Xi_a, Xi_h, dt=dt)
+    rel_c, _ = lisc_mismatch(sys, K_LI, K_FI, K_h, Xi_a, Xi_h)
     eigs = np.linalg.eigvals(lisc_closed_loop(sys, K_LI, K_h, Xi_a, Xi_h))
+    _, M = _sampled_loops(sys, K_LI, K_FI, K_h, Xi_a, Xi_h, dt)
+    s_eigs = np.log(np.linalg.eigvals(M).astype(complex)) / dt
     return LISCDesign(K_LI=K_LI, Q_LI=np.diag(np.exp(best.x[:3])), R_LI=R, K_c=K_c, K_z=K_z,
-                      mismatch=rel, mismatch_abs=ab, closed_loop_eigs=eigs,
-                      iterations=int(best.nit), optimizer_message=str(best.message))
+                      mismatch=rel, mismatch_abs=ab, mismatch_continuous=rel_c,
+                      objective=float(best.fun), rho=float(rho), dt=float(dt),
+                      closed_loop_eigs=eigs, sampled_eigs=s_eigs,
+                      iterations=int(sum(r.nit for r in results)),
+                      optimizer_message=str(best.message), converged=True,
+                      starts=tuple(float(r.fun) for r in results))
 
 
 class LISCController:

@@ -8,7 +8,7 @@ from typing import Callable
 
 import numpy as np
 
-from .cooperation import CooperationState, cooperation_state
+from .cooperation import XI_METHODS, CooperationState, cooperation_state, reconstruction_error
 from .fisc import FISCDesign, design_fisc
 from .game import GlobalCost, HumanModel, PAPER_GLOBAL_COST, PAPER_HUMAN, global_cost
 from .lisc import LISCDesign, design_lisc, lisc_closed_loop
@@ -104,6 +104,8 @@ class Design:
     coop: CooperationState
     lisc: LISCDesign
     timings: dict
+    #: relative RMS error of [d_m, dα] from Ξ u along the FISC Nash closed loop, per method
+    xi_errors: dict = dataclasses.field(default_factory=dict)
 
     @property
     def controllers(self) -> ControllerSet:
@@ -139,27 +141,44 @@ class Design:
                      "csme": self.npdg_csme,
                      "identification": {"x0s": [list(x) for x in IDENT_X0S],
                                         "horizon_s": IDENT_HORIZON, "dt_s": 0.04}},
-            "cooperation": {"Xi_a": arr(c.Xi_a), "Xi_h": arr(c.Xi_h), "rows": list(c.rows)},
+            "cooperation": {"Xi_a": arr(c.Xi_a), "Xi_h": arr(c.Xi_h), "rows": list(c.rows),
+                            "method": c.method,
+                            "reconstruction_error": dict(self.xi_errors),
+                            "reconstruction_error_note": (
+                                "relative RMS error of [d_m, dα] from Ξ·u along the FISC "
+                                "Nash closed loop, x0 ~ N(0, I), infinite horizon; Ξ = 0 "
+                                "gives 1")},
             "lisc": {"K_LI": arr(li.K_LI), "Q_LI": arr(li.Q_LI), "R_LI": arr(li.R_LI),
                      "K_c": arr(li.K_c), "K_z": arr(li.K_z), "mismatch": li.mismatch,
                      "mismatch_abs": li.mismatch_abs,
+                     "mismatch_note": f"relative L2 mismatch of u_a to FISC on the loops as "
+                                      f"sampled at {li.dt:g} s (the runtime)",
+                     "mismatch_continuous": li.mismatch_continuous,
+                     "objective": li.objective, "rho": li.rho, "dt": li.dt,
                      "closed_loop_eigs": arr(li.closed_loop_eigs),
-                     "iterations": li.iterations},
+                     "sampled_eigs": arr(li.sampled_eigs),
+                     "iterations": li.iterations, "converged": li.converged,
+                     "optimizer_message": li.optimizer_message,
+                     "starts": list(li.starts)},
             "controllers": self.controllers.to_dict(),
             "timings_s": dict(self.timings),
         }
 
 
 def run_design(params: VMParams = PAPER_PARAMS, *, human: HumanModel = PAPER_HUMAN,
-               cost: GlobalCost = PAPER_GLOBAL_COST,
+               cost: GlobalCost = PAPER_GLOBAL_COST, xi_method: str = "paper",
                progress: Callable[[str], None] | None = None) -> Design:
     """NC, then steps 1–4: FISC (eq. optim_flad), NPDG (eq. optim_find_pot_games), the
     cooperation state (eq. coop_state_B), LISC (eq. optim_varga_k).
 
     Step 2 identifies K̂ by least squares from noise-free FISC closed-loop runs
     (:data:`IDENT_X0S`, 10 s at 25 Hz) and solves the exact LMI; step 3 uses the Riccati
-    solution of the identified (Q_p, R_p). ``progress`` is called with each step's name.
+    solution of the identified (Q_p, R_p) by ``xi_method`` (one of
+    :data:`controllers.cooperation.XI_METHODS`; least-squares along the FISC Nash closed
+    loop). ``progress`` is called with each step's name.
     """
+    if xi_method not in XI_METHODS:
+        raise ValueError(f"xi_method: expected one of {list(XI_METHODS)}, got {xi_method!r}")
     say = progress or (lambda s: None)
     sys = system_matrices(params)
     timings = {}
@@ -194,8 +213,16 @@ def run_design(params: VMParams = PAPER_PARAMS, *, human: HumanModel = PAPER_HUM
             csme(A_cl, A_p)
 
     npdg, max_sig, max_dx, E = timed("npdg", step_npdg)
-    coop = timed("cooperation", lambda: cooperation_state(sys.A, sys.B, npdg.P_care, npdg.Q_p))
+    K_nash = np.vstack([fisc.K_a, fisc.K_h])
+
+    def step_coop():
+        every = {m: cooperation_state(sys.A, sys.B, npdg.P_care, npdg.Q_p, method=m, K=K_nash)
+                 for m in XI_METHODS}
+        errors = {m: reconstruction_error(sys.A, sys.B, K_nash,
+                                          np.hstack([c.Xi_a, c.Xi_h])) for m, c in every.items()}
+        return every[xi_method], errors
+    coop, xi_errors = timed("cooperation", step_coop)
     lisc = timed("lisc", lambda: design_lisc(sys, fisc.K_a, fisc.K_h, coop.Xi_a, coop.Xi_h))
     return Design(params=params, human=human, cost=cost, K_NC=K_NC, fisc=fisc, npdg=npdg,
                   npdg_max_sigma=max_sig, npdg_max_dx=max_dx, npdg_csme=E, coop=coop,
-                  lisc=lisc, timings=timings)
+                  lisc=lisc, timings=timings, xi_errors=xi_errors)

@@ -1,15 +1,24 @@
 """The reproduction report behind ``lisc paper``: every printed number of the paper beside
-ours, with the max abs difference and a status (``reproduced``, ``erratum`` or
-``not-reproducible``) and the reason."""
+ours, with the max abs difference, a status and the reason. The statuses say what was shown:
+
+* ``reproduced``: computed from the paper's stated inputs alone;
+* ``consistent``: agrees with a model whose free parameters were fitted to these very
+  numbers (the note says which parameters and how many);
+* ``stable``: only a stability claim was checked;
+* ``erratum``: the printed number or equation is wrong (the note says why);
+* ``not-reproducible``: what the paper leaves out to compute it (the note says what).
+"""
 from __future__ import annotations
 
 import dataclasses
 
 import numpy as np
+import scipy.linalg
 
-from .cooperation import cooperation_state
+from ._validation import DesignError
+from .cooperation import XI_METHODS, cooperation_state, reconstruction_error
 from .game import PAPER_HUMAN, vm_game_nash
-from .lisc import extended_system, lisc_closed_loop
+from .lisc import extended_system, lisc_closed_loop, lisc_mismatch
 from .model import PAPER_PARAMS, VMParams, system_matrices
 from .nash import coupled_residual
 from .nc import design_nc
@@ -19,8 +28,15 @@ from .riccati import lqr
 
 __all__ = ["ReproRow", "reproduction_rows", "TOLERANCES"]
 
-#: Tolerances (max abs entry) for "reproduced", stated per quantity (SPEC §1, issue 2).
+#: Tolerances (max abs entry) for a match, stated per quantity (SPEC §1, issue 2).
 TOLERANCES = {"P_p": 0.005, "Xi_a": 0.003, "Xi_h": 0.003, "K_NC": 0.005}
+
+STATUSES = ("reproduced", "consistent", "stable", "erratum", "not-reproducible")
+
+#: What "consistent" means for the model-dependent rows (SPEC §1).
+FITTED = ("the paper set's 4 free parameters (v, L, α_e, a_e; the paper prints none but v, "
+          "as 1.2) were fitted to the printed P_p and Ξ (P_p's 10 distinct entries and Ξ's 6: 16 numbers): this agreement is what "
+          "they were chosen for")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,10 +63,11 @@ def _diff(a, b) -> float:
     return float(np.abs(np.asarray(a, dtype=float) - np.asarray(b, dtype=float)).max())
 
 
-def _row(name, pub, ours, tol, note_ok, note_bad, bad_status="not-reproducible"):
+def _row(name, pub, ours, tol, note_ok, note_bad, bad_status="not-reproducible",
+         ok_status="reproduced"):
     d = _diff(pub, ours)
     ok = d <= tol
-    return ReproRow(name, _l(pub), _l(ours), d, "reproduced" if ok else bad_status,
+    return ReproRow(name, _l(pub), _l(ours), d, ok_status if ok else bad_status,
                     (note_ok if ok else note_bad) + f" (tolerance {tol:g})")
 
 
@@ -78,7 +95,7 @@ def reproduction_rows(params: VMParams = PAPER_PARAMS, *, design=None, noise_see
     try:
         lqr(A_printed, sys.B, np.eye(4), np.eye(3))
         stab = True
-    except Exception:
+    except DesignError:   # only "no stabilising solution"; any other error is a bug
         stab = False
     rows.append(ReproRow("A", _l(A_printed), _l(sys.A), _diff(A_printed, sys.A), "erratum",
                          "printed A has v at (3,3): d_v is then uncontrollable and unstable "
@@ -86,17 +103,37 @@ def reproduction_rows(params: VMParams = PAPER_PARAMS, *, design=None, noise_see
 
     care = lqr(sys.A, sys.B, P.Q_p, P.R_p)
     rows.append(_row("P_p", P.P_p, care.P, TOLERANCES["P_p"],
-                     "CARE of the printed Q_p, R_p at the paper set",
-                     "CARE of the printed Q_p, R_p differs"))
+                     f"CARE of the printed Q_p, R_p at the paper set; {FITTED}",
+                     "CARE of the printed Q_p, R_p differs", ok_status="consistent"))
     cs = cooperation_state(sys.A, sys.B, P.P_p, P.Q_p)
     rows.append(_row("Xi_a", P.Xi_a, cs.Xi_a, TOLERANCES["Xi_a"],
                      "rows (d_m, dα) of +[PA+Q−AᵀP]†PB from the printed P_p, Q_p (erratum 3: "
-                     "no leading minus)", "cooperation state differs"))
+                     f"no leading minus); {FITTED}", "cooperation state differs",
+                     ok_status="consistent"))
     rows.append(_row("Xi_h", P.Xi_h, cs.Xi_h, TOLERANCES["Xi_h"],
-                     "as Xi_a, the u_h columns", "cooperation state differs"))
+                     f"as Xi_a, the u_h columns; {FITTED}", "cooperation state differs",
+                     ok_status="consistent"))
     rows.append(_row("K_NC", P.K_NC, design_nc(params).K, TOLERANCES["K_NC"],
-                     "LQR of the vehicle subsystem, Q = diag(1.21, 8.04), R = 1 (erratum 7)",
-                     "NC LQR differs"))
+                     "LQR of the vehicle subsystem with Q = diag(1.21, 8.04), R = 1 (erratum "
+                     "7); the 2 weights were back-solved from the 2 printed gains (1.21 = 1.1², "
+                     "8.04 = 3.2² − 2·1.1), so this shows only that the gain is an LQR",
+                     "NC LQR differs", ok_status="consistent"))
+
+    # The cooperation state as an estimate (erratum 10): the printed Ξ along the Nash loop
+    # of the printed Q_a_FI, beside the correct-costate and least-squares forms.
+    nash0 = vm_game_nash(sys, P.Q_a_FI, np.eye(1), np.zeros((2, 2)), PAPER_HUMAN)
+    K0 = np.vstack(nash0.K)
+    errs = {m: reconstruction_error(sys.A, sys.B, K0, np.hstack([c.Xi_a, c.Xi_h]))
+            for m in XI_METHODS
+            for c in [cooperation_state(sys.A, sys.B, P.P_p, P.Q_p, method=m, K=K0)]}
+    errs["printed"] = reconstruction_error(sys.A, sys.B, K0, np.hstack([P.Xi_a, P.Xi_h]))
+    rows.append(ReproRow(
+        "Xi_reconstruction", "x_κ estimates [d_m, dα] (implied)",
+        {k: round(v, 4) for k, v in errs.items()}, None, "erratum",
+        "relative RMS error of [d_m, dα] from Ξ·u along the Nash loop of the printed Q_a_FI, "
+        f"x0 ~ N(0, I) (Ξ = 0 gives 1): the printed Ξ {errs['printed']:.3f} is worse than no "
+        f"estimate; the correct costate (λ̇ = −Qx − Aᵀλ) gives {errs['costate']:.3f}, the "
+        f"least-squares Ξ {errs['least-squares']:.3f} (erratum 10)"))
 
     nash = vm_game_nash(sys, P.Q_a_FI, np.eye(1), np.zeros((2, 2)), PAPER_HUMAN)
     eigs = np.linalg.eigvals(nash.A_cl)
@@ -143,18 +180,42 @@ def reproduction_rows(params: VMParams = PAPER_PARAMS, *, design=None, noise_see
     e_li = np.linalg.eigvals(A_li)
     stable = bool(e_li.real.max() < 0)
     rows.append(ReproRow("LISC_closed_loop", "stable", {"stable": stable, "eigs": _l(np.sort_complex(e_li))},
-                         None, "reproduced" if stable else "not-reproducible",
-                         "published K_LI and Ξ with the Nash human of the printed Q_a_FI"))
+                         None, "stable" if stable else "not-reproducible",
+                         "only stability is checked: published K_LI and Ξ with the Nash human of "
+                         "the printed Q_a_FI"))
+    K_FI_p = np.asarray(P.K_FI, dtype=float).reshape(1, 4)
+    mis, _ = lisc_mismatch(sys, P.K_LI, K_FI_p, nash.K[1], P.Xi_a, P.Xi_h)
+    rows.append(ReproRow(
+        "LISC_vs_printed_K_FI", "LISC approximates FISC (implied)",
+        {"relative_L2_mismatch_u_a": round(mis, 4)}, None, "not-reproducible",
+        f"the published K_LI misses the u_a of the printed K_FI by {mis:.0%} (relative L2 over "
+        "t ≥ 0, x0 ~ N(0, I), u_a(0) = 0, the Nash human of the printed Q_a_FI): the nested "
+        "optimisation's settings (x0, horizon, bounds) are not given"))
 
-    R_min = float(np.linalg.eigvalsh(P.R_p).min())
-    Q_min = float(np.linalg.eigvalsh(P.Q_p).min())
-    rows.append(ReproRow("Q_p", _l(P.Q_p), _l(design.npdg.Q_p), _diff(P.Q_p, design.npdg.Q_p),
-                         "erratum",
-                         f"printed Q_p has λ_min = {Q_min:.3f} < 1, violating the LMI's own "
-                         "I ⪯ blkdiag(Q,R): not an output of eq. optim_find_pot_games as printed "
-                         "(erratum 6); ours is the LMI on our FISC"))
-    rows.append(ReproRow("R_p", _l(P.R_p), _l(design.npdg.R_p), _diff(P.R_p, design.npdg.R_p),
-                         "erratum", f"printed R_p has λ_min = {R_min:.3f} < 1 (erratum 6)"))
+    # Q_p, R_p: (b) and (c) of the LMI are homogeneous in (P_p, Q_p, R_p), so a scaled
+    # solution solves them too; only (d)'s I ⪯ blkdiag(Q, R) fixes the scale.
+    M = scipy.linalg.block_diag(P.Q_p, P.R_p)
+    lam = float(np.linalg.eigvalsh(M).min())
+    lam_scaled = float(np.linalg.eigvalsh(M / lam).min())
+    K_pot = np.linalg.solve(P.R_p, sys.B.T @ P.P_p)      # (c) defines K̂ from P_p, R_p
+    A_pot = sys.A - sys.B @ K_pot
+    res_b = A_pot.T @ P.P_p + P.P_p @ A_pot + P.Q_p + K_pot.T @ P.R_p @ K_pot
+    rel_b = float(np.abs(res_b).max() / np.abs(P.Q_p).max())
+    norm_ok = abs(lam_scaled - 1) < 1e-9 and rel_b < 0.01
+    note = (f"a normalised LMI output: (b) and (c) are homogeneous, and (b) holds for the "
+            f"printed triple to {rel_b:.1%} of max|Q_p| (with K̂ = R_p⁻¹BᵀP_p from (c)); the "
+            f"printed λ_min(blkdiag(Q_p, R_p)) = {lam:.3f} violates (d)'s I ⪯ blkdiag, and "
+            f"divided by it the triple meets (d) with λ_min = {lam_scaled:.3f}. The scale the "
+            "paper printed is its own choice (erratum 6); ours is the LMI on our FISC")
+    for name, pub, ours in (("Q_p", P.Q_p, design.npdg.Q_p), ("R_p", P.R_p, design.npdg.R_p)):
+        rows.append(ReproRow(name, _l(pub), _l(ours), _diff(pub, ours),
+                             "consistent" if norm_ok else "erratum", note))
+    rows.append(ReproRow(
+        "K_a_from_printed_NPDG", _l(P.K_FI), _l(K_pot[0]), _diff(P.K_FI, K_pot[0]), "erratum",
+        f"the automation gain implied by the printed P_p, R_p (R_p⁻¹BᵀP_p, first row) is "
+        f"{_diff(K_pot[0], nash.K[0]):.3f} from the Nash gain of the printed Q_a_FI and "
+        f"{_diff(K_pot[0], P.K_FI):.3f} from the printed K_FI: evidence that the printed K_FI "
+        "is the misprint (erratum 5)"))
 
     cfg = NoiseStudyConfig(seeds=noise_seeds)
     rng = rng if rng is not None else np.random.default_rng(0)

@@ -1,4 +1,6 @@
 import json
+
+import numpy as np
 import subprocess
 import sys
 
@@ -56,16 +58,28 @@ def test_paper_json_rows(capsys):
     rows = json.loads(capsys.readouterr().out)
     names = {r["name"] for r in rows}
     for n in ("P_p", "Xi_a", "Xi_h", "K_NC", "K_FI", "K_nash_from_Q_a_FI", "LISC_closed_loop",
+              "LISC_vs_printed_K_FI", "K_a_from_printed_NPDG", "Xi_reconstruction",
               "Q_p", "R_p", "noise_table"):
         assert n in names
     by = {r["name"]: r for r in rows}
+    # Fitted parameters or back-solved weights: consistent, not reproduced (issue 13 §3)
     for n in ("P_p", "Xi_a", "Xi_h", "K_NC"):
-        assert by[n]["status"] == "reproduced"
+        assert by[n]["status"] == "consistent"
+    assert "4 free parameters" in by["P_p"]["note"] and "back-solved" in by["K_NC"]["note"]
+    assert by["LISC_closed_loop"]["status"] == "stable"
     assert by["K_nash_from_Q_a_FI"]["status"] == "erratum"
     assert by["P_p"]["max_abs_diff"] < 0.005
+    # The published K_LI misses the printed K_FI's u_a by 81 % (tolerance 1 point)
+    assert abs(by["LISC_vs_printed_K_FI"]["ours"]["relative_L2_mismatch_u_a"] - 0.81) < 0.01
+    # Q_p, R_p: a normalised LMI output; the implied automation gain (issue 13 §3)
+    assert by["Q_p"]["status"] == by["R_p"]["status"] == "consistent"
+    np.testing.assert_allclose(by["K_a_from_printed_NPDG"]["ours"],
+                               [1.377, -0.037, 0.861, 1.443], atol=1e-3)
+    assert by["Xi_reconstruction"]["ours"]["printed"] > 1.0
     for r in rows:
         assert set(r) == {"name", "published", "ours", "max_abs_diff", "status", "note"}
-        assert r["status"] in ("reproduced", "erratum", "not-reproducible")
+        assert r["status"] in ("reproduced", "consistent", "stable", "erratum",
+                               "not-reproducible")
 
 
 def test_npdg_noise_cli(capsys):

@@ -2,8 +2,10 @@
 import numpy as np
 import pytest
 
-from controllers import (LISCController, PUBLISHED, design_fisc, extended_system, global_cost,
-                         lisc_closed_loop, lisc_mismatch, system_matrices, vm_game_nash)
+from controllers import (DesignError, LISCController, PUBLISHED, design_fisc, design_lisc,
+                         extended_system, global_cost, lisc_closed_loop, lisc_mismatch,
+                         system_matrices, vm_game_nash)
+from controllers.lisc import lisc_mismatch_sampled
 from controllers.game import GlobalCost
 
 
@@ -52,15 +54,54 @@ def test_extended_system_has_two_uncontrollable_modes():
 
 def test_designed_lisc_is_stable_and_close_to_fisc(paper_design):
     li = paper_design.lisc
-    assert li.closed_loop_eigs.real.max() < 0
-    assert np.abs(li.closed_loop_eigs).max() <= 20.0 + 1e-6
-    # Mismatch bound: measured 0.394; the published K_LI gives 0.84 under the same measure.
-    assert li.mismatch < 0.5
+    assert li.converged and li.closed_loop_eigs.real.max() < 0
+    assert np.abs(np.exp(li.sampled_eigs * li.dt)).max() < 1      # the 25 Hz loop too
+    # Measured at the paper set: 0.624 on the 25 Hz loops, 0.540 continuous. The published
+    # K_LI and Ξ, with the Nash pair of the printed Q_a_FI, give 0.826 and 0.84.
+    assert li.mismatch < 0.7 and li.mismatch_continuous < 0.6
     m = system_matrices()
     nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
     pub, _ = lisc_mismatch(m, PUBLISHED.K_LI, nash.K[0], nash.K[1], PUBLISHED.Xi_a,
                            PUBLISHED.Xi_h)
-    assert pub > li.mismatch
+    pub_s, _ = lisc_mismatch_sampled(m, PUBLISHED.K_LI, nash.K[0], nash.K[1],
+                                     PUBLISHED.Xi_a, PUBLISHED.Xi_h)
+    assert pub > li.mismatch_continuous and pub_s > li.mismatch
+    # every start reached the same optimum (no local minimum taken for the design)
+    assert max(li.starts) - min(li.starts) < 1e-9
+
+
+def test_lisc_design_is_the_same_across_runs_and_blas_threads():
+    """The same inputs give the same K_LI to 1e-6, with one BLAS thread or two."""
+    from threadpoolctl import threadpool_limits
+    m = system_matrices()
+    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    args = (m, nash.K[0], nash.K[1], np.array(PUBLISHED.Xi_a), np.array(PUBLISHED.Xi_h))
+    out = []
+    for threads in (1, 2, 1):
+        with threadpool_limits(limits=threads, user_api="blas"):
+            out.append(design_lisc(*args).K_LI)
+    for K in out[1:]:
+        np.testing.assert_allclose(K, out[0], rtol=0, atol=1e-6)
+
+
+def test_lisc_design_raises_when_the_optimiser_does_not_converge():
+    m = system_matrices()
+    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    with pytest.raises(DesignError, match="did not converge"):
+        design_lisc(m, nash.K[0], nash.K[1], np.array(PUBLISHED.Xi_a),
+                    np.array(PUBLISHED.Xi_h), maxiter=3)
+
+
+def test_sampled_mismatch_tends_to_the_continuous_one():
+    """The 25 Hz figure is the runtime's loop: as dt → 0 it tends to the continuous one."""
+    m = system_matrices()
+    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    args = (m, PUBLISHED.K_LI, nash.K[0], nash.K[1], PUBLISHED.Xi_a, PUBLISHED.Xi_h)
+    cont, _ = lisc_mismatch(*args)
+    fine, _ = lisc_mismatch_sampled(*args, dt=1e-3)
+    coarse, _ = lisc_mismatch_sampled(*args, dt=0.04)
+    assert abs(fine - cont) < 0.01 * cont
+    assert abs(coarse - cont) > 0.05 * cont   # at 25 Hz the difference is real (k·dt ≈ 0.8)
 
 
 def _runtime_vs_continuous(c, dt, T=5.0):

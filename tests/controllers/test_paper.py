@@ -55,3 +55,15 @@ def test_printed_A_is_not_stabilisable():
     A[2, 3], A[2, 2] = 0.0, 1.25
     with pytest.raises(DesignError):
         lqr(A, m.B, np.eye(4), np.eye(3))
+
+
+def test_reproduction_lets_unexpected_errors_raise(monkeypatch):
+    """A bug must not count as support for an erratum (issue 13 §3): only DesignError means
+    'no stabilising solution'."""
+    import controllers.reproduction as rep
+
+    def broken(*a, **k):
+        raise RuntimeError("a bug")
+    monkeypatch.setattr(rep, "lqr", broken)
+    with pytest.raises(RuntimeError, match="a bug"):
+        rep.reproduction_rows(noise_seeds=2)
