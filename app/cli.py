@@ -64,7 +64,9 @@ def cmd_design(args) -> int:
     from app.versions import library_versions
     params = _load_params(args.params, args.v)
     t0 = time.perf_counter()
-    design = run_design(params, xi_method=args.xi,
+    if not (args.rho > 0 and args.rho < float("inf")):
+        raise CLIError(f"--rho: expected a positive number, got {args.rho}")
+    design = run_design(params, xi_method=args.xi, lisc_rho=args.rho,
                         progress=lambda s: print(f"[design] {s} …", file=sys.stderr))
     total = time.perf_counter() - t0
     d = design.to_dict()
@@ -162,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--xi", choices=XI_METHODS, default="paper",
                    help="how the cooperation state's Ξ is formed (default: paper, which "
                         "reproduces the printed Ξ; see docs/paper-errata.md erratum 10)")
+    d.add_argument("--rho", type=float, default=1e-4,
+                   help="LISC's gain regulariser ρ in mismatch² + ρ‖K_LI‖² (default 1e-4; "
+                        "smaller: larger gains, closer to FISC; docs/lisc-xi.md)")
     d.set_defaults(fn=cmd_design)
 
     r = sub.add_parser("paper", help="every printed number of the paper beside ours")

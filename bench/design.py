@@ -1,7 +1,9 @@
-"""Benchmark of the design pipeline (issue 2). Prints median times; not a timed test.
+"""Benchmark of the design pipeline (issues 2 and 13). Prints median times and counts; not a
+timed test.
 
 Run: .venv/bin/python bench/design.py
-Targets on a 2-core machine: one Nash solve < 5 ms, whole pipeline < 5 s.
+Targets on a 2-core machine: one Nash solve < 5 ms, whole pipeline < 5 s, `lisc design`
+beside two busy processes ≤ 2 × idle. Also: the seeded hard game set (solved, wrong roots).
 """
 from __future__ import annotations
 
@@ -32,6 +34,15 @@ def median_time(fn, repeat):
 
 
 def main():
+    from threadpoolctl import threadpool_limits
+    # As `lisc` runs them (app/cli.py): one BLAS thread for these small matrices.
+    with threadpool_limits(limits=1, user_api="blas"):
+        timings()
+    loaded()
+    hard()
+
+
+def timings():
     m = system_matrices()
     Qa = np.array(PUBLISHED.Q_a_FI)
     nash = vm_game_nash(m, Qa, np.eye(1), np.zeros((2, 2)))
@@ -63,6 +74,58 @@ def main():
     print(f"LISC design (nested optimisation)   {t_lisc:8.3f} s")
     print(f"whole pipeline run_design()         {t_all:8.3f} s    target < 5 s")
     print(f"whole `lisc design` (new process)   {t_cli:8.3f} s    (includes imports)")
+
+
+def _cli_design():
+    subprocess.run([sys.executable, "-m", "app.cli", "design", "--out",
+                    "/tmp/lisc-bench-design.json"], check=True, capture_output=True)
+
+
+def loaded():
+    """`lisc design` (one BLAS thread) idle and beside two busy processes; the library with
+    the BLAS default threads beside them, for contrast."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+    idle = median_time(_cli_design, 3)
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        time.sleep(1.0)
+        under = median_time(_cli_design, 3)
+        n_default = max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+        with threadpool_limits(limits=n_default, user_api="blas"):
+            lib_default = median_time(run_design, 3)
+        with threadpool_limits(limits=1, user_api="blas"):
+            lib_one = median_time(run_design, 3)
+    finally:
+        for p in busy:
+            p.kill()
+    print(f"`lisc design`, idle                  {idle:8.3f} s")
+    print(f"`lisc design`, 2 busy processes      {under:8.3f} s    = {under / idle:.2f} × idle "
+          f"(target ≤ 2)")
+    print(f"run_design(), 2 busy, {n_default} BLAS threads  {lib_default:8.3f} s    "
+          f"(1 thread: {lib_one:.3f} s)")
+
+
+def hard():
+    """The seeded hard set of tests/controllers/hard_games.py, cold start."""
+    from controllers import DesignError, feedback_nash
+    from tests.controllers.hard_games import hard_games, is_stabilising_nash
+    games = hard_games()
+    counts = {"team-LQR start": 0, "fallbacks": 0, "failed": 0, "wrong": 0}
+    t0 = time.perf_counter()
+    for A, B, Q, R in games:
+        try:
+            r = feedback_nash(A, B, Q, R)
+        except DesignError:
+            counts["failed"] += 1
+            continue
+        counts["team-LQR start" if r.start == "lqr" else "fallbacks"] += 1
+        if not is_stabilising_nash(A, B, Q, R, r.P, r.K):
+            counts["wrong"] += 1
+    el = time.perf_counter() - t0
+    print(f"hard set ({len(games)} games, cold start): solved "
+          f"{counts['team-LQR start'] + counts['fallbacks']} ({counts['team-LQR start']} from the "
+          f"team-LQR start, {counts['fallbacks']} by the fallbacks), failed {counts['failed']}, "
+          f"wrong roots {counts['wrong']}; {el:.1f} s")
 
 
 if __name__ == "__main__":

@@ -26,8 +26,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tests.app.faults import kill_cycle  # noqa: E402
-from tests.app.integrity import (lost_database_case, sigterm_case, stall_case,  # noqa: E402
-                                 two_servers_case)
+from tests.app.integrity import (lost_database_case, sigterm_case,  # noqa: E402
+                                 sigterm_locked_case, stall_case, two_servers_case)
 
 
 def main() -> None:
@@ -98,6 +98,12 @@ def others(n: int) -> None:
                   f"{r['run']['status']}, {r['in_db']} samples in the database, the subject "
                   f"saw {r['k_seen']}: lost {r['lost']}, contiguous {r['contiguous']}",
                   flush=True)
+    print("\n# SIGTERM mid-run while another program holds the database's write lock")
+    for i in range(n):
+        r = _tmp(sigterm_locked_case)
+        print(f"{i + 1}  exit {r['rc']} in {r['sigterm_s'] * 1000:.0f} ms; {r['in_db']} samples in "
+              f"the database, {r['in_unsaved']} in the .unsaved file, the subject saw "
+              f"{r['k_seen']}: lost {r['lost']}; run left {r['status']}", flush=True)
 
 
 if __name__ == "__main__":

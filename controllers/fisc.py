@@ -79,7 +79,7 @@ def design_fisc(sys: SystemMatrices, *, human: HumanModel = PAPER_HUMAN,
         The Nash game at θ0 has no stabilising equilibrium, or SLSQP did not converge.
     """
     theta0 = np.asarray(theta0, dtype=float)
-    state = {"K": None, "solves": 0, "jumps": 0}
+    state = {"K": None, "solves": 0, "jumps": 0, "best": (np.inf, None)}
 
     def solve(theta):
         Q_a, R_aa, R_ah = automation_weights(theta)
@@ -103,7 +103,10 @@ def design_fisc(sys: SystemMatrices, *, human: HumanModel = PAPER_HUMAN,
             except DesignError:
                 state["K"] = saved
                 return 1e6  # no stabilising equilibrium: a wall for the SQP
-        return global_cost(res.A_cl, np.vstack(res.K), cost)
+        J = global_cost(res.A_cl, np.vstack(res.K), cost)
+        if J < state["best"][0]:
+            state["best"] = (J, res.K)
+        return J
 
     try:
         nash0 = solve(theta0)
@@ -114,8 +117,14 @@ def design_fisc(sys: SystemMatrices, *, human: HumanModel = PAPER_HUMAN,
                                   options={"maxiter": maxiter, "ftol": ftol})
     if not opt.success:
         raise DesignError(f"FISC: SLSQP did not converge: {opt.message}")
-    state["K"] = None
+    # Finish on the branch the SQP followed (equilibria need not be unique: a cold start
+    # could land on another one): warm-started from the best point it evaluated.
+    state["K"] = state["best"][1]
     final = solve(opt.x)
+    J_final = global_cost(final.A_cl, np.vstack(final.K), cost)
+    if abs(J_final - opt.fun) > 1e-6 * max(1.0, abs(opt.fun)):
+        raise DesignError(f"FISC: the final Nash solve left the SQP's equilibrium branch "
+                          f"(J_g {J_final:.6g} against the SQP's {opt.fun:.6g})")
     Q_a, R_aa, R_ah = automation_weights(opt.x)
     R_a = np.zeros((3, 3))
     R_a[0, 0] = R_aa[0, 0]

@@ -11,6 +11,7 @@ from typing import Sequence
 import numpy as np
 import scipy.linalg
 
+from .riccati import care_residual
 from ._validation import DesignError, as_matrix, check_shape, check_square, check_symmetric
 
 __all__ = ["NashResult", "feedback_nash", "coupled_residual", "best_response_gain",
@@ -122,9 +123,16 @@ def best_response_gain(A, B, Q, R, K, i, *, balanced: bool = True):
     """Player i's best response to the others' gains ``K`` (CARE of the reduced problem).
 
     Returns ``(K_i, P_i)``; raises DesignError if that CARE has no stabilising solution.
-    ``balanced=False`` skips scipy's balancing (faster; used for intermediate sweeps whose
-    result is verified with balancing afterwards).
+    scipy can return a non-stabilising or inaccurate P silently (P ≈ 4e8 with residual 1 was
+    seen), so the result is checked: finite, ``A_i − B_i K_i`` Hurwitz, relative CARE
+    residual below 1e-6. ``balanced=False`` skips scipy's balancing (faster).
     """
+    return _best_response(A, B, Q, R, K, i, balanced=balanced, check=True)
+
+
+def _best_response(A, B, Q, R, K, i, *, balanced: bool, check: bool):
+    """:func:`best_response_gain`; ``check=False`` for the intermediate sweeps of
+    :func:`feedback_nash`, whose result the acceptance test verifies as a whole."""
     N = len(B)
     Ai = A - sum(B[j] @ K[j] for j in range(N) if j != i)
     Qi = Q[i] + sum(K[j].T @ R[i][j] @ K[j] for j in range(N) if j != i)
@@ -134,7 +142,14 @@ def best_response_gain(A, B, Q, R, K, i, *, balanced: bool = True):
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise DesignError(f"player {i}'s best response has no stabilising solution") from exc
     Pi = (Pi + Pi.T) / 2
-    return np.linalg.solve(R[i][i], B[i].T @ Pi), Pi
+    Ki = np.linalg.solve(R[i][i], B[i].T @ Pi)
+    if not check:
+        return Ki, Pi
+    if not np.all(np.isfinite(Pi)) or np.linalg.eigvals(Ai - B[i] @ Ki).real.max() >= 0:
+        raise DesignError(f"player {i}'s best response: the CARE solution is not stabilising")
+    if care_residual(Ai, B[i], (Qi + Qi.T) / 2, R[i][i], Pi) > 1e-6:
+        raise DesignError(f"player {i}'s best response: the CARE solution is inaccurate")
+    return Ki, Pi
 
 
 def evaluate_policy(A, B, Q, R, K):
@@ -227,7 +242,8 @@ def _newton(A, B, Q, R, P0, *, max_iter):
 
 
 def feedback_nash(A, B: Sequence, Q: Sequence, R: Sequence, *, K0: Sequence | None = None,
-                  max_sweeps: int = 200, tol: float = 1e-9, margin: float = 1e-6) -> NashResult:
+                  max_sweeps: int = 200, tol: float = 1e-9, margin: float = 1e-6,
+                  restarts: int = 20, seed: int = 0) -> NashResult:
     """Feedback Nash equilibrium of an N-player infinite-horizon LQ game.
 
     Player i minimises :math:`J_i = \\tfrac12\\int_0^\\infty x^T Q_i x + \\sum_j u_j^T R_{ij} u_j\\,dt`
@@ -242,7 +258,12 @@ def feedback_nash(A, B: Sequence, Q: Sequence, R: Sequence, *, K0: Sequence | No
     ``Q = ΣQ_i, R = blkdiag(R_ii)``), Gauss-Seidel best-response CARE sweeps until the
     coupled residual is small, then Newton's method (analytic Jacobian) if needed. With ``K0`` given the polish is tried first from
     the policy evaluation of ``K0``, so a warm start selects the equilibrium nearest to it
-    (equilibria need not be unique).
+    (equilibria need not be unique). A cold start (no ``K0``) that fails is tried again as
+    a warm start from the team LQR (Newton from its policy evaluation first), then from
+    ``restarts`` random stabilising gains (LQR gains of random weights drawn from
+    ``default_rng(seed)``, so the result is reproducible). Every candidate passes the same
+    acceptance (A_c Hurwitz with the margin, coupled residual below ``tol``): a
+    non-stabilising root is never returned.
 
     Parameters
     ----------
@@ -281,6 +302,53 @@ def feedback_nash(A, B: Sequence, Q: Sequence, R: Sequence, *, K0: Sequence | No
     >>> round(float(r.P[0][0, 0]), 10), r.residual < 1e-9
     (2.4142135624, True)
     """
+    opts = {"max_sweeps": max_sweeps, "tol": tol, "margin": margin}
+    try:
+        return _feedback_nash_from(A, B, Q, R, K0=K0, **opts)
+    except DesignError as first:
+        if K0 is not None or restarts < 0:
+            raise
+        cold_error = first
+    A, B, Q, R = _validate(A, B, Q, R)
+    N, n = len(B), A.shape[0]
+    Bt = np.hstack(B)
+    splits = np.cumsum([Bi.shape[1] for Bi in B])[:-1]
+
+    def split(Kt):
+        return list(np.split(Kt, splits, axis=0))
+    Rt = scipy.linalg.block_diag(*[R[i][i] for i in range(N)])
+    try:
+        Pt = scipy.linalg.solve_continuous_are(A, Bt, sum(Q) + 1e-9 * np.eye(n), Rt)
+    except (np.linalg.LinAlgError, ValueError):
+        raise cold_error from None   # not stabilisable at all: no start can help
+    starts = [("lqr-eval", split(np.linalg.solve(Rt, Bt.T @ Pt)))]
+    rng = np.random.default_rng(seed)
+    for k in range(restarts):
+        W = rng.normal(size=(n, n))
+        Rs = np.diag(10.0 ** rng.uniform(-2, 2, Bt.shape[1]))
+        try:
+            Ps = scipy.linalg.solve_continuous_are(A, Bt, W @ W.T + 1e-3 * np.eye(n), Rs)
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+        starts.append((f"restart {k + 1}", split(np.linalg.solve(Rs, Bt.T @ Ps))))
+    for name, K in starts:
+        try:
+            res = _feedback_nash_from(A, B, Q, R, K0=K, **opts)
+            # The fallbacks reach the hard games, where P can be badly scaled: each P_i is
+            # also confirmed as its player's stabilising best response (balanced CARE).
+            for i in range(N):
+                _, Pbr = best_response_gain(A, B, Q, R, res.K, i)
+                if np.linalg.norm(Pbr - res.P[i]) > 1e-6 * max(1.0, np.linalg.norm(res.P[i])):
+                    raise DesignError(f"player {i}'s P is not its best response")
+        except DesignError:
+            continue
+        return dataclasses.replace(res, start=name)
+    raise DesignError(f"{cold_error}; also tried the team LQR's policy evaluation and "
+                      f"{restarts} random stabilising starts")
+
+
+def _feedback_nash_from(A, B, Q, R, *, K0, max_sweeps, tol, margin) -> NashResult:
+    """One attempt of :func:`feedback_nash` from ``K0`` (None: the team LQR)."""
     A, B, Q, R = _validate(A, B, Q, R)
     N, n = len(B), A.shape[0]
     iterations = 0
@@ -321,14 +389,20 @@ def feedback_nash(A, B: Sequence, Q: Sequence, R: Sequence, *, K0: Sequence | No
         Ac = _acl(A, B, Kc)
         if np.linalg.eigvals(Ac).real.max() >= -margin:
             return None
+        # With the coupled equations solved, each P_i solves player i's reduced CARE, whose
+        # closed loop A_i − B_i K_i is A_c: A_c Hurwitz makes P_i that CARE's stabilising
+        # solution, so re-solving the CAREs (26 % of a solve) is not needed. What remains is
+        # to make sure the equations really are solved, also for a badly scaled P (a
+        # relative residual of 4e-10 was seen on P ≈ 1e9 that was no equilibrium): each P_i
+        # must be the closed loop's own cost-to-go, one small Lyapunov solve per player.
         if coupled_residual(A, B, Q, R, P) >= tol:
             return None
-        for i in range(N):  # each P_i must be the stabilising solution of its own CARE
-            try:
-                _, Pbr = best_response_gain(A, B, Q, R, Kc, i)
-            except DesignError:
-                return None
-            if np.linalg.norm(Pbr - P[i]) > 1e-6 * max(1.0, np.linalg.norm(P[i])):
+        try:
+            P_eval = evaluate_policy(A, B, Q, R, Kc)
+        except DesignError:
+            return None
+        for Pe, Pi in zip(P_eval, P):
+            if np.linalg.norm(Pe - Pi) > 1e-6 * max(1.0, np.linalg.norm(Pi)):
                 return None
         return Kc, Ac
 
@@ -346,7 +420,7 @@ def feedback_nash(A, B: Sequence, Q: Sequence, R: Sequence, *, K0: Sequence | No
         iterations += 1
         try:
             for i in range(N):
-                K[i], P[i] = best_response_gain(A, B, Q, R, K, i, balanced=False)
+                K[i], P[i] = _best_response(A, B, Q, R, K, i, balanced=False, check=False)
         except DesignError:
             break
         res = coupled_residual(A, B, Q, R, P)

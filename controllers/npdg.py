@@ -91,7 +91,9 @@ class NPDGResult:
     constraint_f : tuple of float, ``‖R_p⁻¹‖₂‖R_ii‖₂`` per player (constraint (f), checked)
     constraint_f_ok : bool, all of them ≥ 1
     exact : bool, whether (c) was imposed as an equality
-    solver_status : str
+    solver_status : str, cvxpy's status of the kept solution ("optimal", or
+        "optimal_inaccurate (re-checked)" when the numpy re-check passed)
+    solver_warnings : tuple of str, what the solver warned during the kept solve
     """
 
     Q_p: np.ndarray
@@ -108,6 +110,7 @@ class NPDGResult:
     constraint_f_ok: bool
     exact: bool
     solver_status: str
+    solver_warnings: tuple = ()
 
 
 def _solve_lmi(A, Bs, K_hat, P_players, x_max, delta, exact, cp):
@@ -144,15 +147,50 @@ def _solve_lmi(A, Bs, K_hat, P_players, x_max, delta, exact, cp):
         cons.append(rho <= delta)
         objective = rho + 1e-3 * beta
     prob = cp.Problem(cp.Minimize(objective), cons)
-    try:
-        with warnings.catch_warnings():  # "inaccurate" is reported through the status
-            warnings.simplefilter("ignore", UserWarning)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
             prob.solve(solver=cp.CLARABEL)
-    except cp.error.SolverError as exc:
-        return None, f"solver error: {exc}"
-    if prob.status != cp.OPTIMAL:
-        return None, prob.status
-    return (P.value, Q.value, R.value, float(beta.value)), prob.status
+        except cp.error.SolverError as exc:
+            return None, f"solver error: {exc}", _texts(caught)
+    said = _texts(caught)
+    if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+        return None, prob.status, said
+    sol = (P.value, Q.value, R.value, float(beta.value))
+    # Every solution is re-checked in numpy; an "inaccurate" one is kept only if it passes
+    # (treating it as infeasible would move on to a larger Δ than needed).
+    bad = _lmi_violation(Ac, B, K_hat, *sol, exact=exact)
+    if bad is not None:
+        return None, f"{prob.status}, rejected by the re-check: {bad}", said
+    status = prob.status if prob.status == cp.OPTIMAL else f"{prob.status} (re-checked)"
+    return sol, status, said
+
+
+def _texts(caught) -> tuple:
+    return tuple(f"{w.category.__name__}: {w.message}" for w in caught)
+
+
+def _lmi_violation(Ac, B, K_hat, P, Q, R, beta, *, exact: bool, tol: float = 1e-6):
+    """None if the solution meets (b), (c) (if exact) and (d) to ``tol`` (relative for the
+    equalities, absolute on the eigenvalues of (d)); else what it violates."""
+    n, m = Q.shape[0], R.shape[0]
+    Qs, Rs, Ps = (Q + Q.T) / 2, (R + R.T) / 2, (P + P.T) / 2
+    scale = max(1.0, float(np.abs(Qs).max()), float(np.abs(Ps).max()))
+    res_b = Ac.T @ Ps + Ps @ Ac + Qs + K_hat.T @ Rs @ K_hat
+    if np.abs(res_b).max() > tol * scale * 10:
+        return f"(b) residual {np.abs(res_b).max():.2e}"
+    if exact:
+        res_c = B.T @ Ps - Rs @ K_hat
+        if np.abs(res_c).max() > tol * scale * 10:
+            return f"(c) residual {np.abs(res_c).max():.2e}"
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[n:, n:] = Qs, Rs
+    lo, hi = np.linalg.eigvalsh(M)[[0, -1]]
+    if lo < 1 - tol * 10:
+        return f"(d) λ_min(blkdiag(Q, R)) = {lo:.6g} < 1"
+    if hi > beta * (1 + tol * 10):
+        return f"(d) λ_max(blkdiag(Q, R)) = {hi:.6g} > β = {beta:.6g}"
+    return None
 
 
 def identify_npdg(A, B: Sequence, K_hat, P_players: Sequence, R_own: Sequence, *, x_max: float,
@@ -211,10 +249,10 @@ def identify_npdg(A, B: Sequence, K_hat, P_players: Sequence, R_own: Sequence, *
     grid = list(delta_grid) if delta_grid is not None else [round(0.05 * k, 10)
                                                              for k in range(1, 101)]
     tried = []
-    sol, status = None, "not run"
+    sol, status, said = None, "not run", ()
     for delta in grid:
         tried.append(float(delta))
-        sol, status = _solve_lmi(A, Bs, K_hat, Ps, x_max, float(delta), exact, cp)
+        sol, status, said = _solve_lmi(A, Bs, K_hat, Ps, x_max, float(delta), exact, cp)
         if sol is not None:
             break
     if sol is None:
@@ -236,7 +274,7 @@ def identify_npdg(A, B: Sequence, K_hat, P_players: Sequence, R_own: Sequence, *
                       gain_error=float(np.abs(care.K - K_hat).max()),
                       lemma_bound=bound * x_max, constraint_f=f_vals,
                       constraint_f_ok=all(v >= 1 - 1e-9 for v in f_vals), exact=exact,
-                      solver_status=status)
+                      solver_status=status, solver_warnings=said)
 
 
 def differential_distance(X, U, B: Sequence, P_players: Sequence, R_own: Sequence, P_p, R_p):

@@ -167,6 +167,7 @@ class Design:
 
 def run_design(params: VMParams = PAPER_PARAMS, *, human: HumanModel = PAPER_HUMAN,
                cost: GlobalCost = PAPER_GLOBAL_COST, xi_method: str = "paper",
+               lisc_rho: float = 1e-4,
                progress: Callable[[str], None] | None = None) -> Design:
     """NC, then steps 1–4: FISC (eq. optim_flad), NPDG (eq. optim_find_pot_games), the
     cooperation state (eq. coop_state_B), LISC (eq. optim_varga_k).
@@ -175,7 +176,8 @@ def run_design(params: VMParams = PAPER_PARAMS, *, human: HumanModel = PAPER_HUM
     (:data:`IDENT_X0S`, 10 s at 25 Hz) and solves the exact LMI; step 3 uses the Riccati
     solution of the identified (Q_p, R_p) by ``xi_method`` (one of
     :data:`controllers.cooperation.XI_METHODS`; least-squares along the FISC Nash closed
-    loop). ``progress`` is called with each step's name.
+    loop). ``lisc_rho`` is LISC's gain regulariser ρ (:func:`controllers.lisc.design_lisc`).
+    ``progress`` is called with each step's name.
     """
     if xi_method not in XI_METHODS:
         raise ValueError(f"xi_method: expected one of {list(XI_METHODS)}, got {xi_method!r}")
@@ -222,7 +224,8 @@ def run_design(params: VMParams = PAPER_PARAMS, *, human: HumanModel = PAPER_HUM
                                           np.hstack([c.Xi_a, c.Xi_h])) for m, c in every.items()}
         return every[xi_method], errors
     coop, xi_errors = timed("cooperation", step_coop)
-    lisc = timed("lisc", lambda: design_lisc(sys, fisc.K_a, fisc.K_h, coop.Xi_a, coop.Xi_h))
+    lisc = timed("lisc", lambda: design_lisc(sys, fisc.K_a, fisc.K_h, coop.Xi_a, coop.Xi_h,
+                                             rho=lisc_rho))
     return Design(params=params, human=human, cost=cost, K_NC=K_NC, fisc=fisc, npdg=npdg,
                   npdg_max_sigma=max_sig, npdg_max_dx=max_dx, npdg_csme=E, coop=coop,
                   lisc=lisc, timings=timings, xi_errors=xi_errors)

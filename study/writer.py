@@ -40,7 +40,7 @@ __all__ = ["SampleWriter"]
 class SampleWriter:
     #: The writer's own wait for SQLite's lock (ms). It retries every interval with the rows
     #: buffered, so a long wait only delays the error report and a shutdown.
-    BUSY_MS = 1000
+    BUSY_MS = 250
 
     def __init__(self, path: str, *, flush_interval: float = 0.5,
                  max_buffer_rows: int = 100 * 25 * 600, connect=connect,
@@ -110,7 +110,9 @@ class SampleWriter:
         """Commit what is queued and stop, within about ``timeout`` s whatever the database
         does; rows that still cannot be written go to ``<name>.unsaved-<UTC time>.db``."""
         t_end = time.monotonic() + timeout
-        self.flush(max(0.0, timeout * 0.5))
+        # Most of the time for the stop: it makes the last attempt and, if the database
+        # still refuses, writes the rows to their own file.
+        self.flush(max(0.0, timeout * 0.3))
         self._stop_deadline = t_end
         self._stop.set()
         self._q.put(("stop", None))

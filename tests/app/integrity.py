@@ -268,3 +268,49 @@ def _terminate(srv) -> dict:
     out = {"rc": rc, "sigterm_s": time.monotonic() - t0}
     srv.log.close()
     return out
+
+
+def sigterm_locked_case(tmp: Path) -> dict:
+    """SIGTERM while another program holds the database's write lock: the time to exit, the
+    exit code, and where the samples went (the database, and the ``.unsaved-`` file for the
+    rows it would not take)."""
+    import sqlite3
+    srv = Server(tmp, viewer=False, study_text="familiarisation_s = 60.0\nrun_s = 60.0\n",
+                 extra_args=["--state-every", "1"])
+    try:
+        sid, tok = new_subject(srv.url, "SL1")
+
+        async def go():
+            async with SubjectSocket(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
+                await ws.send('{"type": "start"}')
+                await until(ws, running(1.0))
+                lock = sqlite3.connect(str(srv.db), isolation_level=None, timeout=5)
+                lock.execute("BEGIN EXCLUSIVE")
+                last = await until(ws, running(3.0))
+                t0 = time.monotonic()
+                srv.proc.send_signal(signal.SIGTERM)
+                rc = await asyncio.to_thread(srv.proc.wait, 20)
+                dt = time.monotonic() - t0
+                lock.execute("ROLLBACK")
+                lock.close()
+                return {"rc": rc, "sigterm_s": dt, "k_seen": int(round(last["t"] / DT))}
+        out = asyncio.run(go())
+        srv.log.close()
+    except BaseException:
+        srv.stop()
+        raise
+    store = st.open_store(str(srv.db))
+    run = st.list_runs(store=store, subject_id=sid)[0]
+    ks = st.get_samples(store=store, run_id=run["id"])[:, 0].astype(int).tolist()
+    store.close()
+    unsaved = sorted(tmp.glob("lisc.db.unsaved-*.db"))
+    more = []
+    if unsaved:
+        s2 = st.open_store(str(unsaved[0]))
+        more = st.get_samples(store=s2, run_id=run["id"])[:, 0].astype(int).tolist()
+        s2.close()
+    out.update(in_db=len(ks), in_unsaved=len(more), unsaved=[str(p) for p in unsaved],
+               all_ticks=sorted(ks + more) == list(range(len(ks) + len(more))),
+               lost=max(0, out["k_seen"] - len(ks) - len(more)), status=run["status"],
+               log=(tmp / "server.log").read_text())
+    return out

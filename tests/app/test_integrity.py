@@ -15,8 +15,8 @@ import pytest
 from study import store as st
 
 from .conftest import Server, SubjectSocket, api, http, new_subject
-from .integrity import (lost_database_case, running, sigterm_case, stall_case,
-                        two_servers_case, until)
+from .integrity import (lost_database_case, running, sigterm_case, sigterm_locked_case,
+                        stall_case, two_servers_case, until)
 
 pytestmark = pytest.mark.slow
 
@@ -201,3 +201,14 @@ def test_sigterm_is_quick_and_loses_nothing(tmp_path, viewer):
     assert r["run"]["status"] == "interrupted", r["run"]
     assert r["contiguous"] and r["lost"] == 0, r
     assert r["run"]["n_samples"] == r["in_db"]
+
+
+def test_sigterm_with_the_database_locked_is_bounded_and_keeps_the_rows(tmp_path):
+    """Another program holds the write lock when SIGTERM comes: the server still exits
+    within 2 s with code 0; the rows the database would not take are in a file of their own
+    (named in the log), so every tick the subject saw is somewhere."""
+    r = sigterm_locked_case(tmp_path)
+    assert r["rc"] == 0 and r["sigterm_s"] < 2.0, r
+    assert r["unsaved"] and r["unsaved"][0] in r["log"]
+    assert r["all_ticks"] and r["lost"] == 0, r
+    assert r["status"] == "running"   # its end could not be written: the next start marks it

@@ -149,3 +149,39 @@ def test_property_random_games(game):
     for i in range(2):  # each gain is the player's best response (an independent CARE)
         Ki, _ = best_response_gain(A, B, Q, R, r.K, i)
         np.testing.assert_allclose(Ki, r.K[i], rtol=1e-6, atol=1e-8)
+
+
+def test_best_response_rejects_a_silently_wrong_care(monkeypatch):
+    """scipy's CARE can return a non-stabilising or inaccurate P without raising (issue 13
+    §5: P ≈ 4e8 with residual 1 was seen): best_response_gain checks and raises."""
+    import scipy.linalg
+
+    from controllers import vm_game_nash
+    from controllers.published import PUBLISHED
+    m = system_matrices()
+    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    B = [m.B_a, m.B_h]
+    Q = [np.asarray(PUBLISHED.Q_a_FI), np.eye(4)]
+    R = [[np.eye(1), np.zeros((2, 2))], [np.zeros((1, 1)), np.diag([1.05, 0.9])]]
+    best_response_gain(m.A, B, Q, R, nash.K, 0)          # the real one passes
+    monkeypatch.setattr(scipy.linalg, "solve_continuous_are",
+                        lambda *a, **k: 4e8 * np.eye(4))
+    with pytest.raises(DesignError, match="best response"):
+        best_response_gain(m.A, B, Q, R, nash.K, 0)
+
+
+@pytest.mark.slow
+def test_hard_games_cold_start_never_returns_a_wrong_root():
+    """The seeded hard set (tests/controllers/hard_games.py: rank-1 Q, R over 3 decades,
+    strong cross-weights). Measured: 83/100 solved (76 with the team-LQR start alone, 7 more
+    by the fallbacks), 0 of them wrong by an independent best-response check."""
+    from tests.controllers.hard_games import hard_games, is_stabilising_nash
+    solved = 0
+    for A, B, Q, R in hard_games():
+        try:
+            r = feedback_nash(A, B, Q, R)
+        except DesignError:
+            continue
+        solved += 1
+        assert is_stabilising_nash(A, B, Q, R, r.P, r.K)
+    assert solved >= 83

@@ -77,3 +77,20 @@ def test_add_noise_hits_the_snr(rng):
     N = add_noise(S, 10.0, rng) - S
     snr = 10 * np.log10(np.mean(S ** 2, axis=0) / np.mean(N ** 2, axis=0))
     np.testing.assert_allclose(snr, [10.0, 10.0], atol=0.1)
+
+
+def test_lmi_solutions_are_rechecked_in_numpy(paper_design):
+    """Every LMI solution is re-checked with numpy (issue 13 §5): the kept one passes, a
+    perturbed one is named by the constraint it breaks."""
+    from controllers.npdg import _lmi_violation
+    from controllers import system_matrices
+    n = paper_design.npdg
+    m = system_matrices()
+    K = np.vstack([paper_design.fisc.K_a, paper_design.fisc.K_h])
+    Ac = m.A - m.B @ K
+    assert n.solver_status.startswith("optimal")
+    assert _lmi_violation(Ac, m.B, K, n.P_p, n.Q_p, n.R_p, n.beta, exact=True) is None
+    bad = _lmi_violation(Ac, m.B, K, n.P_p, 0.5 * n.Q_p, n.R_p, n.beta, exact=True)
+    assert bad is not None and bad.startswith("(b)")
+    bad = _lmi_violation(Ac, m.B, K, 0.5 * n.P_p, 0.5 * n.Q_p, 0.5 * n.R_p, n.beta, exact=True)
+    assert bad is not None and "(d)" in bad
