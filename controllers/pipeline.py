@@ -137,6 +137,7 @@ class Design:
                      "gain_error": n.gain_error, "lemma_bound": n.lemma_bound,
                      "constraint_f": list(n.constraint_f),
                      "constraint_f_ok": n.constraint_f_ok, "solver_status": n.solver_status,
+                     "solver_warnings": list(n.solver_warnings),
                      "max_sigma": self.npdg_max_sigma, "max_dx": self.npdg_max_dx,
                      "csme": self.npdg_csme,
                      "identification": {"x0s": [list(x) for x in IDENT_X0S],

@@ -87,3 +87,19 @@ def test_npdg_noise_cli(capsys):
     out = capsys.readouterr().out
     assert "SNR" in out and "x0 per run" in out
     assert main(["npdg-noise", "--seeds", "1"]) == 2
+
+
+def test_design_runs_on_one_blas_thread_and_records_it(tmp_path):
+    """Issue 13 §4: the numerics run under a one-thread BLAS limit; the JSON says so, with
+    the LISC convergence, the Ξ method and the reconstruction errors."""
+    out = tmp_path / "d.json"
+    r = run("design", "--out", str(out), "--xi", "least-squares")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(out.read_text())
+    assert d["blas"]["threads_limit"] == 1
+    assert d["blas"]["libraries"] and all(b["num_threads"] == 1 for b in d["blas"]["libraries"])
+    assert d["lisc"]["converged"] is True and d["lisc"]["rho"] == 1e-4
+    assert d["cooperation"]["method"] == "least-squares"
+    errs = d["cooperation"]["reconstruction_error"]
+    assert errs["least-squares"] < errs["costate"] < errs["paper"]
+    assert "reconstruction error" in r.stdout and "least-squares" in r.stdout
