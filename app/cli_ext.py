@@ -308,15 +308,23 @@ def cmd_serve(args) -> int:
         raise _cli_error(str(exc)) from None
     except OSError as exc:
         raise _cli_error(f"--db: cannot use {args.db}: {exc.strerror}") from None
+    if (args.tls_cert is None) != (args.tls_key is None):
+        raise _cli_error("--tls-cert and --tls-key go together")
+    for opt, path in (("--tls-cert", args.tls_cert), ("--tls-key", args.tls_key)):
+        if path is not None and not Path(path).is_file():
+            raise _cli_error(f"{opt}: no such file: {path}")
+    _check_port_free(args.host, args.port)
     settings = Settings(host=args.host, port=args.port, db=args.db, study=args.study,
                         viewer=not args.no_viewer, viewer_port=args.viewer_port,
-                        countdown_s=args.countdown, state_every=args.state_every)
+                        countdown_s=args.countdown, state_every=args.state_every,
+                        max_body=args.max_body)
     try:
         token = experimenter_token(settings)
     except (ValueError, OSError) as exc:
         raise _cli_error(str(exc)) from None
     shown = "localhost" if args.host in ("127.0.0.1", "0.0.0.0", "::") else args.host
-    print(f"lisc: dashboard http://{shown}:{args.port}/login?token={token}", flush=True)
+    scheme = "https" if args.tls_cert else "http"
+    print(f"lisc: dashboard {scheme}://{shown}:{args.port}/login?token={token}", flush=True)
     print(f"lisc: database {args.db} (token in {Path(args.db).with_name('lisc-token.txt')} "
           f"unless LISC_TOKEN is set)", flush=True)
     # uvicorn re-raises a captured SIGTERM after its graceful shutdown, with the handler
@@ -324,10 +332,36 @@ def cmd_serve(args) -> int:
     signal.signal(signal.SIGTERM, lambda *_: None)
     # A SIGTERM waits at most 0.5 s for open connections before the app's own bounded
     # shutdown (the viewer's and subjects' sockets would otherwise hold it for seconds).
+    import logging
+    from app.security import RedactTokens
+    logging.getLogger("uvicorn.access").addFilter(RedactTokens())
+    # Forwarded headers (X-Forwarded-For, -Proto) only from the named proxy: trusting them
+    # from anyone let a client pick the address the login backoff counts against.
+    proxy = {"proxy_headers": bool(args.forwarded_allow_ips),
+             "forwarded_allow_ips": args.forwarded_allow_ips or None}
+    tls = {"ssl_certfile": args.tls_cert, "ssl_keyfile": args.tls_key} if args.tls_cert else {}
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="warning",
-                ws_max_size=65536, ws_per_message_deflate=False, timeout_graceful_shutdown=0.5)
+                ws_max_size=65536, ws_per_message_deflate=False, timeout_graceful_shutdown=0.5,
+                timeout_keep_alive=5, **proxy, **tls)
     db_lock.release()
     return 0
+
+
+def _check_port_free(host: str, port: int) -> None:
+    """One line if the port is taken (before an address that would belong to nothing is
+    printed)."""
+    import socket
+    fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+    s = socket.socket(fam, socket.SOCK_STREAM)
+    try:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((host, port))
+    except OSError as exc:
+        raise _cli_error(f"port {port} is in use" if exc.errno in (98, 48)
+                         else f"--host/--port: cannot listen on {host}:{port}: {exc.strerror}"
+                         ) from None
+    finally:
+        s.close()
 
 
 def _positive_int(text: str) -> int:
@@ -346,7 +380,14 @@ def register(sub) -> None:
     sv.add_argument("--port", type=int, default=8000)
     sv.add_argument("--db", default="data/lisc.db")
     sv.add_argument("--study", default=None, help="study TOML to create if the db has none")
-    sv.add_argument("--viewer-port", type=int, default=8081)
+    sv.add_argument("--viewer-port", type=int, default=8081,
+                    help="the 3D view's internal port, on 127.0.0.1 only (the app relays it)")
+    sv.add_argument("--max-body", type=_positive_int, default=1 << 20, metavar="BYTES",
+                    help="largest HTTP request body (413 beyond; default 1 MiB)")
+    sv.add_argument("--forwarded-allow-ips", default=None, metavar="IPS",
+                    help="trust X-Forwarded-* only from these proxy addresses (default: none)")
+    sv.add_argument("--tls-cert", default=None, help="serve HTTPS with this certificate (PEM)")
+    sv.add_argument("--tls-key", default=None, help="… and this private key (PEM)")
     sv.add_argument("--no-viewer", action="store_true", help="no 3D view (state only)")
     sv.add_argument("--countdown", type=float, default=3.0, help="seconds before each run")
     sv.add_argument("--state-every", type=_positive_int, default=5, metavar="N",

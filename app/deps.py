@@ -1,6 +1,7 @@
 """Dependencies: settings, the store, the session manager, experimenter authentication."""
 from __future__ import annotations
 
+import asyncio
 import hmac
 import time
 from typing import Annotated
@@ -11,7 +12,8 @@ from study.store import Store
 
 from .config import Settings
 
-__all__ = ["get_state", "StoreDep", "RowId", "require_experimenter", "ExperimenterDep", "AuthLimiter"]
+__all__ = ["get_state", "StoreDep", "RowId", "require_experimenter", "ExperimenterDep",
+           "AuthLimiter", "check_token", "session_token"]
 
 
 def get_state(request: Request):
@@ -29,38 +31,62 @@ RowId = Annotated[int, Path(ge=1, le=2**63 - 1)]
 
 
 class AuthLimiter:
-    """Failed token attempts per client address: 10 per minute, then 429 (brute force)."""
+    """Failed experimenter-token attempts per client address, for a backoff.
 
-    def __init__(self, limit: int = 10, window: float = 60.0):
-        self.limit, self.window = limit, window
+    Never a lockout: the right token is always accepted at once (a lockout let anyone on the
+    same NAT or proxy keep the experimenter out). Past ``free`` failures within ``window``
+    seconds, each further failure from that address is answered only after
+    ``min(base · 2^(n − free − 1), cap)`` seconds (n failures so far); the token is 32 random
+    bytes, so the backoff limits noise and load, not a realistic search.
+    """
+
+    def __init__(self, free: int = 10, window: float = 60.0, base: float = 0.05,
+                 cap: float = 1.0):
+        self.free, self.window, self.base, self.cap = free, window, base, cap
         self.fails: dict = {}
 
-    def blocked(self, addr: str) -> bool:
+    def _recent(self, addr: str) -> list:
         now = time.monotonic()
         hits = [t for t in self.fails.get(addr, []) if now - t < self.window]
+        if hits:
+            self.fails[addr] = hits
+        else:
+            self.fails.pop(addr, None)   # bounded: addresses without recent failures go
+        return hits
+
+    def fail(self, addr: str) -> float:
+        """Record a failure; the seconds to wait before answering it."""
+        hits = self._recent(addr)
+        hits.append(time.monotonic())
         self.fails[addr] = hits
-        return len(hits) >= self.limit
-
-    def fail(self, addr: str) -> None:
-        self.fails.setdefault(addr, []).append(time.monotonic())
+        n = len(hits)
+        return 0.0 if n <= self.free else min(self.base * 2 ** (n - self.free - 1), self.cap)
 
 
-def check_token(state, request: Request, given: str | None) -> bool:
-    addr = request.client.host if request.client else "?"
-    if state.limiter.blocked(addr):
-        raise HTTPException(429, "too many failed attempts; wait a minute")
+def check_token(state, request: Request, given: str | None) -> float | None:
+    """None if ``given`` is the experimenter token; else the backoff (s) before refusing."""
     ok = given is not None and hmac.compare_digest(given.encode(), state.token.encode())
-    if not ok and given is not None:
-        state.limiter.fail(addr)
-    return ok
+    if ok:
+        return None
+    if given is None:
+        return 0.0
+    addr = request.client.host if request.client else "?"
+    return state.limiter.fail(addr)
 
 
-def require_experimenter(request: Request) -> None:
-    """The experimenter token from ``Authorization: Bearer …`` or the login cookie."""
-    state = request.app.state.lisc
+def session_token(request: Request) -> str | None:
+    """The experimenter token from ``Authorization: Bearer …`` or the session cookie."""
     auth = request.headers.get("authorization", "")
-    given = auth[7:] if auth.lower().startswith("bearer ") else request.cookies.get("lisc_token")
-    if not check_token(state, request, given):
+    return auth[7:] if auth.lower().startswith("bearer ") else request.cookies.get("lisc_token")
+
+
+async def require_experimenter(request: Request) -> None:
+    """The experimenter token (header or session cookie); a wrong one waits out its
+    backoff on the loop (no thread is held) and gets 401."""
+    wait = check_token(request.app.state.lisc, request, session_token(request))
+    if wait is not None:
+        if wait > 0:
+            await asyncio.sleep(wait)
         raise HTTPException(401, "experimenter token required (log in at /login)")
 
 

@@ -23,7 +23,9 @@ from study.writer import SampleWriter
 
 from .config import Settings, experimenter_token
 from .deps import AuthLimiter, ExperimenterDep
+from .limits import BodyLimit
 from .replay import Replays
+from .security import SecurityHeaders
 from .routes import experimenter, subject, viewer
 from .sessions import SessionManager
 
@@ -65,7 +67,7 @@ def create_app(settings: Settings = Settings()) -> FastAPI:
         hub = None
         if settings.viewer:
             from .scene import ViewerHub
-            hub = ViewerHub(settings.host, settings.viewer_port)
+            hub = ViewerHub(settings.viewer_port)
         sessions = SessionManager(store, writer, settings, hub)
         sessions.bind(asyncio.get_running_loop())
         writer.on_fatal = lambda msg: sessions.call_soon(sessions.database_lost, msg)
@@ -95,7 +97,12 @@ def create_app(settings: Settings = Settings()) -> FastAPI:
                 await asyncio.to_thread(t.join, 0.3)
             store.close(timeout=0.2)
 
-    app = FastAPI(title="lisc", lifespan=lifespan)
+    # No /docs, /redoc or /openapi.json: the API's map is not for the network.
+    app = FastAPI(title="lisc", lifespan=lifespan, docs_url=None, redoc_url=None,
+                  openapi_url=None)
+    # The one added last is outermost: the body limit acts before anything reads a body.
+    app.add_middleware(SecurityHeaders)
+    app.add_middleware(BodyLimit, max_body=settings.max_body, body_timeout=settings.body_timeout_s)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError):

@@ -1,11 +1,13 @@
 """The viser view: one viser server beside FastAPI, one per-client scene per session.
 
-viser is not ASGI; it runs its own websocket server (its own thread and port, read back
-with ``get_port()``: it moves on silently when the port is taken). The subject page embeds
-viser's client (served by FastAPI from the installed viser package, so client and server
-versions match) with ``?websocket=ws://host:port/v/<viewer key>``. The key pairs a viser
-client with a session; a client without a valid key gets an empty scene. Only that
-client's scene (``client.scene``) is ever written, so subjects see only their own run.
+viser is not ASGI; it runs its own websocket server (its own thread and port), bound to
+127.0.0.1 whatever ``--host`` is: the only port reachable from the network is the app's.
+The subject page embeds viser's client (served by FastAPI from the installed viser
+package, so client and server versions match) with ``?websocket=ws://<app>/v/<viewer
+key>``; the app's own route (:mod:`app.routes.viewer`) checks the key and the Origin,
+allows one connection per key and relays to viser only the client messages a view needs.
+The key pairs a viser client with a session. Only that client's scene (``client.scene``)
+is ever written, so subjects see only their own run.
 
 Scene nodes are named after what they show, never after the condition.
 """
@@ -135,11 +137,17 @@ class SceneView:
 class ViewerHub:
     """The viser server and the pairing of viser clients with sessions."""
 
-    def __init__(self, host: str, port: int):
+    def __init__(self, port: int):
         import viser
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        # Loopback only: clients reach it through the app's authenticated relay.
+        self.server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
         self.port = self.server.get_port()
+        if self.port != port and port != 0:
+            self.server.stop()
+            raise OSError(f"the viewer's internal port {port} is in use "
+                          "(choose another with --viewer-port)")
         self._lock = threading.Lock()
+        self._relayed: set = set()   # keys with an open relay connection
         self._pending: dict = {}     # key -> callback(client) when its client connects
         self._clients: dict = {}     # key -> ClientHandle
         self._gone: dict = {}        # key -> callback() when its client disconnects
@@ -162,9 +170,19 @@ class ViewerHub:
             self._gone.pop(key, None)
             self._clients.pop(key, None)
 
-    def client_for(self, key: str):
+    def claim(self, key: str) -> str | None:
+        """Reserve ``key`` for one relay connection: None when reserved, else the reason."""
         with self._lock:
-            return self._clients.get(key)
+            if key not in self._pending:
+                return "unknown viewer key"
+            if key in self._relayed:
+                return "this view is already open elsewhere"
+            self._relayed.add(key)
+        return None
+
+    def release(self, key: str) -> None:
+        with self._lock:
+            self._relayed.discard(key)
 
     def _key_of(self, client) -> str | None:
         # viser 1.1.1: the websocket path the client connected with (pinned version).

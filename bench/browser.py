@@ -83,7 +83,10 @@ def main():
             page.click("#btn-consent")
             page.click("#btn-instructions")
             page.click("#btn-start")
-            page.wait_for_function("live && live.phase === 'running'", timeout=30000)
+            t_end = time.time() + 30   # wait_for_function's eval is blocked by the CSP
+            while not page.evaluate("live && live.phase === 'running'"):
+                assert time.time() < t_end, "the run never started"
+                page.wait_for_timeout(50)
             page.wait_for_timeout(1500)
             view = next(f for f in page.frames if "/viewer/" in f.url)
             lat, pipe = [], []

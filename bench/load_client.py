@@ -76,13 +76,16 @@ class Session:
         except Exception as exc:  # report, don't hide: the bench prints these
             self.errors.append(repr(exc))
 
-    async def _viewer(self, key: str, port: int) -> None:
+    async def _viewer(self, key: str) -> None:
         import viser
-        url = f"ws://{self.spec['host']}:{port}/v/{key}"
+        # Through the app's own port (its relay to viser), with the page's Origin.
+        base = self.target.split("/ws/")[0]
+        url = f"{base}/v/{key}"
+        origin = "http://" + base.split("://", 1)[1]
         try:
             async with websockets.connect(url, subprotocols=[f"viser-v{viser.__version__}"],
                                           max_size=None, compression=None, open_timeout=60,
-                                          ping_interval=None) as vw:
+                                          ping_interval=None, origin=origin) as vw:
                 await vw.send(viewer_hello())
                 async for frame in vw:
                     self.viewer_frames += 1
@@ -117,7 +120,7 @@ class Session:
                     return                      # the measured run is over
                 await ws.send('{"type": "start"}')  # practice done: start the first run
             elif kind == "viewer" and m.get("key"):
-                tasks.append(asyncio.create_task(self._viewer(m["key"], m["port"])))
+                tasks.append(asyncio.create_task(self._viewer(m["key"])))
             elif kind in ("error", "refused"):
                 self.errors.append(m.get("message"))
             if now > self.spec["t_end"]:

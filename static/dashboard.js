@@ -14,7 +14,7 @@ async function j(url, body, method) {
 async function loadStudies() {
   const s = await j("/api/x/studies");
   const sel = $("study");
-  sel.innerHTML = s.map((x) => `<option value="${x.id}">#${x.id} ${x.name} (${x.controllers})</option>`).join("");
+  sel.replaceChildren(...s.map((x) => option(x.id, `#${x.id} ${x.name} (${x.controllers})`)));
   if (s.length) { studyId = studyId || s[s.length - 1].id; sel.value = studyId; }
   links();
 }
@@ -25,13 +25,21 @@ function links() {
   $("dl-export").href = `/api/x/studies/${studyId}/export`;
 }
 
-function esc(s) { const d = document.createElement("div"); d.textContent = String(s ?? ""); return d.innerHTML; }
+// Every text from a config, a subject or the experimenter goes in as text, never as markup.
+function el(tag, text, cls) {
+  const e = document.createElement(tag);
+  if (text !== undefined) e.textContent = String(text ?? "");
+  if (cls) e.className = cls;
+  return e;
+}
+function option(value, text) { const o = el("option", text); o.value = String(value); return o; }
+function button(text, cls) { const b = el("button", text, "secondary " + cls); b.type = "button"; return b; }
 
 async function refresh() {
   if (!studyId) return;
   const subs = await j(`/api/x/studies/${studyId}/subjects`);
   const tb = $("subjects").querySelector("tbody");
-  tb.innerHTML = "";
+  tb.replaceChildren();
   for (const s of subs) {
     const tr = document.createElement("tr");
     const prog = `${s.step_index + 1}/${s.n_steps} ${s.step}` + (s.condition ? ` (${s.condition}, ${s.trajectory})` : "") +
@@ -39,12 +47,15 @@ async function refresh() {
        (s.live.paused_for.length ? ` [paused: ${s.live.paused_for.join(", ")}]` : "") : "") +
       (s.connected ? " ●" : "");
     const url = location.origin + s.link;
-    tr.innerHTML = `<td>${esc(s.code)}</td><td>${esc(prog)}</td><td>${esc(s.order.join(" → "))}</td>
-      <td>${esc(Object.entries(s.labels).map(([c, l]) => c + ": " + l.replace("Controller ", "")).join(", "))}</td>
-      <td><button class="secondary copy" type="button">copy link</button> <a href="${esc(s.link)}" target="_blank" class="sl">open</a></td>
-      <td><button class="secondary w" type="button">watch</button> <button class="secondary p" type="button">pause</button>
-      <button class="secondary r" type="button">resume</button> <button class="secondary a" type="button">abort</button>
-      <button class="secondary rs" type="button">restart</button></td>`;
+    const links = el("td"), controls = el("td");
+    const copy = button("copy link", "copy"), open = el("a", "open", "sl");
+    open.href = s.link; open.target = "_blank";
+    links.append(copy, " ", open);
+    for (const [cls, text] of [["w", "watch"], ["p", "pause"], ["r", "resume"], ["a", "abort"], ["rs", "restart"]])
+      controls.append(button(text, cls), " ");
+    tr.append(el("td", s.code), el("td", prog), el("td", s.order.join(" → ")),
+      el("td", Object.entries(s.labels).map(([c, l]) => c + ": " + l.replace("Controller ", "")).join(", ")),
+      links, controls);
     tr.querySelector(".copy").onclick = () => navigator.clipboard && navigator.clipboard.writeText(url);
     tr.querySelector(".w").onclick = () => { liveSubject = s.id; $("live-who").textContent = s.code; };
     const act = (what, needReason) => async () => {
@@ -61,8 +72,8 @@ async function refresh() {
   }
   const runs = await j(`/api/x/studies/${studyId}/runs`);
   const sel = $("replay-run"), keep = sel.value;
-  sel.innerHTML = runs.filter((r) => r.status !== "running").map((r) =>
-    `<option value="${r.id}">run ${r.id}: ${esc(r.subject_code)} ${esc(r.condition || "practice")} ${esc(r.trajectory)} #${r.attempt} ${esc(r.status)}${r.rmse != null ? " RMSE " + r.rmse.toFixed(3) : ""}</option>`).join("");
+  sel.replaceChildren(...runs.filter((r) => r.status !== "running").map((r) =>
+    option(r.id, `run ${r.id}: ${r.subject_code} ${r.condition || "practice"} ${r.trajectory} #${r.attempt} ${r.status}${r.rmse != null ? " RMSE " + r.rmse.toFixed(3) : ""}`)));
   if (keep) sel.value = keep;
 }
 
@@ -111,7 +122,8 @@ $("replay-open").onclick = async () => {
     const r = await j(`/api/x/runs/${$("replay-run").value}/replay`);
     replayKey = r.key;
     $("replay-k").max = Math.max(0, r.n - 1); $("replay-k").value = 0;
-    $("replay-view").src = `/viewer/?websocket=ws://${location.hostname}:${r.port}/v/${r.key}`;
+    const proto = location.protocol === "https:" ? "wss" : "ws";
+    $("replay-view").src = `/viewer/?websocket=${proto}://${location.host}/v/${r.key}`;
   } catch (e) { alert(e.message); }
 };
 $("replay-k").oninput = async () => {

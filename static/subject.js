@@ -8,7 +8,7 @@ const sock = new Worker("/static/socket-worker.js");
 function send(msg) { sock.postMessage({type: "send", msg}); }
 let view = null;            // last state from /api/s/<token>/state
 let live = null;            // last live state message
-let viewerKey = null, viewerPort = null, viewerLoadedAt = 0;
+let viewerKey = null, viewerLoadedAt = 0;
 const keys = new Set();
 const STEER = {ArrowLeft: [0, -1], KeyA: [0, -1], ArrowRight: [0, 1], KeyD: [0, 1],
                ArrowUp: [1, 1], KeyW: [1, 1], ArrowDown: [1, -1], KeyS: [1, -1]};
@@ -38,7 +38,7 @@ async function refresh() {
     show("run");
     $("practice-note").textContent = s === "familiarisation" ?
       "Practice: try the controls freely; the input check above shows what the page receives." : "";
-    if (view.viewer_key) setViewer(view.viewer_key, view.viewer_port);
+    if (view.viewer_key) setViewer(view.viewer_key);
     // A run may have started while this request was under way: live state wins.
     const running = live && ["countdown", "running", "paused"].includes(live.phase) && view.active !== false;
     if (!view.active && !running) overlay("Ready when you are.", "", true);
@@ -54,17 +54,18 @@ function overlay(text, count, startButton) {
   $("btn-start").style.display = startButton ? "" : "none";
 }
 
-function setViewer(key, port) {
-  if (!key || !port) return;
+function setViewer(key) {
+  if (!key) return;
   if (key === viewerKey && Date.now() - viewerLoadedAt < 3000) return;
-  viewerKey = key; viewerPort = port; viewerLoadedAt = Date.now();
+  viewerKey = key; viewerLoadedAt = Date.now();
   const proto = location.protocol === "https:" ? "wss" : "ws";
   // viser's client retries only while its frame has focus; the frame never gets focus here
   // (the steering keys stay on this page), so a lost viewer is reloaded instead.
   // ?dpr=0.5 on the subject link fixes the view's render scale (for slow machines).
   const dpr = new URLSearchParams(location.search).get("dpr");
   const fixed = dpr && /^[0-9.]+$/.test(dpr) ? `&fixedDpr=${dpr}` : "";
-  $("viewer").src = `/viewer/?websocket=${proto}://${location.hostname}:${port}/v/${key}${fixed}`;
+  // The view's socket goes through this page's own host and port (the app relays it).
+  $("viewer").src = `/viewer/?websocket=${proto}://${location.host}/v/${key}${fixed}`;
 }
 
 function onState(m) {
@@ -83,7 +84,7 @@ function onState(m) {
       m.paused_for.includes("input") ? "Paused: no input from this page. It resumes by itself." :
       "Paused by the experimenter.";
     overlay(why, "", false);
-    if (m.paused_for.includes("viewer") && viewerKey) setViewer(viewerKey, viewerPort);
+    if (m.paused_for.includes("viewer") && viewerKey) setViewer(viewerKey);
   }
 }
 
@@ -95,7 +96,7 @@ function connect() {
     if (e.type === "close") { wsOpen = false; conn(false); return; }
     const m = JSON.parse(e.data);
     if (m.type === "state") onState(m);
-    else if (m.type === "viewer") setViewer(m.key, m.port);
+    else if (m.type === "viewer") setViewer(m.key);
     else if (m.type === "step_changed") { live = null; refresh(); }
     else if (m.type === "refused") { refused = true; $("refused-text").textContent = m.message; show("refused"); }
     else if (m.type === "error") console.warn(m.message);
@@ -166,18 +167,25 @@ $("chase").onchange = () => {
 function renderQuestionnaire() {
   const f = $("q-form");
   $("q-title").textContent = `Your rating of ${view.label}`;
-  f.innerHTML = "";
+  f.replaceChildren();
   for (const it of view.items) {
+    // Built as elements: an item's id and texts come from the study config.
     const d = document.createElement("div");
     d.className = "item";
-    let scale = "";
-    for (let v = it.min; v <= it.max; v++)
-      scale += `<label><input type="radio" name="${it.id}" value="${v}">${v}</label>`;
-    d.innerHTML = `<div class="q"></div><div class="scale">${scale}</div>
-      <div class="anchors"><span></span><span></span></div>`;
-    d.querySelector(".q").textContent = it.text;
-    const a = d.querySelectorAll(".anchors span");
-    a[0].textContent = `${it.min} ${it.low}`; a[1].textContent = `${it.max} ${it.high}`;
+    const q = document.createElement("div"), scale = document.createElement("div");
+    const anchors = document.createElement("div");
+    q.className = "q"; scale.className = "scale"; anchors.className = "anchors";
+    q.textContent = it.text;
+    for (let v = it.min; v <= it.max; v++) {
+      const label = document.createElement("label"), input = document.createElement("input");
+      input.type = "radio"; input.name = it.id; input.value = String(v);
+      label.append(input, String(v));
+      scale.appendChild(label);
+    }
+    const lo = document.createElement("span"), hi = document.createElement("span");
+    lo.textContent = `${it.min} ${it.low}`; hi.textContent = `${it.max} ${it.high}`;
+    anchors.append(lo, hi);
+    d.append(q, scale, anchors);
     f.appendChild(d);
   }
   $("q-notes").value = ""; $("q-err").textContent = "";
@@ -186,7 +194,8 @@ function renderQuestionnaire() {
 $("btn-q").onclick = async () => {
   const answers = {};
   for (const it of view.items) {
-    const c = document.querySelector(`input[name="${it.id}"]:checked`);
+    const c = Array.from($("q-form").querySelectorAll("input[type=radio]"))
+      .find((x) => x.name === it.id && x.checked);
     if (!c) { $("q-err").textContent = "Please answer every question."; return; }
     answers[it.id] = parseInt(c.value, 10);
   }

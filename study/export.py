@@ -8,9 +8,49 @@ from pathlib import Path
 from . import store as st
 from .analysis import analyze
 
-__all__ = ["export_csv", "EXPORT_FILES"]
+__all__ = ["export_csv", "EXPORT_FILES", "safe_cell"]
 
 EXPORT_FILES = ("samples.csv", "runs.csv", "questionnaires.csv", "subjects.csv", "results.csv")
+
+
+#: A text cell starting with one of these is read as a formula by spreadsheet programs.
+FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def safe_cell(v):
+    """OWASP's rule against CSV formula injection: a text cell that starts with ``=``,
+    ``+``, ``-``, ``@``, a tab or a carriage return gets a leading ``'``; numbers (and
+    None) are left as they are."""
+    if isinstance(v, str) and v.startswith(FORMULA_START):
+        return "'" + v
+    return v
+
+
+class _SafeWriter:
+    """``csv.writer`` with :func:`safe_cell` applied to every cell."""
+
+    def __init__(self, f):
+        self._w = csv.writer(f)
+
+    def writerow(self, row):
+        self._w.writerow([safe_cell(v) for v in row])
+
+    def writerows(self, rows):
+        for r in rows:
+            self.writerow(r)
+
+
+README = """# lisc export
+
+Files: subjects.csv, runs.csv (one row per attempt, with its data-quality columns),
+questionnaires.csv, samples.csv (every tick of every run), results.csv (the analysis as
+key,value rows).
+
+Text cells: a text cell that begins with =, +, -, @, a tab or a carriage return is written
+with a leading ' (apostrophe), so that a spreadsheet shows it as text instead of running it
+as a formula (OWASP, CSV injection). Remove that one leading ' to get the text as entered.
+Numbers are written as numbers.
+"""
 
 
 def _flatten(prefix, o, out):
@@ -44,7 +84,7 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
 
     p = out / "subjects.csv"
     with p.open("w", newline="") as f:
-        w = csv.writer(f)
+        w = _SafeWriter(f)
         w.writerow(["subject", "idx", "sequence_index", "order", "labels", "trajectories", "age",
                     "gender", "step", "final_notes", "created_at"])
         for s in subjects.values():
@@ -55,7 +95,7 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
 
     p = out / "runs.csv"
     with p.open("w", newline="") as f:
-        w = csv.writer(f)
+        w = _SafeWriter(f)
         w.writerow(["run_id", "subject", "kind", "condition", "trajectory", "step", "attempt",
                     "status", "rmse", "n_samples", "started_at", "ended_at", "reason",
                     *st.RUN_QUALITY])
@@ -70,7 +110,7 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
     qs = st.list_questionnaires(store=store, study_id=sid)
     item_ids = sorted({k for q in qs for k in json.loads(q["answers_json"])})
     with p.open("w", newline="") as f:
-        w = csv.writer(f)
+        w = _SafeWriter(f)
         w.writerow(["subject", "condition", *item_ids, "notes", "submitted_at"])
         for q in qs:
             a = json.loads(q["answers_json"])
@@ -81,11 +121,14 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
     p = out / "samples.csv"
     cols = st.SAMPLE_COLUMNS
     with p.open("w", newline="") as f:
+        # The sample values are numbers (written as text by %.9g, so a negative one starts
+        # with "-"): only the text columns go through safe_cell.
         w = csv.writer(f)
         w.writerow(["run_id", "subject", "condition", "trajectory", "attempt", "status", *cols])
         for r in runs:
             samples = st.get_samples(store=store, run_id=r["id"])
-            pre = [r["id"], r["subject_code"], r["condition"] or "", r["trajectory"],
+            pre = [r["id"], *map(safe_cell, (r["subject_code"], r["condition"] or "",
+                                             r["trajectory"])),
                    r["attempt"], r["status"]]
             for row in samples:
                 w.writerow([*pre, int(row[0]), *(f"{v:.9g}" for v in row[1:])])
@@ -93,7 +136,7 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
 
     p = out / "results.csv"
     with p.open("w", newline="") as f:
-        w = csv.writer(f)
+        w = _SafeWriter(f)
         w.writerow(["key", "value"])
         try:
             flat = []
@@ -101,5 +144,8 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
             w.writerows(flat)
         except ValueError as exc:
             w.writerow(["error", str(exc)])
+    paths.append(p)
+    p = out / "README.md"
+    p.write_text(README)
     paths.append(p)
     return paths

@@ -33,19 +33,35 @@ def root():
     return RedirectResponse("/dashboard")
 
 
+def _session(resp: Response, token: str, request: Request) -> Response:
+    resp.set_cookie("lisc_token", token, httponly=True, samesite="strict",
+                    secure=request.url.scheme == "https")
+    return resp
+
+
 @router.get("/login", include_in_schema=False)
-def login_page():
+async def login_page(request: Request, token: str | None = None):
+    """``/login?token=…`` (the address `lisc serve` prints) sets the session cookie and
+    redirects to a URL without the token, so it stays out of the history and the logs."""
+    if token is not None:
+        wait = check_token(get_state(request), request, token[:256])
+        if wait is None:
+            return _session(RedirectResponse("/dashboard", status_code=303), token, request)
+        if wait > 0:
+            await asyncio.sleep(wait)
+        return RedirectResponse("/login", status_code=303)
     return FileResponse(STATIC / "login.html", media_type="text/html")
 
 
 @router.post("/login")
-def login(body: LoginIn, request: Request):
-    state = get_state(request)
-    if not check_token(state, request, body.token):
+async def login(body: LoginIn, request: Request):
+    wait = check_token(get_state(request), request, body.token)
+    if wait is not None:
+        if wait > 0:
+            await asyncio.sleep(wait)
         raise HTTPException(401, "wrong token")
-    resp = Response(json.dumps({"ok": True}), media_type="application/json")
-    resp.set_cookie("lisc_token", body.token, httponly=True, samesite="strict")
-    return resp
+    return _session(Response(json.dumps({"ok": True}), media_type="application/json"),
+                    body.token, request)
 
 
 @router.post("/logout")
@@ -57,8 +73,7 @@ def logout():
 
 @router.get("/dashboard", include_in_schema=False)
 def dashboard(request: Request):
-    state = get_state(request)
-    if not check_token(state, request, request.cookies.get("lisc_token")):
+    if check_token(get_state(request), request, request.cookies.get("lisc_token")) is not None:
         return RedirectResponse("/login")
     return FileResponse(STATIC / "dashboard.html", media_type="text/html")
 
@@ -256,7 +271,7 @@ def replay(run_id: RowId, request: Request, _: ExperimenterDep, store: StoreDep)
     except st.StoreError:
         raise HTTPException(404, f"no run {run_id}") from None
     key = state.replays.open(state, run)
-    return {"key": key, "port": state.viewer.port, "n": run["n_samples"] or 0}
+    return {"key": key, "n": run["n_samples"] or 0}
 
 
 @router.post("/api/x/replay/{key}/seek")

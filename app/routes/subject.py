@@ -56,7 +56,6 @@ def subject_state(token: str, request: Request, store: StoreDep):
            "label": labels.get(cur.condition) if cur.condition else None,
            "duration_s": (study.config.familiarisation_s if cur.kind == "familiarisation"
                           else study.config.run_s),
-           "viewer_port": state.viewer.port if state.viewer else None,
            "viewer_key": live.viewer_key if live else None,
            "active": live is not None}
     if cur.kind == "questionnaire":
@@ -222,6 +221,5 @@ async def _start_run(state, subject_id: int, ch: SubjectChannel) -> None:
     if state.sessions.runs.get(subject_id) is not None:
         return
     lr = state.sessions.start(subject, run, step, study)
-    ch.send({"type": "viewer", "key": lr.viewer_key,
-             "port": state.viewer.port if state.viewer else None})
+    ch.send({"type": "viewer", "key": lr.viewer_key})
     ch.send(lr.public_state())

@@ -234,7 +234,7 @@ def sigterm_case(tmp: Path, *, viewer: bool) -> dict:
                 t_end = time.monotonic() + 20
                 while "key" not in seen and time.monotonic() < t_end:
                     page.wait_for_timeout(50)
-                page.goto(f"{srv.url}/viewer/?websocket=ws://127.0.0.1:{srv.viewer_port}"
+                page.goto(f"{srv.url}/viewer/?websocket=ws://127.0.0.1:{srv.port}"
                           f"/v/{seen['key']}")
                 while not started.is_set() and time.monotonic() < t_end + 30:
                     page.wait_for_timeout(50)

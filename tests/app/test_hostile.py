@@ -377,7 +377,8 @@ def test_oversized_body_and_path_tricks(env):
 
 def test_y_bystander_kept_its_rate_and_nothing_invalid_was_stored(env):
     t1 = api(env["srv"].url, "/api/x/ticks")
-    assert t1["missed"] - env["t0"]["missed"] == 0
+    diag = {k: t1[k] for k in ("max_lateness_s", "gc_max_s", "gc_max_by_gen_s")}
+    assert t1["missed"] - env["t0"]["missed"] == 0, diag
     assert t1["skipped"] - env["t0"]["skipped"] == 0
     assert not env["bystander"].errors
     assert env["bystander"].thread.is_alive()
@@ -413,18 +414,21 @@ def test_z1_no_experimenter_data_from_a_subject_link(env):
         for token in (tok, "", "Bearer " + tok):
             status, _ = get(url, path, token=token)
             count("http subject-token on experimenter routes")
-            assert status in (401, 429), (path, status)
+            assert status == 401, (path, status)
 
 
-def test_z2_token_brute_force_is_rate_limited(env):
-    """After 10 failed tokens in a minute (from z1 and here) every attempt is refused with
-    429, the right token included: guessing a 43-character token gains nothing."""
+def test_z2_token_brute_force_is_slowed_never_a_lockout(env):
+    """Failed tokens (from z1 and here) are answered ever more slowly from this address
+    (backoff, capped at 1 s), but the right token is accepted at once: no one on the same
+    NAT or proxy can keep the experimenter out (issue 11 §5)."""
     url = env["srv"].url
-    codes = [get(url, "/api/x/studies", token=f"guess-{i:04d}-0123456789abcdef")[0]
-             for i in range(15)]
+    took = []
+    for i in range(15):
+        t0 = time.monotonic()
+        code = get(url, "/api/x/studies", token=f"guess-{i:04d}-0123456789abcdef")[0]
+        took.append(time.monotonic() - t0)
+        assert code == 401
     count("http bad experimenter tokens", 15)
-    assert set(codes) <= {401, 429} and codes[-5:] == [429] * 5
-    first = codes.index(429)
-    assert all(c == 429 for c in codes[first:])
-    assert get(url, "/api/x/studies")[0] == 429
-
+    assert max(took[-3:]) >= 0.5               # slowed
+    t0 = time.monotonic()
+    assert get(url, "/api/x/studies")[0] == 200 and time.monotonic() - t0 < 0.5

@@ -72,6 +72,15 @@ class Recorder:
         ws.on("framereceived", got)
 
 
+def wait_js(page, expr: str, timeout: float = 30000):
+    """Poll a JS expression with ``page.evaluate`` (Playwright's ``wait_for_function`` builds
+    its predicate with eval, which the pages' Content-Security-Policy forbids)."""
+    deadline = time.time() + timeout / 1000
+    while not page.evaluate(expr):
+        assert time.time() < deadline, f"timed out waiting for {expr}"
+        page.wait_for_timeout(100)
+
+
 def _login(browser, server):
     ctx = browser.new_context()
     page = ctx.new_page()
@@ -186,7 +195,7 @@ def test_blinding_scan(session):
 def test_report_downloads_from_dashboard(session, server):
     dash = session["dash"]
     dash.click("#analyze")
-    dash.wait_for_function("document.getElementById('analysis').textContent.length > 0")
+    wait_js(dash, "document.getElementById('analysis').textContent.length > 0")
     with dash.expect_download() as dl:
         dash.click("#dl-report")
     path = dl.value.path()
@@ -244,8 +253,7 @@ def test_run_page_shows_the_scene(long_server, browser, tmp_path):
     page.click("#btn-consent")
     page.click("#btn-instructions")
     page.click("#btn-start")
-    page.wait_for_function("live && live.phase === 'running' && live.t > 0.5", polling=100,
-                           timeout=45000)
+    wait_js(page, "live && live.phase === 'running' && live.t > 0.5", timeout=60000)
     # The HUD overlay is translucent; the property here is what the view itself renders.
     page.evaluate("document.getElementById('overlay').style.display = 'none'")
     png = tmp_path / "run.png"
@@ -276,7 +284,7 @@ def test_second_tab_is_refused(server, browser):
     ctx.close()
 
 
-# Last in this module: it trips the brute-force limiter for 127.0.0.1.
+# Last in this module: its wrong tokens slow later wrong attempts from 127.0.0.1.
 def test_zz_experimenter_routes_refuse_without_token(server, session):
     from app.main import create_app
     paths = []
@@ -293,7 +301,9 @@ def test_zz_experimenter_routes_refuse_without_token(server, session):
         body = {"reason": "x", "k": 0, "code": "Z9"} if method == "POST" else None
         for tok in (None, "wrong-token-wrong-token", session["link"].split("/")[-1]):
             code, _ = _get(server.url + path, tok, method, body)
-            assert code in (401, 429), (method, path, tok, code)
-    # Brute force: after 10 wrong tokens in a minute this address gets 429, valid or not.
+            assert code == 401, (method, path, tok, code)
+    # Brute force is slowed (issue 11 §5), never turned into a lockout of the right token.
     code, body = _get(server.url + "/api/x/studies", "another-wrong-token-value")
-    assert code == 429 and b"too many" in body
+    assert code == 401
+    code, _ = _get(server.url + "/api/x/studies", TOKEN)
+    assert code == 200

@@ -1,0 +1,370 @@
+"""Security for studies on a network (issue 11), against a real `lisc serve --host 0.0.0.0`
+with the 3D view on: the viewer reachable only through the app's port, request bodies
+bounded, stored scripts inert, formula cells neutralised, no lockout of the right token,
+no tokens in URLs or logs. Every request goes to 127.0.0.1."""
+import asyncio
+import io
+import json
+import os
+import socket
+import threading
+import time
+import urllib.request
+import zipfile
+
+import pytest
+import websockets
+
+from study import store as st
+from study.export import safe_cell
+
+from .conftest import TOKEN, Server, SubjectSocket, api, http, new_subject
+
+COUNTS: dict = {}
+
+
+def count(what, n=1):
+    COUNTS[what] = COUNTS.get(what, 0) + n
+
+
+@pytest.fixture(scope="module")
+def srv(tmp_path_factory):
+    s = Server(tmp_path_factory.mktemp("sec"), viewer=True, extra_args=["--host", "0.0.0.0"],
+               study_text='name = "sec"\nfamiliarisation_s = 60.0\nrun_s = 60.0\n')
+    yield s
+    s.stop()
+    out = tmp_path_factory.getbasetemp() / "security-counts.json"
+    out.write_text(json.dumps(COUNTS, indent=1))
+
+
+def _listening(port: int) -> list:
+    """Local addresses listening on ``port`` (from /proc/net/tcp and tcp6)."""
+    out = []
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = open(name).read().splitlines()[1:]
+        except OSError:
+            continue
+        for ln in lines:
+            f = ln.split()
+            local, state = f[1], f[3]
+            addr, p = local.rsplit(":", 1)
+            if state == "0A" and int(p, 16) == port:
+                out.append(addr)
+    return out
+
+
+def test_viser_listens_on_loopback_only(srv):
+    addrs = _listening(srv.viewer_port)
+    assert addrs, "the viewer's internal port is not listening"
+    # 0100007F is 127.0.0.1 in /proc's little-endian hex
+    assert all(a == "0100007F" for a in addrs), addrs
+    assert any(a in ("00000000", "00000000000000000000000000000000")
+               for a in _listening(srv.port))          # the app itself on every address
+    count("listening sockets checked", len(addrs))
+
+
+def _viewer_key(srv, tok):
+    async def go():
+        async with SubjectSocket(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
+            await ws.send('{"type": "start"}')
+            while True:
+                m = json.loads(await asyncio.wait_for(ws.recv(), 15))
+                if m["type"] == "viewer":
+                    return m["key"]
+    return asyncio.run(go())
+
+
+def _viser_hello():
+    import msgspec
+    return msgspec.msgpack.encode({
+        "type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0],
+        "position": [0.0, 0.0, 60.0], "fov": 0.35, "near": 0.01, "far": 1000.0,
+        "image_height": 720, "image_width": 1280, "look_at": [0.0, 0.0, 0.0],
+        "up_direction": [0.0, 0.0, 1.0]})
+
+
+def _viser_connect(srv, key, origin="self"):
+    import viser
+    o = f"http://127.0.0.1:{srv.port}" if origin == "self" else origin
+    return websockets.connect(f"ws://127.0.0.1:{srv.port}/v/{key}",
+                              subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+                              origin=o, open_timeout=10)
+
+
+def test_viewer_relay_refuses_bad_keys_and_foreign_origins(srv):
+    _, tok = new_subject(srv.url, "V1")
+    key = _viewer_key(srv, tok)
+
+    async def try_(k, origin):
+        try:
+            async with _viser_connect(srv, k, origin) as vw:
+                await vw.send(_viser_hello())
+                await asyncio.wait_for(vw.recv(), 5)
+                return "open"
+        except websockets.InvalidStatus as exc:
+            return exc.response.status_code
+        except websockets.ConnectionClosed as exc:
+            return exc.rcvd.code if exc.rcvd else "closed"
+    for k, origin in [("", "self"), ("nope", "self"), (key[:-1], "self"),
+                      (key, "http://evil.invalid"), (key, None), ("x" * 100, "self")]:
+        assert asyncio.run(try_(k or "x", origin)) in (403, 404, 1008), (k, origin)
+        count("viewer connections refused (bad key / foreign or missing Origin)")
+
+
+def test_second_viewer_is_refused_and_share_url_is_dropped(srv):
+    sid, tok = new_subject(srv.url, "V2")
+    key = _viewer_key(srv, tok)
+
+    async def go():
+        async with _viser_connect(srv, key) as first:
+            await first.send(_viser_hello())
+            await asyncio.wait_for(first.recv(), 10)
+            # a second client with the same key: refused, not a takeover
+            try:
+                async with _viser_connect(srv, key) as second:
+                    await asyncio.wait_for(second.recv(), 5)
+                    second_result = "open"
+            except websockets.InvalidStatus as exc:
+                second_result = exc.response.status_code
+            except websockets.ConnectionClosed as exc:
+                second_result = exc.rcvd.code if exc.rcvd else "closed"
+            import msgspec
+            for t in ("ShareUrlRequest", "ShareUrlDisconnect", "GuiUpdateMessage",
+                      "RunJavascriptMessage"):
+                await first.send(msgspec.msgpack.encode({"type": t}))
+            await first.send(b"\x00garbage")
+            # the first client still gets its frames
+            t0, frames = time.time(), 0
+            while time.time() - t0 < 2:
+                try:
+                    await asyncio.wait_for(first.recv(), 0.5)
+                    frames += 1
+                except asyncio.TimeoutError:
+                    pass
+            return second_result, frames
+    second_result, frames = asyncio.run(go())
+    assert second_result in (403, 1008), second_result
+    assert frames > 0
+    count("second viewer clients refused")
+    time.sleep(1.0)
+    store = st.open_store(str(srv.db))
+    dropped = [json.loads(e["detail_json"]) for e in st.list_events(store=store)
+               if e["kind"] == "viewer_message_dropped"]
+    store.close()
+    types = [d["type"] for d in dropped]
+    assert "ShareUrlRequest" in types and "RunJavascriptMessage" in types and None in types
+    count("viewer client messages dropped", len(dropped))
+
+
+def test_huge_body_is_refused_before_it_is_read(srv):
+    """A 200 MB unauthenticated POST gets 413 within 1 s, the server's memory grows < 20 MB
+    and a bystander run misses 0 ticks."""
+    _, tok = new_subject(srv.url, "B1")
+    before = _rss(srv.proc.pid)
+    stop, ticks = threading.Event(), {}
+
+    async def bystander():
+        async with SubjectSocket(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
+            await ws.send('{"type": "start"}')
+            while not stop.is_set():
+                try:
+                    m = json.loads(await asyncio.wait_for(ws.recv(), 0.2))
+                except asyncio.TimeoutError:
+                    continue
+                if m["type"] == "state" and m["phase"] == "running":
+                    ticks.setdefault("first", m["t"])
+                    ticks["last"] = m["t"]
+    th = threading.Thread(target=lambda: asyncio.run(bystander()), daemon=True)
+    th.start()
+    t_end = time.time() + 20
+    while "first" not in ticks and time.time() < t_end:
+        time.sleep(0.05)
+    t0 = api(srv.url, "/api/x/ticks")
+    results = []
+    for declared in (True, False):    # with a Content-Length, and chunked without one
+        s = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
+        head = (b"POST /login HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                + (b"Content-Length: 209715200\r\n" if declared else
+                   b"Transfer-Encoding: chunked\r\n") + b"\r\n")
+        start = time.monotonic()
+        s.sendall(head)
+        chunk = b"x" * (1 << 16)
+        sent, reply = 0, b""
+        s.settimeout(0.05)
+        while sent < 200 * (1 << 20) and time.monotonic() - start < 5:
+            try:
+                s.sendall(chunk if declared else b"10000\r\n" + chunk + b"\r\n")
+                sent += len(chunk)
+            except OSError:
+                break
+            try:
+                reply += s.recv(4096)
+            except (socket.timeout, BlockingIOError):
+                pass
+            except OSError:
+                break
+            if b"\r\n\r\n" in reply:
+                break
+        s.settimeout(2)
+        try:
+            while b"\r\n\r\n" not in reply:
+                got = s.recv(4096)
+                if not got:
+                    break
+                reply += got
+        except OSError:
+            pass
+        results.append((reply.split(b"\r\n", 1)[0], time.monotonic() - start, sent))
+        s.close()
+    time.sleep(0.5)
+    t1 = api(srv.url, "/api/x/ticks")
+    after = _rss(srv.proc.pid)
+    stop.set()
+    th.join(5)
+    for status, took, sent in results:
+        assert b"413" in status, results
+        assert took < 1.0, results
+        count("huge bodies refused (413)")
+    assert after - before < 20 * 1024 * 1024, (before, after)
+    assert t1["missed"] - t0["missed"] == 0 and t1["skipped"] == t0["skipped"]
+
+
+def _rss(pid: int) -> int:
+    with open(f"/proc/{pid}/status") as f:
+        for ln in f:
+            if ln.startswith("VmRSS:"):
+                return int(ln.split()[1]) * 1024
+    return 0
+
+
+def test_right_token_is_never_locked_out(srv):
+    """30 wrong tokens from this address, and from rotated X-Forwarded-For values: the
+    right token still works at once; the wrong ones are slowed, not the right one."""
+    t_wrong = []
+    for i in range(30):
+        t0 = time.monotonic()
+        req = urllib.request.Request(srv.url + "/api/x/studies", headers={
+            "Authorization": "Bearer wrong-token-%02d-xxxxxxxx" % i,
+            "X-Forwarded-For": f"10.9.{i}.1"})
+        try:
+            urllib.request.urlopen(req, timeout=10)
+            code = 200
+        except urllib.error.HTTPError as exc:
+            code = exc.code
+        t_wrong.append(time.monotonic() - t0)
+        assert code == 401
+        count("wrong tokens (rotating X-Forwarded-For)")
+    assert max(t_wrong[-5:]) > 0.5          # slowed: the header did not reset the count
+    t0 = time.monotonic()
+    code, _ = http(srv.url + "/api/x/studies", token=TOKEN)
+    assert code == 200 and time.monotonic() - t0 < 0.5
+
+
+def test_login_link_sets_a_session_and_drops_the_token(srv):
+    req = urllib.request.Request(f"{srv.url}/login?token={TOKEN}")
+
+    class NoRedirect(urllib.request.HTTPRedirectHandler):
+        def redirect_request(self, *a, **k):
+            return None
+    opener = urllib.request.build_opener(NoRedirect)
+    try:
+        opener.open(req, timeout=10)
+        raise AssertionError("no redirect")
+    except urllib.error.HTTPError as exc:
+        assert exc.code == 303 and exc.headers["Location"] == "/dashboard"
+        cookie = exc.headers["Set-Cookie"]
+    assert "lisc_token=" in cookie and "HttpOnly" in cookie and "SameSite=strict" in cookie
+    for path in ("/docs", "/openapi.json", "/redoc"):
+        assert http(srv.url + path)[0] == 404
+        count("API documentation routes off")
+
+
+def test_access_log_redacts_tokens():
+    from app.security import redact
+    line = ('127.0.0.1:5 - "GET /s/AbCdEfGhIjKlMnOpQrStUvWx HTTP/1.1" 200 '
+            '"GET /login?token=secret-token-value&x=1" /ws/s/Zz0123456789abcdef /v/k3y_k3y_k3y')
+    out = redact(line)
+    for secret in ("AbCdEfGhIjKlMnOpQrStUvWx", "secret-token-value", "Zz0123456789abcdef",
+                   "k3y_k3y_k3y"):
+        assert secret not in out
+    assert out.count("<redacted>") == 4
+
+
+def test_every_page_has_the_security_headers(srv):
+    _, tok = new_subject(srv.url, "H1")
+    for path in ("/login", f"/s/{tok}", "/viewer/", "/static/subject.js"):
+        with urllib.request.urlopen(srv.url + path, timeout=10) as r:
+            h = r.headers
+        csp = h["Content-Security-Policy"]
+        assert "frame-ancestors 'self'" in csp and "object-src 'none'" in csp, path
+        assert h["X-Content-Type-Options"] == "nosniff" and h["Referrer-Policy"] == "no-referrer"
+        if path != "/viewer/":
+            assert "script-src 'self';" in csp and "unsafe-inline" not in csp, path
+        count("pages with CSP, nosniff, no-referrer")
+
+
+def test_formula_cells_are_neutralised():
+    for bad in ['=HYPERLINK("http://attacker.invalid/?"&A2,"x")', "+1", "-2+3", "@SUM(A1)",
+                "\tx", "\rx"]:
+        assert safe_cell(bad) == "'" + bad
+        count("formula payloads neutralised")
+    assert safe_cell("ok") == "ok" and safe_cell(-1.5) == -1.5 and safe_cell(None) is None
+
+
+PAYLOAD = '<img src=x onerror="window.__pwned=1;alert(1)">'
+
+
+def test_stored_scripts_do_not_run_in_any_page(srv, browser):
+    """Payloads in every text field (study name, item ids and texts, gender, notes,
+    pause/abort/restart reasons) through the real pages: no dialog fires, no injected
+    element exists, and the CSV export neutralises formulas."""
+    toml = (f'name = "{PAYLOAD.replace(chr(34), chr(39))}"\nfamiliarisation_s = 2.0\n'
+            'run_s = 2.0\n'
+            '[[items]]\nid = "Q<b>1</b>"\ntext = "<script>alert(2)</script>text"\n'
+            'low = "<i>lo</i>"\nhigh = "<svg onload=alert(3)>"\n')
+    study = api(srv.url, "/api/x/studies", {"config_toml": toml})["id"]
+    s = api(srv.url, f"/api/x/studies/{study}/subjects",
+            {"code": "X1", "gender": "<b onmouseover=alert(4)>g</b>"})
+    tok = s["link"].split("/")[-1]
+    for step in ("consent", "instructions"):
+        api(srv.url, f"/api/s/{tok}/{step}", {}, token="")
+    dialogs = []
+    ctx = browser.new_context()
+    ctx.add_cookies([{"name": "lisc_token", "value": TOKEN, "url": srv.url}])
+    page = ctx.new_page()
+    page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+    page.goto(srv.url + "/dashboard")
+    page.wait_for_selector("#subjects tbody tr", timeout=15000)
+    page.select_option("#study", str(study))
+    page.wait_for_timeout(2500)
+    names = page.eval_on_selector_all("#study option", "els => els.map(e => e.textContent)")
+    assert any(PAYLOAD.replace('"', "'") in n for n in names)     # shown as text
+    assert page.query_selector("img[src=x]") is None
+    # the subject's own page, driven to the hostile questionnaire (practice + two drives)
+    sp = ctx.new_page()
+    sp.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+    sp.goto(f"{srv.url}/s/{tok}")
+    deadline = time.time() + 120
+    while not sp.query_selector("#questionnaire.on"):
+        assert time.time() < deadline, "never reached the questionnaire"
+        btn = sp.query_selector("#btn-start:not([disabled])")
+        if btn is not None and btn.is_visible():
+            btn.click()
+        sp.wait_for_timeout(300)
+    radios = sp.eval_on_selector_all("#q-form input[type=radio]", "els => els.map(e => e.name)")
+    assert radios and set(radios) == {"Q<b>1</b>"}          # the id as a name, not markup
+    assert sp.query_selector("#q-form b, #q-form i, #q-form svg, #q-form script") is None
+    assert "<script>alert(2)</script>text" in sp.inner_text("#q-form")
+    # the report with the hostile study
+    rep = ctx.new_page()
+    rep.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+    code, body = http(f"{srv.url}/api/x/studies/{study}/report", token=TOKEN)
+    if code == 200:
+        rep.set_content(body.decode())
+        rep.wait_for_timeout(500)
+        assert rep.query_selector("img[src=x]") is None and rep.query_selector("svg[onload]") is None
+    pwned = [p.evaluate("window.__pwned || 0") for p in (page, sp, rep)]
+    ctx.close()
+    assert dialogs == [] and pwned == [0, 0, 0], (dialogs, pwned)
+    count("stored-script payloads rendered inert", 6)
