@@ -340,9 +340,10 @@ def cmd_serve(args) -> int:
     proxy = {"proxy_headers": bool(args.forwarded_allow_ips),
              "forwarded_allow_ips": args.forwarded_allow_ips or None}
     tls = {"ssl_certfile": args.tls_cert, "ssl_keyfile": args.tls_key} if args.tls_cert else {}
+    from app.limits import header_timeout_protocol
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="warning",
                 ws_max_size=65536, ws_per_message_deflate=False, timeout_graceful_shutdown=0.5,
-                timeout_keep_alive=5, **proxy, **tls)
+                timeout_keep_alive=5, http=header_timeout_protocol(10.0), **proxy, **tls)
     db_lock.release()
     return 0
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 import json
 
-__all__ = ["BodyLimit"]
+__all__ = ["BodyLimit", "header_timeout_protocol"]
 
 
 async def _reply(send, status: int, message: str) -> None:
@@ -83,3 +83,49 @@ class BodyLimit:
                 started = True
             await send(msg)
         await self.app(scope, guarded_receive, tracking_send)
+
+
+def header_timeout_protocol(seconds: float = 10.0):
+    """uvicorn's HTTP protocol class, closing a connection whose request headers are not
+    complete ``seconds`` after it opened or after its request began (slowloris: uvicorn
+    itself waits for headers forever; its keep-alive timeout covers only the idle time after
+    a response). For the httptools parser (what ``uvicorn[standard]`` installs); with h11
+    the plain class is returned."""
+    from uvicorn.protocols.http.auto import AutoHTTPProtocol
+    base = AutoHTTPProtocol
+    if not hasattr(base, "on_headers_complete"):
+        return base
+
+    class HeaderTimeoutProtocol(base):
+        _hdr = None
+
+        def connection_made(self, transport):
+            super().connection_made(transport)
+            self._arm()
+
+        def on_message_begin(self):
+            super().on_message_begin()
+            if self._hdr is None:
+                self._arm()
+
+        def on_headers_complete(self):
+            self._disarm()
+            super().on_headers_complete()
+
+        def connection_lost(self, exc):
+            self._disarm()
+            super().connection_lost(exc)
+
+        def _arm(self):
+            self._hdr = self.loop.call_later(seconds, self._too_slow)
+
+        def _disarm(self):
+            if self._hdr is not None:
+                self._hdr.cancel()
+                self._hdr = None
+
+        def _too_slow(self):
+            self._hdr = None
+            if self.transport is not None and not self.transport.is_closing():
+                self.transport.close()
+    return HeaderTimeoutProtocol

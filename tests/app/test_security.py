@@ -368,3 +368,30 @@ def test_stored_scripts_do_not_run_in_any_page(srv, browser):
     ctx.close()
     assert dialogs == [] and pwned == [0, 0, 0], (dialogs, pwned)
     count("stored-script payloads rendered inert", 6)
+
+
+def test_slow_or_idle_connections_are_closed(srv):
+    """Slowloris: a connection that sends nothing, or trickles its headers, is closed
+    10 s after it opened (uvicorn alone kept both open for good)."""
+    for mode in ("idle", "trickle"):
+        s = socket.create_connection(("127.0.0.1", srv.port))
+        s.settimeout(0.5)
+        t0, closed = time.monotonic(), None
+        if mode == "trickle":
+            s.sendall(b"GET /login HTTP/1.1\r\n")
+        while time.monotonic() - t0 < 20:
+            try:
+                if mode == "trickle":
+                    s.sendall(b"X-a: b\r\n")
+                if s.recv(100) == b"":
+                    closed = time.monotonic() - t0
+                    break
+            except socket.timeout:
+                pass
+            except OSError:
+                closed = time.monotonic() - t0
+                break
+            time.sleep(0.5)
+        s.close()
+        assert closed is not None and 9 <= closed <= 12, (mode, closed)
+        count("slow connections closed after 10 s")

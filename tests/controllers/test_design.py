@@ -160,3 +160,14 @@ def test_design_json_round_trip(paper_design):
     assert cs.source == "designed"
     with pytest.raises(ValueError, match="K_LI"):
         ControllerSet.from_dict({**d["controllers"], "K_LI": [[1, 2]]})
+
+
+def test_fisc_finishes_on_the_branch_the_sqp_followed(paper_design):
+    """Issue 13 §5: the final Nash solve is warm-started from the SQP's best point, so the
+    reported gain is the equilibrium the SQP optimised (a warm solve from it is a fixed
+    point) and its J_g is the SQP's optimum, below the start's."""
+    f = paper_design.fisc
+    m = system_matrices()
+    again = vm_game_nash(m, f.Q_a, f.R_a[:1, :1], f.R_a[1:, 1:], K0=[f.K_a, f.K_h])
+    np.testing.assert_allclose(again.K[0], f.K_a, atol=1e-8)
+    assert f.J_g < f.J_g0
