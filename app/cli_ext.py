@@ -38,7 +38,7 @@ def _write_samples_csv(path: Path, samples, extra: dict | None = None) -> None:
 def cmd_simulate(args) -> int:
     from controllers.references import TrackConfig, make_track
     from study.pilot import simulate_run
-    from study.virtual_subject import SubjectTraits, draw_cohort
+    from study.virtual_subject import draw_cohort
     import numpy as np
     cs, params = _controllers(args)
     if args.duration <= 0:

@@ -10,7 +10,6 @@ from fastapi import Depends, HTTPException, Path, Request
 
 from study.store import Store
 
-from .config import Settings
 
 __all__ = ["get_state", "StoreDep", "RowId", "require_experimenter", "ExperimenterDep",
            "AuthLimiter", "check_token", "session_token"]

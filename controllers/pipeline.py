@@ -10,8 +10,8 @@ import numpy as np
 
 from .cooperation import XI_METHODS, CooperationState, cooperation_state, reconstruction_error
 from .fisc import FISCDesign, design_fisc
-from .game import GlobalCost, HumanModel, PAPER_GLOBAL_COST, PAPER_HUMAN, global_cost
-from .lisc import LISCDesign, design_lisc, lisc_closed_loop
+from .game import GlobalCost, HumanModel, PAPER_GLOBAL_COST, PAPER_HUMAN
+from .lisc import LISCDesign, design_lisc
 from .model import PAPER_PARAMS, VMParams, system_matrices
 from .nc import design_nc
 from .npdg import (NPDGResult, closed_loop_trajectory, csme, differential_distance,

@@ -55,6 +55,7 @@ class SampleWriter:
         self._identity = None            # (device, inode) of the file first opened
         self._origin = Path(path)        # rescue files are named after it
         self._lost: str | None = None    # why the file is no longer the database (thread)
+        self._stop_deadline: float | None = None   # set by close()
         self._connect = connect          # path -> sqlite3.Connection (tests inject faults)
         self.max_events = int(max_events)
         self._events: list = []          # audit events not yet committed
@@ -290,7 +291,7 @@ class SampleWriter:
             if waiters or stop or time.monotonic() >= next_commit:
                 if stop and conn is not None:
                     # A shutdown must end in time whatever holds the database's lock.
-                    left = getattr(self, "_stop_deadline", time.monotonic() + 1) - time.monotonic()
+                    left = (self._stop_deadline or time.monotonic() + 1) - time.monotonic()
                     try:
                         conn.execute(f"PRAGMA busy_timeout={int(max(50, min(left * 600, self.BUSY_MS)))}")
                     except sqlite3.Error:

@@ -13,7 +13,7 @@ from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
 
 from study import store as st
-from study.analysis import AnalysisError, analyze, collect
+from study.analysis import AnalysisError, analyze
 from study.config import ConfigError, parse_config
 from study.designs import DesignFileError
 from study.export import export_csv

@@ -7,7 +7,6 @@ import threading
 import time
 
 import pytest
-import websockets
 
 from study import store as st
 

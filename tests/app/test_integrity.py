@@ -4,10 +4,8 @@ noticed and saved, the event loop never waiting on SQLite, a bounded shutdown.""
 import asyncio
 import json
 import re
-import sqlite3
 import subprocess
 import sys
-import threading
 import time
 
 import pytest

@@ -3,14 +3,11 @@ with the 3D view on: the viewer reachable only through the app's port, request b
 bounded, stored scripts inert, formula cells neutralised, no lockout of the right token,
 no tokens in URLs or logs. Every request goes to 127.0.0.1."""
 import asyncio
-import io
 import json
-import os
 import socket
 import threading
 import time
 import urllib.request
-import zipfile
 
 import pytest
 import websockets

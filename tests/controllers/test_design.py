@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from controllers import (DesignError, LISCController, PUBLISHED, design_fisc, design_lisc,
+from controllers import (DesignError, LISCController, PUBLISHED, design_lisc,
                          extended_system, global_cost, lisc_closed_loop, lisc_mismatch,
                          system_matrices, vm_game_nash)
 from controllers.lisc import lisc_mismatch_sampled

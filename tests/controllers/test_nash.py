@@ -154,7 +154,6 @@ def test_property_random_games(game):
 def test_best_response_rejects_a_silently_wrong_care(monkeypatch):
     """scipy's CARE can return a non-stabilising or inaccurate P without raising (issue 13
     §5: P ≈ 4e8 with residual 1 was seen): best_response_gain checks and raises."""
-    import scipy.linalg
 
     from controllers import vm_game_nash
     from controllers.published import PUBLISHED
