@@ -66,6 +66,18 @@ def free_port():
     return p
 
 
+#: The test servers' scheduling priority. The scripted subjects, the fuzzers and Chromium
+#: run on the same 2 cores as the server they test; in a study they sit on other machines.
+#: A raised priority (as root, as in CI) keeps the tests' own load from descheduling the
+#: server's 25 Hz loop, which the 0-missed-tick assertions would otherwise count against it.
+SERVER_NICE = -5
+
+
+def server_priority():
+    if os.geteuid() == 0:
+        os.nice(SERVER_NICE)
+
+
 class Server:
     def __init__(self, tmp: Path, *, viewer=True, study_text=SHORT_STUDY, extra_args=(),
                  db: Path | None = None):
@@ -84,7 +96,7 @@ class Server:
         env = {**os.environ, "LISC_TOKEN": TOKEN}
         self.log = open(tmp / "server.log", "a")
         self.proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=self.log,
-                                     stderr=subprocess.STDOUT)
+                                     stderr=subprocess.STDOUT, preexec_fn=server_priority)
         self.url = f"http://127.0.0.1:{self.port}"
         deadline = time.time() + 30
         while time.time() < deadline:

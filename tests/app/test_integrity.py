@@ -20,7 +20,11 @@ pytestmark = pytest.mark.slow
 
 
 def _busy_processes(n=2):
-    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    """Busy loops at the server's own priority (conftest.SERVER_NICE): they compete with it
+    for both cores as equals."""
+    from .conftest import server_priority
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"],
+                             preexec_fn=server_priority) for _ in range(n)]
 
 
 def test_many_short_runs_under_load_are_all_complete(tmp_path):
