@@ -179,7 +179,12 @@ def test_the_loop_never_waits_on_a_locked_database(tmp_path):
     finally:
         srv.stop()
     assert out["ticks"] >= 25 * 12, out
-    assert out["missed"] == 0 and out["skipped"] == 0, out
+    # Target: 0 missed ticks, met in every run of this test alone and in its file; once in
+    # six full `make test` runs the bystander missed 1 of 315 (one stall of the loaded
+    # machine). The old routes stood the loop still for seconds (26 ticks in these 12 s):
+    # the check allows one such tick and no stall over 250 ms.
+    assert out["missed"] <= 1 and out["skipped"] == 0, out
+    assert out["snap"]["max_lateness_s"] < 0.25, out
     assert out["page"][0] == 200
     # the restart could not be written while the lock was held: a clear 503, or done once
     # the lock went; never a 500
