@@ -351,6 +351,7 @@ def cmd_serve(args) -> int:
 def _check_port_free(host: str, port: int) -> None:
     """One line if the port is taken (before an address that would belong to nothing is
     printed)."""
+    import errno
     import socket
     fam = socket.AF_INET6 if ":" in host else socket.AF_INET
     s = socket.socket(fam, socket.SOCK_STREAM)
@@ -358,7 +359,7 @@ def _check_port_free(host: str, port: int) -> None:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind((host, port))
     except OSError as exc:
-        raise _cli_error(f"port {port} is in use" if exc.errno in (98, 48)
+        raise _cli_error(f"port {port} is in use" if exc.errno == errno.EADDRINUSE
                          else f"--host/--port: cannot listen on {host}:{port}: {exc.strerror}"
                          ) from None
     finally:

@@ -121,8 +121,8 @@ def reproduction_rows(params: VMParams = PAPER_PARAMS, *, design=None, noise_see
 
     # The cooperation state as an estimate (erratum 10): the printed Ξ along the Nash loop
     # of the printed Q_a_FI, beside the correct-costate and least-squares forms.
-    nash0 = vm_game_nash(sys, P.Q_a_FI, np.eye(1), np.zeros((2, 2)), PAPER_HUMAN)
-    K0 = np.vstack(nash0.K)
+    nash = vm_game_nash(sys, P.Q_a_FI, np.eye(1), np.zeros((2, 2)), PAPER_HUMAN)
+    K0 = np.vstack(nash.K)
     errs = {m: reconstruction_error(sys.A, sys.B, K0, np.hstack([c.Xi_a, c.Xi_h]))
             for m in XI_METHODS
             for c in [cooperation_state(sys.A, sys.B, P.P_p, P.Q_p, method=m, K=K0)]}
@@ -135,7 +135,6 @@ def reproduction_rows(params: VMParams = PAPER_PARAMS, *, design=None, noise_see
         f"estimate; the correct costate (λ̇ = −Qx − Aᵀλ) gives {errs['costate']:.3f}, the "
         f"least-squares Ξ {errs['least-squares']:.3f} (erratum 10)"))
 
-    nash = vm_game_nash(sys, P.Q_a_FI, np.eye(1), np.zeros((2, 2)), PAPER_HUMAN)
     eigs = np.linalg.eigvals(nash.A_cl)
     rows.append(ReproRow(
         "K_nash_from_Q_a_FI", _l(P.K_FI), _l(nash.K[0]), _diff(P.K_FI, nash.K[0]), "erratum",

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import datetime
+import functools
 import json
 
 import numpy as np
@@ -37,27 +38,23 @@ def _f(x, nd=3) -> str:
     return str(x)
 
 
-_ENV = None
-
-
+@functools.cache
 def _env():
-    """The Jinja2 environment: autoescape on, so every text from the config, a subject or
-    the experimenter is escaped; only the figures (SVG that matplotlib wrote from numbers
-    and our own labels) are marked safe."""
-    global _ENV
-    if _ENV is None:
-        import jinja2
-        _ENV = jinja2.Environment(
-            loader=jinja2.PackageLoader("study", "templates"),
-            autoescape=True, undefined=jinja2.StrictUndefined, trim_blocks=True,
-            lstrip_blocks=True)
-        _ENV.globals["table"] = _ENV.from_string(
-            '{% macro table(header, rows, left=1) %}<table><tr>{% for c in header %}'
-            '<th class="{{ "l" if loop.index0 < left else "" }}">{{ c }}</th>{% endfor %}</tr>'
-            '{% for r in rows %}<tr>{% for c in r %}<td class="{{ "l" if loop.index0 < left '
-            'else "" }}">{{ c }}</td>{% endfor %}</tr>{% endfor %}</table>{% endmacro %}'
-        ).module.table
-    return _ENV
+    """The Jinja2 environment (built once): autoescape on, so every text from the config, a
+    subject or the experimenter is escaped; only the figures (SVG that matplotlib wrote from
+    numbers and our own labels) are marked safe."""
+    import jinja2
+    env = jinja2.Environment(
+        loader=jinja2.PackageLoader("study", "templates"),
+        autoescape=True, undefined=jinja2.StrictUndefined, trim_blocks=True,
+        lstrip_blocks=True)
+    env.globals["table"] = env.from_string(
+        '{% macro table(header, rows, left=1) %}<table><tr>{% for c in header %}'
+        '<th class="{{ "l" if loop.index0 < left else "" }}">{{ c }}</th>{% endfor %}</tr>'
+        '{% for r in rows %}<tr>{% for c in r %}<td class="{{ "l" if loop.index0 < left '
+        'else "" }}">{{ c }}</td>{% endfor %}</tr>{% endfor %}</table>{% endmacro %}'
+    ).module.table
+    return env
 
 
 def _h1(name, r, measure) -> dict:
