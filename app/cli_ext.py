@@ -294,11 +294,20 @@ def cmd_serve(args) -> int:
     from app.config import Settings, experimenter_token
     from app.main import create_app
     from study.config import ConfigError, load_config
+    from study.designs import DesignFileError, load_controller_set
+    cfg = None
     if args.study:
         try:
-            load_config(args.study)
+            cfg = load_config(args.study)
+            load_controller_set(cfg.controllers, v=cfg.v)   # the design file must load now
         except ConfigError as exc:
             raise _cli_error(f"--study: {exc}") from None
+        except DesignFileError as exc:
+            raise _cli_error(f"--study {args.study}: controllers: {exc}") from None
+    parent = Path(args.db).parent
+    if parent.exists() and not parent.is_dir():
+        raise _cli_error(f"--db: {parent} is a file, not a folder; the database goes in a "
+                         "folder (it is created if missing)")
     from study.store import DatabaseInUse, lock_database
     try:
         # Held until the process ends (the kernel drops it on kill -9): a second server on
@@ -314,6 +323,10 @@ def cmd_serve(args) -> int:
         if path is not None and not Path(path).is_file():
             raise _cli_error(f"{opt}: no such file: {path}")
     _check_port_free(args.host, args.port)
+    if not args.no_viewer:
+        _check_port_free("127.0.0.1", args.viewer_port, option="--viewer-port")
+    if cfg is not None:
+        _check_same_study(args.db, args.study, cfg)
     settings = Settings(host=args.host, port=args.port, db=args.db, study=args.study,
                         viewer=not args.no_viewer, viewer_port=args.viewer_port,
                         countdown_s=args.countdown, state_every=args.state_every,
@@ -328,8 +341,9 @@ def cmd_serve(args) -> int:
     print(f"lisc: database {args.db} (token in {Path(args.db).with_name('lisc-token.txt')} "
           f"unless LISC_TOKEN is set)", flush=True)
     # uvicorn re-raises a captured SIGTERM after its graceful shutdown, with the handler
-    # found at start: make that one a no-op, so a stop that was asked for and done exits 0.
-    signal.signal(signal.SIGTERM, lambda *_: None)
+    # found at start: that one exits 0, so a stop that was asked for and done exits 0; a
+    # SIGTERM before uvicorn has taken over (while the app starts) stops the start.
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     # A SIGTERM waits at most 0.5 s for open connections before the app's own bounded
     # shutdown (the viewer's and subjects' sockets would otherwise hold it for seconds).
     import logging
@@ -348,7 +362,37 @@ def cmd_serve(args) -> int:
     return 0
 
 
-def _check_port_free(host: str, port: int) -> None:
+def _exit_on_sigterm(*_) -> None:
+    raise SystemExit(0)
+
+
+def _check_same_study(db: str, path: str, cfg) -> None:
+    """``--study`` names the study to create in a new database. On a database that already
+    holds studies it must be one of them (the server would otherwise ignore it)."""
+    import json
+
+    from study import store as st
+    from study.config import StudyConfig
+    if not Path(db).is_file():
+        return
+    store = st.open_store(db)
+    try:
+        rows = st.list_studies(store=store)
+    finally:
+        store.close()
+    if not rows:
+        return
+    for r in rows:
+        if StudyConfig.from_dict(json.loads(r["config_json"])) == cfg:
+            print(f"lisc: --study {path} is study #{r['id']} {r['name']!r} in {db}", flush=True)
+            return
+    last = rows[-1]
+    raise _cli_error(f"--study: {path} differs from the study already in {db} "
+                     f"(#{last['id']} {last['name']!r}); use another --db for a new study, "
+                     "or add it from the dashboard (New study)")
+
+
+def _check_port_free(host: str, port: int, option: str = "--host/--port") -> None:
     """One line if the port is taken (before an address that would belong to nothing is
     printed)."""
     import errno
@@ -359,8 +403,9 @@ def _check_port_free(host: str, port: int) -> None:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind((host, port))
     except OSError as exc:
-        raise _cli_error(f"port {port} is in use" if exc.errno == errno.EADDRINUSE
-                         else f"--host/--port: cannot listen on {host}:{port}: {exc.strerror}"
+        prefix = "" if option == "--host/--port" else f"{option}: "
+        raise _cli_error(f"{prefix}port {port} is in use" if exc.errno == errno.EADDRINUSE
+                         else f"{option}: cannot listen on {host}:{port}: {exc.strerror}"
                          ) from None
     finally:
         s.close()

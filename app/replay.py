@@ -29,6 +29,9 @@ class Replays:
 
         def connected(client):
             entry["client"] = client
+            if len(samples):   # the replay shows where the run starts as soon as it opens
+                entry["scene"] = SceneView(client, track)
+                entry["scene"].update(0, samples[0, 3:7])
 
         key = state.viewer.new_key(connected, lambda: entry.update(client=None, scene=None))
         with self._lock:

@@ -13,6 +13,7 @@ Scene nodes are named after what they show, never after the condition.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import secrets
 import threading
@@ -21,7 +22,62 @@ import numpy as np
 
 from controllers.plant import poses
 
-__all__ = ["ViewerHub", "SceneView"]
+__all__ = ["ViewerHub", "SceneView", "CameraPose", "TOP", "CHASE", "VIEWS"]
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraPose:
+    """A camera in the tractor's frame (x forward, y left, z up; m)."""
+
+    position: tuple
+    look_at: tuple
+    up: tuple
+
+    def rotation(self) -> np.ndarray:
+        """(3, 3) camera-to-frame rotation, columns = the camera's x (right), y (down) and z
+        (forward) axes (viser's and OpenCV's camera convention)."""
+        p, a, u = (np.asarray(v, dtype=float) for v in (self.position, self.look_at, self.up))
+        z = a - p
+        z /= np.linalg.norm(z)
+        y = -(u - (u @ z) * z)
+        y /= np.linalg.norm(y)
+        return np.stack([np.cross(y, z), y, z], axis=1)
+
+
+#: The top-down view: high above the arm, the road running up the screen.
+TOP = CameraPose(position=(4.0, -1.3, 60.0), look_at=(4.0, -1.3, 0.0), up=(1.0, 0.0, 0.0))
+#: The chase view: behind and above the tractor, looking ahead along the road. The field
+#: of view is the top view's 20° (one camera), hence the distance.
+CHASE = CameraPose(position=(-55.0, -1.3, 20.0), look_at=(25.0, -1.3, 0.0), up=(0.0, 0.0, 1.0))
+VIEWS = {"top": TOP, "chase": CHASE}
+FOV = math.radians(20.0)
+
+
+def _view_transform(view: CameraPose, camera: CameraPose = TOP):
+    """``(position, wxyz)`` of the scene's root frame that makes ``camera`` see what
+    ``view`` would see: T = C·V⁻¹ (R = R_c R_vᵀ, t = p_c − R p_v).
+
+    viser's client keeps the camera it was given at the start; moving the camera to another
+    pose later left it at a wrong one (a close-up of grey road, viser 1.1.1). Moving the
+    whole scene instead is one frame message and cannot go wrong."""
+    import viser.transforms as tf
+    rc, rv = camera.rotation(), view.rotation()
+    r = rc @ rv.T
+    t = np.asarray(camera.position, dtype=float) - r @ np.asarray(view.position, dtype=float)
+    return tuple(float(v) for v in t), tuple(float(v) for v in tf.SO3.from_matrix(r).wxyz)
+
+
+def _aim_camera(client, pose: CameraPose = TOP) -> None:
+    """Send the one camera (field of view, up, position, look-at) as viser's own messages.
+    The public setters skip a value equal to the one they cached, and a value set before
+    the client had sent its own camera was lost (the chase view came out with another field
+    of view on some starts): sent every time the view is set, it always arrives."""
+    from viser import _messages
+    conn = client._websock_connection
+    conn.queue_message(_messages.SetCameraFovMessage(FOV))
+    conn.queue_message(_messages.SetCameraUpDirectionMessage(tuple(map(float, pose.up))))
+    conn.queue_message(_messages.SetCameraPositionMessage(tuple(map(float, pose.position))))
+    conn.queue_message(_messages.SetCameraLookAtMessage(tuple(map(float, pose.look_at))))
 
 
 def _wxyz_z(yaw: float):
@@ -41,63 +97,139 @@ def _move(handle, position, wxyz=None) -> None:
         impl.api._queue_scene_message(_messages.SetOrientationMessage(impl.name, wxyz))
 
 
+def ribbon(x, y, width: float, z: float = 0.0):
+    """A flat band of ``width`` (m) along the polyline (x, y) at height z: ``(vertices (2n,
+    3), faces (2(n−1), 3))`` for a mesh, its sides offset along the polyline's normals."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    tx, ty = np.gradient(x), np.gradient(y)
+    n = np.hypot(tx, ty)
+    n[n == 0] = 1.0
+    nx, ny = -ty / n, tx / n
+    h = width / 2
+    left = np.stack([x + nx * h, y + ny * h, np.full_like(x, z)], axis=1)
+    right = np.stack([x - nx * h, y - ny * h, np.full_like(x, z)], axis=1)
+    verts = np.empty((2 * len(x), 3))
+    verts[0::2], verts[1::2] = left, right
+    i = np.arange(len(x) - 1) * 2
+    faces = np.concatenate([np.stack([i, i + 1, i + 2], 1), np.stack([i + 1, i + 3, i + 2], 1)])
+    return verts.astype(np.float32), faces.astype(np.uint32)
+
+
+def _extend(x, y, *, behind: float, ahead: float, spacing: float = 2.0):
+    """The polyline (x, y) with straight pieces of ``behind`` and ``ahead`` metres added
+    along its first and last directions."""
+    def piece(x0, y0, dx, dy, length):
+        n = max(1, int(length / spacing))
+        d = np.hypot(dx, dy) or 1.0
+        t = np.arange(1, n + 1) * spacing
+        return x0 + dx / d * t, y0 + dy / d * t
+    bx, by = piece(x[0], y[0], x[0] - x[1], y[0] - y[1], behind)
+    ax, ay = piece(x[-1], y[-1], x[-1] - x[-2], y[-1] - y[-2], ahead)
+    return np.concatenate([bx[::-1], x, ax]), np.concatenate([by[::-1], y, ay])
+
+
+#: Colours (RGB) of what the subject sees; the browser tests count them in screenshots.
+COLORS = {"ground": (168, 186, 142), "grid": (140, 160, 115), "road": (205, 205, 200),
+          "lane": (120, 120, 120), "reference": (220, 30, 30), "trail": (20, 60, 220),
+          "tip": (20, 60, 220), "body": (40, 110, 60), "cab": (170, 205, 220),
+          "wheel": (35, 35, 35), "boom": (230, 160, 20), "head": (200, 80, 30)}
+
+
 class SceneView:
-    """The scene of one session in one viser client: road, references, tractor, arm, tip.
+    """The scene of one session in one viser client: ground, road, the tip's reference,
+    the tractor with its side arm and mower head, the tip and its trail.
 
     The camera rides with the tractor in both views, so the scene is built in the tractor's
-    frame: the tractor and the camera stand still and the world (road, both references, the
-    tip's trail) moves under them, one frame transform per tick. Moving the camera instead
+    frame: the tractor and the camera stand still and the world (ground, road, reference,
+    the tip's trail) moves under them, one frame transform per tick. Moving the camera instead
     cost 0.7 ms a tick in viser's camera setters (look-at, up vector), more than the rest
-    of the scene; see docs/benchmarks.md.
+    of the scene; see docs/benchmarks.md. The view (top-down or chase) is the pose of the
+    scene's root frame in front of the one fixed camera (:func:`_view_transform`).
     """
 
-    def __init__(self, client, track, *, top_down: bool = True):
+    def __init__(self, client, track, *, view: str = "top"):
         self.client = client
         self.track = track
-        self._top_down = None
+        self._view = None
         self._length = -1.0
         self._trail: list = []
         sc = client.scene
+        c = COLORS
         with client.atomic():
             sc.set_up_direction("+z")
+            sc.configure_default_lights(cast_shadow=False)   # software WebGL: no shadows
+            self.root = sc.add_frame("/root", show_axes=False)
+            self.world = sc.add_frame("/root/world", show_axes=False)
+            # A pale sky behind everything (the background is otherwise white).
+            sky = np.linspace((150, 190, 225), (215, 230, 240), 64).astype(np.uint8)
+            sc.set_background_image(np.repeat(sky[:, None, :], 4, axis=1), format="png")
             step = 5
             X, Y = track.X[::step], track.Y[::step]
-            pts = np.stack([X, Y, np.full_like(X, 0.01)], axis=1)
-            seg = np.stack([pts[:-1], pts[1:]], axis=1)
-            self.world = sc.add_frame("/world", show_axes=False)
-            sc.add_line_segments("/world/road", seg, (205, 205, 200), thickness=7.0)
-            sc.add_line_segments("/world/ref/vehicle", seg + [0, 0, 0.02], (120, 120, 120),
-                                 thickness=0.12)
+            # The road runs on straight beyond both ends of the course, and the field to the
+            # horizon of the chase view.
+            X, Y = _extend(X, Y, behind=40.0, ahead=120.0)
+            lo = np.array([X.min(), Y.min()]) - 400.0
+            hi = np.array([X.max(), Y.max()]) + 400.0
+            mid, size = (lo + hi) / 2, hi - lo
+            # A gridded field: its 1 m cells passing under the tractor show the speed.
+            sc.add_grid("/root/world/ground", width=float(size[0]), height=float(size[1]),
+                        plane="xy", cell_size=1.0, cell_color=c["grid"], cell_thickness=1.0,
+                        section_size=5.0, section_color=c["grid"], section_thickness=1.6,
+                        plane_color=c["ground"], plane_opacity=1.0, shadow_opacity=0.0,
+                        fade_distance=500.0, position=(float(mid[0]), float(mid[1]), -0.02))
+            opts = dict(side="double", cast_shadow=False, receive_shadow=False)
+            v, f = ribbon(X, Y, 7.0, 0.0)
+            sc.add_mesh_simple("/root/world/road", v, f, color=c["road"], **opts)
+            v, f = ribbon(X, Y, 0.15, 0.02)
+            sc.add_mesh_simple("/root/world/lane", v, f, color=c["lane"], **opts)
             rx, ry = track.red_line()
-            rp = np.stack([rx[::step], ry[::step], np.full(len(rx[::step]), 0.04)], axis=1)
-            sc.add_line_segments("/world/ref/tip", np.stack([rp[:-1], rp[1:]], axis=1),
-                                 (220, 30, 30), thickness=0.12)
-            self.trail = sc.add_line_segments("/world/trail", np.zeros((1, 2, 3)),
-                                              (20, 60, 220), thickness=0.06)
-            sc.add_box("/vehicle", (40, 110, 60), (4.0, 2.2, 1.0), position=(0.0, 0.0, 0.5))
-            self.arm = sc.add_box("/arm", (230, 160, 20), (1.0, 0.15, 0.15),
-                                  position=(0.0, -1.0, 0.9))
-            self.tip = sc.add_icosphere("/tip", radius=0.25, color=(20, 60, 220),
-                                        position=(0.0, -2.56, 0.9))
-            client.camera.fov = math.radians(20.0)
-        self.top_down = top_down
+            v, f = ribbon(rx[::step], ry[::step], 0.3, 0.04)
+            sc.add_mesh_simple("/root/world/reference", v, f, color=c["reference"], **opts)
+            self.trail = sc.add_line_segments("/root/world/trail", np.zeros((1, 2, 3)),
+                                              c["trail"], thickness=0.08)
+            self.tractor = sc.add_frame("/root/tractor", show_axes=False)
+            box = dict(cast_shadow=False, receive_shadow=False)
+            sc.add_box("/root/tractor/chassis", c["body"], (3.6, 1.3, 0.7),
+                       position=(0.3, 0.0, 0.85), **box)
+            sc.add_box("/root/tractor/hood", c["body"], (1.7, 1.1, 0.6),
+                       position=(1.2, 0.0, 1.45), **box)
+            sc.add_box("/root/tractor/cab", c["cab"], (1.3, 1.5, 1.4),
+                       position=(-0.7, 0.0, 1.9), **box)
+            sc.add_box("/root/tractor/roof", c["body"], (1.5, 1.7, 0.12),
+                       position=(-0.7, 0.0, 2.66), **box)
+            axle = (math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0)  # axis along y
+            for name, x, y, r, w in (("rear-left", -0.8, 0.95, 0.75, 0.45),
+                                     ("rear-right", -0.8, -0.95, 0.75, 0.45),
+                                     ("front-left", 1.5, 0.8, 0.45, 0.3),
+                                     ("front-right", 1.5, -0.8, 0.45, 0.3)):
+                sc.add_cylinder(f"/root/tractor/wheel-{name}", radius=r, height=w,
+                                color=c["wheel"], wxyz=axle, position=(x, y, r),
+                                radial_segments=16, **box)
+            self.arm = sc.add_box("/root/boom", c["boom"], (1.0, 0.18, 0.18),
+                                  position=(0.0, -1.0, 1.0), **box)
+            self.head = sc.add_box("/root/head", c["head"], (1.2, 0.5, 0.35),
+                                   position=(0.0, -2.56, 0.3), **box)
+            self.tip = sc.add_icosphere("/root/tip", radius=0.25, color=c["tip"],
+                                        position=(0.0, -2.56, 0.75), cast_shadow=False,
+                                        receive_shadow=False)
+        self.view = view
         self.update(0, (0.0, 0.0, 0.0, 0.0))
 
     @property
-    def top_down(self) -> bool:
-        return self._top_down
+    def view(self) -> str:
+        return self._view
 
-    @top_down.setter
-    def top_down(self, value: bool) -> None:
-        value = bool(value)
-        if value == self._top_down:
+    @view.setter
+    def view(self, value: str) -> None:
+        if value not in VIEWS:
+            raise ValueError(f"view: expected one of {sorted(VIEWS)}, got {value!r}")
+        if value == self._view:
             return
-        self._top_down = value
-        c = self.client.camera
-        pose = ((4.0, -1.3, 60.0), (4.0, -1.3, 0.0), (1.0, 0.0, 0.0)) if value else \
-            ((-9.0, 0.0, 6.0), (6.0, -1.5, 0.0), (0.0, 0.0, 1.0))
-        with self.client.atomic():  # in the tractor's frame: once per view, not per tick
-            c.position, c.look_at, c.up_direction = pose
+        self._view = value
+        pos, wxyz = _view_transform(VIEWS[value])
+        with self.client.atomic():
+            _aim_camera(self.client)
+            self.root.position, self.root.wxyz = pos, wxyz
 
     def update(self, k: int, x) -> None:
         """Move everything to sample k with state x (one atomic update, then flush)."""
@@ -121,15 +253,16 @@ class SceneView:
         length = max(0.1, math.hypot(tx - bx, ty - by))
         with c.atomic():
             _move(self.world, (-(ch * vx + sh * vy), sh * vx - ch * vy, 0.0), _wxyz_z(-h))
-            _move(self.arm, ((bx + tx) / 2, (by + ty) / 2, 0.9),
+            _move(self.arm, ((bx + tx) / 2, (by + ty) / 2, 1.0),
                   _wxyz_z(math.atan2(ty - by, tx - bx)))
-            _move(self.tip, (tx, ty, 0.9))
+            _move(self.head, (tx, ty, 0.3))
+            _move(self.tip, (tx, ty, 0.75))
             if abs(length - self._length) > 0.01:  # a props message: only when it shows
                 self._length = length
                 self.arm.scale = (length, 1.0, 1.0)
             if k % 5 == 0 and len(self._trail) > 1:
                 t = np.array(self._trail)
-                pts = np.concatenate([t, np.full((len(t), 1), 0.05)], axis=1)
+                pts = np.concatenate([t, np.full((len(t), 1), 0.06)], axis=1)
                 self.trail.points = np.stack([pts[:-1], pts[1:]], axis=1)
         c.flush()
 

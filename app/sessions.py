@@ -40,7 +40,10 @@ from study.protocol import steps
 
 from .scheduler import FixedRateScheduler, GcWatch, TickInfo, TickStats
 
-__all__ = ["SessionManager", "LiveRun", "SubjectChannel", "TickGroups"]
+__all__ = ["SessionManager", "LiveRun", "SubjectChannel", "TickGroups", "VIEW_CODES"]
+
+#: The ``view`` column of a sample: what the subject's display showed.
+VIEW_CODES = {"top": 0, "chase": 1}
 
 
 class SubjectChannel:
@@ -120,7 +123,10 @@ class LiveRun:
         self.viewer_key: str | None = None
         self.viewer_client = None      # set by the viser thread; the loop builds the scene
         self.scene = None
-        self.top_down = True
+        # Who chooses the view is the study's (cfg.view); every switch is audited and every
+        # sample records the view it was driven in.
+        self.view_choice = cfg.view == "subject-choice"
+        self.view = "chase" if cfg.view == "chase" else "top"
         self.ended = None              # 'complete', 'aborted', 'restarted', 'interrupted'
         self.label = json.loads(subject["labels_json"]).get(step.condition, "Practice") \
             if step.condition else "Practice"
@@ -147,6 +153,7 @@ class LiveRun:
                 self.loop.dt, "run": self.run_number, "n_runs": self.n_runs, "label": self.label,
                 "practice": self.step.kind == "familiarisation",
                 "paused_for": sorted(self.pause_reasons), "ack": self.ack,
+                "view": self.view, "view_choice": self.view_choice,
                 # What the subject sees in the view: d_m, d_alpha, d_v, d_theta.
                 "x": [round(float(v), 4) for v in self.loop.x]}
 
@@ -202,8 +209,38 @@ class LiveRun:
                 "paused_s": round(paused, 3), "missed_ticks": self.missed_ticks,
                 "dropped_inputs": self.dropped_inputs}
 
+    def set_view(self, mode: str) -> bool:
+        """The subject switched the view (only where the study lets them): True if it
+        changed. Recorded in the audit log with the sample it took effect at."""
+        if not self.view_choice or mode not in VIEW_CODES or mode == self.view:
+            return False
+        self.view = mode
+        self.m.writer.event("view_changed", subject_id=self.subject_id, run_id=self.run["id"],
+                            detail={"view": mode, "k": self.loop.k})
+        if self.phase != "running":
+            self.draw()
+        return True
+
+    def draw(self) -> None:
+        """Show the run's current sample in the subject's view (building the scene for a
+        new viewer client): after each tick, and at every countdown, so the subject sees
+        where the run starts or resumes before it moves."""
+        client = self.viewer_client
+        if client is None:
+            return
+        if self.scene is None or self.scene.client is not client:
+            from .scene import SceneView
+            self.scene = SceneView(client, self.track, view=self.view)
+        self.scene.view = self.view
+        self.scene.update(self.loop.k, self.loop.x)
+
     async def _countdown(self) -> None:
         n = self.m.settings.countdown_s
+        try:
+            self.draw()
+        except Exception as exc:  # a broken view must not stop the run's states
+            self.m.writer.event("viewer_error", subject_id=self.subject_id,
+                                run_id=self.run["id"], detail={"error": repr(exc)})
         steps_ = max(0, int(round(n)))
         for i in range(steps_, 0, -1):
             self.phase, self.countdown = "countdown", i
@@ -267,7 +304,8 @@ class LiveRun:
         axes, stale = self.held.read(now)
         self.ack = self._seq_in
         k, samples = self.loop.k, self.loop.samples
-        self.loop.tick(axes, stale=stale, paused=self._flag_pause, lateness=info.lateness)
+        self.loop.tick(axes, stale=stale, paused=self._flag_pause, lateness=info.lateness,
+                       view=VIEW_CODES[self.view])
         self._flag_pause = False
         self.m.writer.submit(self.run["id"], samples[k: k + 1], copy=False)
         self.m.stats.record(info)
@@ -281,12 +319,7 @@ class LiveRun:
 
     def publish(self) -> dict | None:
         """After a tick: move this subject's view; every n ticks, return their state."""
-        if self.viewer_client is not None:
-            if self.scene is None or self.scene.client is not self.viewer_client:
-                from .scene import SceneView
-                self.scene = SceneView(self.viewer_client, self.track)
-            self.scene.top_down = self.top_down
-            self.scene.update(self.loop.k, self.loop.x)
+        self.draw()
         if self.loop.k % self._every == 0:
             return self.public_state()
         return None

@@ -14,7 +14,7 @@ __all__ = ["ClosedLoop", "COLUMNS", "rmse"]
 
 #: The sample record, one row per tick k (state and inputs at the start of tick k).
 COLUMNS = ("k", "t", "s", "d_m", "d_alpha", "d_v", "d_theta", "r_m", "kappa", "u_a",
-           "uh_a", "uh_alpha", "axis_0", "axis_1", "stale", "paused", "lateness")
+           "uh_a", "uh_alpha", "axis_0", "axis_1", "stale", "paused", "lateness", "view")
 _C = {name: i for i, name in enumerate(COLUMNS)}
 
 
@@ -57,7 +57,7 @@ class ClosedLoop:
         return self.plant.dt
 
     def tick(self, axes=(0.0, 0.0), *, stale: bool = False, paused: bool = False,
-             lateness: float = 0.0) -> np.ndarray:
+             lateness: float = 0.0, view: int = 0) -> np.ndarray:
         """Advance one tick with the human's held axes; returns the recorded row.
 
         Parameters
@@ -66,6 +66,7 @@ class ClosedLoop:
         stale : the input was older than the limit (recorded as a flag)
         paused : the first tick after a pause (recorded as a flag)
         lateness : the scheduler's lateness of this tick in s (recorded)
+        view : what the subject's display showed (recorded): 0 top-down, 1 chase
         """
         if self.done:
             raise RuntimeError("the run is over")
@@ -78,7 +79,7 @@ class ClosedLoop:
         self.u_a = u_a
         row = self.samples[k]
         row[:] = (k, tr.t[k], tr.s[k], x[0], x[1], x[2], x[3], tr.r_m[k], tr.kappa[k], u_a,
-                  u_h[0], u_h[1], a0, a1, float(stale), float(paused), lateness)
+                  u_h[0], u_h[1], a0, a1, float(stale), float(paused), lateness, float(view))
         self.x = self.plant.step(x, u_a, u_h, kappa=float(tr.kappa[k]),
                                  dr_m=float(tr.r_m[k + 1] - tr.r_m[k]))
         self.k = k + 1

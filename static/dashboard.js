@@ -42,7 +42,8 @@ async function refresh() {
   tb.replaceChildren();
   for (const s of subs) {
     const tr = document.createElement("tr");
-    const prog = `${s.step_index + 1}/${s.n_steps} ${s.step}` + (s.condition ? ` (${s.condition}, ${s.trajectory})` : "") +
+    const what = [s.condition, s.trajectory].filter((x) => x != null && x !== "");
+    const prog = `${s.step_index + 1}/${s.n_steps} ${s.step}` + (what.length ? ` (${what.join(", ")})` : "") +
       (s.live ? ` — ${s.live.phase} ${s.live.t.toFixed(1)}/${s.live.duration.toFixed(0)} s` +
        (s.live.paused_for.length ? ` [paused: ${s.live.paused_for.join(", ")}]` : "") : "") +
       (s.connected ? " ●" : "");
@@ -51,8 +52,12 @@ async function refresh() {
     const copy = button("copy link", "copy"), open = el("a", "open", "sl");
     open.href = s.link; open.target = "_blank";
     links.append(copy, " ", open);
-    for (const [cls, text] of [["w", "watch"], ["p", "pause"], ["r", "resume"], ["a", "abort"], ["rs", "restart"]])
-      controls.append(button(text, cls), " ");
+    for (const [cls, text, can] of [["w", "watch", true], ["p", "pause", s.can.pause],
+        ["r", "resume", s.can.resume], ["a", "abort", s.can.abort], ["rs", "restart", s.can.restart]]) {
+      const b = button(text, cls);
+      b.disabled = !can;   // only what can act now
+      controls.append(b, " ");
+    }
     tr.append(el("td", s.code), el("td", prog), el("td", s.order.join(" → ")),
       el("td", Object.entries(s.labels).map(([c, l]) => c + ": " + l.replace("Controller ", "")).join(", ")),
       links, controls);
@@ -75,6 +80,7 @@ async function refresh() {
   sel.replaceChildren(...runs.filter((r) => r.status !== "running").map((r) =>
     option(r.id, `run ${r.id}: ${r.subject_code} ${r.condition || "practice"} ${r.trajectory} #${r.attempt} ${r.status}${r.rmse != null ? " RMSE " + r.rmse.toFixed(3) : ""}`)));
   if (keep) sel.value = keep;
+  $("replay-open").disabled = !sel.options.length;
 }
 
 $("add").onsubmit = async (e) => {
@@ -83,27 +89,67 @@ $("add").onsubmit = async (e) => {
   const body = {code: $("code").value.trim()};
   if ($("age").value) body.age = parseInt($("age").value, 10);
   if ($("gender").value) body.gender = $("gender").value;
-  try { await j(`/api/x/studies/${studyId}/subjects`, body); $("code").value = ""; refresh(); }
+  try { await j(`/api/x/studies/${studyId}/subjects`, body); $("add").reset(); refresh(); }
   catch (err) { $("add-err").textContent = err.message; }
 };
 
-async function plot() {
-  if (!liveSubject) return;
-  const d = await j(`/api/x/subjects/${liveSubject}/live`);
+// The live plot: d_m on top, the inputs below, each panel scaled to what it shows, with its
+// unit; time ticks every 5 s.
+const SERIES = [
+  ["d_m", "d_m: the tip off the red line", "m", "#1f6feb", 0],
+  ["u_a", "u_a: steering angle", "rad", "#222222", 1],
+  ["uh_a", "ȧ: arm in/out rate", "m/s", "#e67e22", 1],
+  ["uh_alpha", "α̇: arm swing rate", "rad/s", "#27ae60", 1],
+];
+$("legend").replaceChildren(...SERIES.map(([, label, unit, col]) => {
+  const span = el("span", ` ${label} (${unit})`), sw = document.createElement("i");
+  sw.style.background = col; span.prepend(sw); return span;
+}), el("span", "last 20 s"));
+
+function drawPlot(d) {
   const c = $("plot"), g = c.getContext("2d");
-  g.clearRect(0, 0, c.width, c.height);
-  g.strokeStyle = "#ccc"; g.beginPath(); g.moveTo(0, c.height / 2); g.lineTo(c.width, c.height / 2); g.stroke();
-  if (!d.t || !d.t.length) return;
-  const t0 = d.t[0], t1 = Math.max(d.t[d.t.length - 1], t0 + 1);
-  const series = [["d_m", "#1f6feb", 1.5], ["u_a", "#222", 3], ["uh_a", "#e67e22", 1.5], ["uh_alpha", "#27ae60", 2]];
-  for (const [name, col, scale] of series) {
-    g.strokeStyle = col; g.beginPath();
-    d[name].forEach((v, i) => {
-      const x = (d.t[i] - t0) / (t1 - t0) * c.width, y = c.height / 2 - v * scale * c.height / 4;
-      i ? g.lineTo(x, y) : g.moveTo(x, y);
-    });
-    g.stroke();
+  const dpr = window.devicePixelRatio || 1;
+  c.width = Math.round(c.clientWidth * dpr); c.height = Math.round(c.clientHeight * dpr);
+  g.setTransform(dpr, 0, 0, dpr, 0, 0);
+  const W = c.clientWidth, H = c.clientHeight, left = 64, right = 10, bottom = 22;
+  g.clearRect(0, 0, W, H);
+  g.font = "11px system-ui, sans-serif";
+  const t = d.t || [];
+  const tEnd = Math.max(20, t.length ? t[t.length - 1] : 0), t0 = tEnd - 20, t1 = tEnd;
+  const x = (tt) => left + (tt - t0) / 20 * (W - left - right);   // a fixed 20 s window
+  const panelH = (H - bottom) / 2;
+  for (const panel of [0, 1]) {
+    const top = panel * panelH, mid = top + panelH / 2;
+    const names = SERIES.filter((sr) => sr[4] === panel);
+    let r = 0;
+    for (const [name] of names) for (const v of d[name] || []) r = Math.max(r, Math.abs(v));
+    r = r > 0 ? r * 1.15 : (panel ? 0.1 : 0.05);   // nothing clipped: the panel fits its data
+    const y = (v) => mid - v / r * (panelH / 2 - 6);
+    g.strokeStyle = "#d6dadc"; g.fillStyle = "#5c666b"; g.lineWidth = 1;
+    g.beginPath(); g.moveTo(left, mid); g.lineTo(W - right, mid); g.stroke();
+    g.strokeRect(left, top + 2, W - left - right, panelH - 4);
+    const unit = panel ? "rad, m/s, rad/s" : "m";
+    g.textAlign = "right";
+    for (const v of [r, 0, -r]) g.fillText(v.toPrecision(2), left - 4, y(v) + 4);
+    g.save(); g.translate(12, mid); g.rotate(-Math.PI / 2); g.textAlign = "center";
+    g.fillText(unit, 0, 0); g.restore();
+    for (const [name, , , col] of names) {
+      const vs = d[name] || [];
+      g.strokeStyle = col; g.lineWidth = 1.5; g.beginPath();
+      vs.forEach((v, i) => { const px = x(t[i]), py = y(v); i ? g.lineTo(px, py) : g.moveTo(px, py); });
+      g.stroke();
+    }
   }
+  g.fillStyle = "#5c666b"; g.textAlign = "center";
+  for (let tt = Math.ceil(t0 / 5) * 5; tt <= t1 + 1e-9; tt += 5) {
+    g.fillText(`${tt} s`, x(tt), H - 6);
+    g.strokeStyle = "#eef0f1"; g.beginPath(); g.moveTo(x(tt), 2); g.lineTo(x(tt), H - bottom); g.stroke();
+  }
+}
+
+async function plot() {
+  if (!liveSubject) { drawPlot({}); return; }
+  drawPlot(await j(`/api/x/subjects/${liveSubject}/live`));
 }
 
 $("analyze").onclick = async () => {
@@ -117,19 +163,46 @@ $("analyze").onclick = async () => {
   } catch (e) { $("analysis").textContent = e.message; }
 };
 
+// Replay: open a recorded run (POST: it creates a viewer), then seek with the slider or play.
+let replayN = 0, replayTimer = null, seeking = false;
+async function replaySeek(k) {
+  $("replay-k").value = k;
+  $("replay-t").textContent = `${(k * 0.04).toFixed(2)} s`;
+  if (seeking) return;   // one seek in flight; the next tick sends the newest position
+  seeking = true;
+  try { await j(`/api/x/replay/${replayKey}/seek`, {k}); $("replay-err").textContent = ""; }
+  catch (e) { $("replay-err").textContent = e.message; }
+  finally { seeking = false; }
+}
+function replayStop() {
+  if (replayTimer) clearInterval(replayTimer);
+  replayTimer = null; $("replay-play").textContent = "Play";
+}
 $("replay-open").onclick = async () => {
+  replayStop();
+  $("replay-err").textContent = "";
   try {
-    const r = await j(`/api/x/runs/${$("replay-run").value}/replay`);
-    replayKey = r.key;
+    const r = await j(`/api/x/runs/${$("replay-run").value}/replay`, {});
+    replayKey = r.key; replayN = r.n;
     $("replay-k").max = Math.max(0, r.n - 1); $("replay-k").value = 0;
+    $("replay-k").disabled = r.n === 0; $("replay-play").disabled = r.n === 0;
+    $("replay-t").textContent = r.n ? "0.00 s" : "no samples";
     const proto = location.protocol === "https:" ? "wss" : "ws";
     $("replay-view").src = `/viewer/?websocket=${proto}://${location.host}/v/${r.key}`;
-  } catch (e) { alert(e.message); }
+  } catch (e) { $("replay-err").textContent = e.message; }
 };
-$("replay-k").oninput = async () => {
-  if (!replayKey) return;
-  $("replay-t").textContent = `${($("replay-k").value * 0.04).toFixed(2)} s`;
-  try { await j(`/api/x/replay/${replayKey}/seek`, {k: +$("replay-k").value}); } catch (e) { /* viewer not yet connected */ }
+$("replay-k").oninput = () => { replayStop(); if (replayKey) replaySeek(+$("replay-k").value); };
+$("replay-play").onclick = () => {
+  if (replayTimer) { replayStop(); return; }
+  let k0 = +$("replay-k").value;
+  if (k0 >= replayN - 1) k0 = 0;
+  const t0 = performance.now();
+  $("replay-play").textContent = "Pause";
+  replayTimer = setInterval(() => {   // in real time: 25 samples a second
+    const k = Math.min(replayN - 1, k0 + Math.round((performance.now() - t0) / 40));
+    replaySeek(k);
+    if (k >= replayN - 1) replayStop();
+  }, 100);
 };
 
 $("create").onclick = async () => {

@@ -25,13 +25,35 @@ async function api(path, body) {
   return data;
 }
 
+// A config's text as paragraphs (a blank line starts one), always as text, never markup.
+function paragraphs(el, text) {
+  el.replaceChildren(...String(text || "").split(/\n\s*\n/).map((t) => {
+    const p = document.createElement("p"); p.textContent = t.trim(); return p;
+  }));
+}
+
+// The HUD shows only what is true now: the time left and the progress bar while a drive
+// is under way, nothing between drives.
+function hudIdle() {
+  $("hud-time").textContent = "";
+  $("hud-bar").style.width = "0%";
+  $("hud-progress").classList.add("hidden");
+}
+
 async function refresh() {
   if (refused) return;
   try { view = await api("state"); } catch (e) { setTimeout(refresh, 1000); return; }
   if (refused) return;  // a refusal may arrive while the request was under way
   const s = view.step;
+  paragraphs($("consent-text"), view.texts.consent);
+  paragraphs($("instructions-text"), view.texts.instructions);
+  paragraphs($("done-text"), view.texts.done);
+  $("q-intro").textContent = view.texts.questionnaire;
+  $("view-row").classList.toggle("hidden", !view.view_choice);
   $("hud-label").textContent = view.label || (s === "familiarisation" ? "Practice" : "Driving study");
   $("hud-run").textContent = s === "run" ? `Drive ${view.run} of ${view.n_runs}` : "";
+  const running = live && ["countdown", "running", "paused"].includes(live.phase) && view.active !== false;
+  if (!running) hudIdle();
   if (s === "consent") show("consent");
   else if (s === "instructions") show("instructions");
   else if (s === "familiarisation" || s === "run") {
@@ -40,7 +62,6 @@ async function refresh() {
       "Practice: try the controls freely; the input check above shows what the page receives." : "";
     if (view.viewer_key) setViewer(view.viewer_key);
     // A run may have started while this request was under way: live state wins.
-    const running = live && ["countdown", "running", "paused"].includes(live.phase) && view.active !== false;
     if (!view.active && !running) overlay("Ready when you are.", "", true);
   } else if (s === "questionnaire") { renderQuestionnaire(); show("questionnaire"); }
   else if (s === "final") show("final");
@@ -64,15 +85,34 @@ function setViewer(key) {
   // ?dpr=0.5 on the subject link fixes the view's render scale (for slow machines).
   const dpr = new URLSearchParams(location.search).get("dpr");
   const fixed = dpr && /^[0-9.]+$/.test(dpr) ? `&fixedDpr=${dpr}` : "";
-  // The view's socket goes through this page's own host and port (the app relays it).
-  $("viewer").src = `/viewer/?websocket=${proto}://${location.host}/v/${key}${fixed}`;
+  // The view's socket goes through this page's own host and port (the app relays it to
+  // the current run's view). One address for the whole session: the browser caches it.
+  $("viewer").src = `/viewer/?websocket=${proto}://${location.host}/v/s/${token}${fixed}`;
 }
+
+// The rendered frame rate of the view (animation frames of its window per second). Below
+// 20 fps the page says so in its own neutral words (viser's own toast is hidden).
+let frames = 0, fps = null;
+function countFrames() {
+  const w = $("viewer").contentWindow;
+  if (!w) return;
+  w.requestAnimationFrame(() => { frames++; countFrames(); });
+}
+$("viewer").addEventListener("load", () => { frames = 0; countFrames(); });
+setInterval(() => {
+  fps = frames / 2; frames = 0;
+  const driving = live && live.phase === "running" && $("run").classList.contains("on");
+  $("slow").classList.toggle("hidden", !(driving && fps < 20));
+}, 2000);
 
 function onState(m) {
   live = m;
   const left = Math.max(0, m.duration - m.t);
+  $("hud-progress").classList.remove("hidden");
   $("hud-time").textContent = `${Math.floor(left / 60)}:${String(Math.floor(left % 60)).padStart(2, "0")} left`;
   $("hud-bar").style.width = `${Math.min(100, 100 * m.t / m.duration)}%`;
+  $("view-row").classList.toggle("hidden", !m.view_choice);
+  $("chase").checked = m.view === "chase";
   $("hud-label").textContent = m.label;
   $("hud-run").textContent = m.practice ? "" : `Drive ${m.run} of ${m.n_runs}`;
   if (m.phase === "countdown") overlay("Get ready", String(m.countdown), false);
@@ -97,14 +137,19 @@ function connect() {
     const m = JSON.parse(e.data);
     if (m.type === "state") onState(m);
     else if (m.type === "viewer") setViewer(m.key);
-    else if (m.type === "step_changed") { live = null; refresh(); }
-    else if (m.type === "refused") { refused = true; $("refused-text").textContent = m.message; show("refused"); }
+    else if (m.type === "step_changed") { live = null; hudIdle(); refresh(); }
+    else if (m.type === "refused") {
+      refused = true; hudIdle();
+      $("hud-conn").classList.add("hidden");   // this tab is not connecting: say nothing about it
+      $("refused-text").textContent = m.message; show("refused");
+    }
     else if (m.type === "error") console.warn(m.message);
   };
   sock.postMessage({type: "connect", url: `${proto}://${location.host}/ws/s/${token}`});
 }
 
 function conn(ok) {
+  if (refused) return;
   $("btn-start").disabled = !ok;
   const el = $("hud-conn");
   el.textContent = ok ? "connected" : "reconnecting…";
@@ -167,6 +212,7 @@ $("chase").onchange = () => {
 function renderQuestionnaire() {
   const f = $("q-form");
   $("q-title").textContent = `Your rating of ${view.label}`;
+  hudIdle();
   f.replaceChildren();
   for (const it of view.items) {
     // Built as elements: an item's id and texts come from the study config.

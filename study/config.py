@@ -3,14 +3,24 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from pathlib import Path
 
 from controllers.references import TRAJECTORY_TYPES
 from controllers.runtime import CONDITIONS
 
-__all__ = ["StudyConfig", "QuestionItem", "ConfigError", "load_config", "parse_config",
-           "DEFAULT_TOML"]
+__all__ = ["StudyConfig", "QuestionItem", "SubjectTexts", "ConfigError", "load_config",
+           "parse_config", "subject_texts", "DEFAULT_TOML", "VIEW_MODES"]
+
+#: Who decides the subject's view: fixed top-down, fixed chase, or the subject (a switch
+#: on the page; every switch is in the audit log and in each sample's ``view``).
+VIEW_MODES = ("top", "chase", "subject-choice")
+
+#: Words that would unblind a subject (the condition codes and their long names); no text
+#: a subject reads may contain them.
+_UNBLINDING = re.compile(r"(?<![A-Za-z0-9_])(NC|FISC|LISC|FI|LI)(?![A-Za-z0-9_])|"
+                         r"non-cooperative|full information|limited information", re.I)
 
 
 class ConfigError(ValueError):
@@ -37,6 +47,17 @@ PAPER_ITEMS = (
 
 
 @dataclasses.dataclass(frozen=True)
+class SubjectTexts:
+    """The texts of the subject's pages (plain text; a blank line starts a paragraph).
+    None: a default written from the study's own numbers (:func:`subject_texts`)."""
+
+    consent: str | None = None
+    instructions: str | None = None
+    questionnaire: str | None = None     # above the questionnaire's items
+    done: str | None = None              # the last page
+
+
+@dataclasses.dataclass(frozen=True)
 class StudyConfig:
     name: str = "LISC study"
     seed: int = 1
@@ -54,6 +75,8 @@ class StudyConfig:
     tost_items: tuple = (-1.0, 1.0)         # points, FISC − LISC
     input_timeout_s: float = 0.5            # no input message for this long pauses the run
     max_stale_fraction: float = 0.02        # a trial run with more stale samples is invalid
+    view: str = "top"                       # one of VIEW_MODES
+    texts: SubjectTexts = SubjectTexts()
 
     @property
     def alpha_h1_corrected(self) -> float:
@@ -62,7 +85,55 @@ class StudyConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["items"] = [dataclasses.asdict(i) for i in self.items]
+        d["texts"] = {k: v for k, v in dataclasses.asdict(self.texts).items() if v is not None}
         return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "StudyConfig":
+        """The inverse of :meth:`to_dict` (a stored study's config; keys a later lisc added
+        take their defaults)."""
+        d = dict(d)
+        d["items"] = tuple(QuestionItem(**i) for i in d["items"])
+        d["texts"] = SubjectTexts(**d.get("texts", {}))
+        for k in ("conditions", "trajectories", "tost_rmse", "tost_items"):
+            d[k] = tuple(d[k])
+        return cls(**d)
+
+
+def _about(seconds: float) -> str:
+    s = float(seconds)
+    if s < 120:
+        return f"{round(s)} seconds"
+    return f"{round(s / 60)} minutes"
+
+
+def subject_texts(cfg: StudyConfig) -> dict:
+    """The texts the subject's pages show: the config's own, else defaults that state this
+    study's numbers (conditions, courses, durations, questions)."""
+    n_c, n_t, n_q = len(cfg.conditions), len(cfg.trajectories), len(cfg.items)
+    courses = "one course" if n_t == 1 else f"{n_t} courses"
+    questions = "one short question" if n_q == 1 else f"{n_q} short questions"
+    view = {"top": "The view shows the tractor from above.",
+            "chase": "The view shows the tractor from behind.",
+            "subject-choice": "The view shows the tractor from above; the switch under the "
+                              "view shows it from behind instead."}[cfg.view]
+    t = cfg.texts
+    return {
+        "consent": t.consent or (
+            "In this study you steer the arm of a tractor on a screen while the tractor "
+            "drives itself. Your task is to keep the blue tip of the arm on the red line as "
+            f"well as you can.\n\nAfter {_about(cfg.familiarisation_s)} of practice you "
+            f"will try {n_c} support settings, each on {courses} of about "
+            f"{_about(cfg.run_s)}, and answer {questions} after each setting. Your data "
+            "are stored under a code, not your name. You can stop at any time."),
+        "instructions": t.instructions or (
+            "Keyboard: hold ←/→ (or A/D) to pull the arm in or push it out, and ↑/↓ (or "
+            "W/S) to swing it forward or back. Gamepad: use the left stick.\n\n"
+            f"{view} Each drive starts after a countdown. If the connection drops, the "
+            "drive pauses and continues by itself after a new countdown."),
+        "questionnaire": t.questionnaire or "Please rate the support you just drove with.",
+        "done": t.done or "You have finished. Please tell the experimenter.",
+    }
 
 
 DEFAULT_TOML = '''# lisc study configuration. Every field is optional; these are the defaults.
@@ -93,6 +164,10 @@ run_s = 100.0               # one run; each condition has one run per trajectory
 input_timeout_s = 0.5
 max_stale_fraction = 0.02
 
+# The subject's view: "top" (from above), "chase" (from behind the tractor) or
+# "subject-choice" (a switch on the page; every switch is recorded).
+view = "top"
+
 [hypotheses]
 # H1: LISC better than NC, one-tailed paired t-test, alpha Bonferroni-corrected.
 alpha_h1 = 0.02
@@ -120,6 +195,14 @@ id = "Q3"
 text = "How useful was the support to better accomplish the task?"
 low = "very disturbing"
 high = "very helpful"
+
+# The texts of the subject's pages (plain text, a blank line starts a paragraph). Unset:
+# defaults that state this study's numbers. No text may name a condition.
+# [texts]
+# consent = "..."
+# instructions = "..."
+# questionnaire = "..."
+# done = "..."
 '''
 
 
@@ -150,7 +233,7 @@ def parse_config(data: dict) -> StudyConfig:
     base = StudyConfig()
     known = {"name", "seed", "conditions", "controllers", "v", "trajectories",
              "familiarisation_s", "run_s", "hypotheses", "items", "input_timeout_s",
-             "max_stale_fraction"}
+             "max_stale_fraction", "view", "texts"}
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"unknown field(s) {sorted(unknown)}")
@@ -194,6 +277,7 @@ def parse_config(data: dict) -> StudyConfig:
             for f in ("id", "text", "low", "high"):
                 if not isinstance(it.get(f), str) or not it[f].strip():
                     raise ConfigError(f"items[{i}].{f}: expected a non-empty string")
+                _subject_text(f"items[{i}].{f}", it[f])
             lo, hi = it.get("min", 0), it.get("max", 10)
             if not (isinstance(lo, int) and isinstance(hi, int) and lo < hi):
                 raise ConfigError(f"items[{i}]: expected integer min < max")
@@ -211,7 +295,38 @@ def parse_config(data: dict) -> StudyConfig:
         tost_rmse=_bounds(h, "tost_rmse", base.tost_rmse),
         tost_items=_bounds(h, "tost_items", base.tost_items),
         input_timeout_s=_input_timeout(data, base.input_timeout_s),
-        max_stale_fraction=_stale_fraction(data, base.max_stale_fraction))
+        max_stale_fraction=_stale_fraction(data, base.max_stale_fraction),
+        view=_view(data, base.view), texts=_texts(data))
+
+
+def _view(d, default) -> str:
+    val = d.get("view", default)
+    if val not in VIEW_MODES:
+        raise ConfigError(f"view: expected one of {list(VIEW_MODES)}, got {val!r}")
+    return val
+
+
+def _subject_text(where: str, val) -> str:
+    if not isinstance(val, str) or not val.strip():
+        raise ConfigError(f"{where}: expected a non-empty string")
+    if len(val) > 5000:
+        raise ConfigError(f"{where}: at most 5000 characters, got {len(val)}")
+    m = _UNBLINDING.search(val)
+    if m:
+        raise ConfigError(f"{where}: subjects read this text; it must not name a condition "
+                          f"(found {m.group(0)!r})")
+    return val.strip()
+
+
+def _texts(d) -> SubjectTexts:
+    t = d.get("texts", {})
+    if not isinstance(t, dict):
+        raise ConfigError("texts: expected a table")
+    fields = [f.name for f in dataclasses.fields(SubjectTexts)]
+    unknown = set(t) - set(fields)
+    if unknown:
+        raise ConfigError(f"texts: unknown field(s) {sorted(unknown)} (known: {fields})")
+    return SubjectTexts(**{k: _subject_text(f"texts.{k}", v) for k, v in t.items()})
 
 
 def _input_timeout(d, default) -> float:

@@ -7,7 +7,7 @@ import json
 from controllers import ControllerSet, VMParams
 
 from . import store as st
-from .config import QuestionItem, StudyConfig
+from .config import StudyConfig
 from .designs import load_controller_set
 from .protocol import Protocol, plan_for_subject
 
@@ -15,11 +15,7 @@ __all__ = ["create_study", "load_study", "enrol", "LoadedStudy", "config_from_di
 
 
 def config_from_dict(d: dict) -> StudyConfig:
-    d = dict(d)
-    d["items"] = tuple(QuestionItem(**i) for i in d["items"])
-    for k in ("conditions", "trajectories", "tost_rmse", "tost_items"):
-        d[k] = tuple(d[k])
-    return StudyConfig(**d)
+    return StudyConfig.from_dict(d)
 
 
 @dataclasses.dataclass(frozen=True)

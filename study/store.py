@@ -28,7 +28,7 @@ __all__ = ["Store", "open_store", "StoreError", "SCHEMA_VERSION", "SAMPLE_COLUMN
 
 DEFAULT_DB = "data/lisc.db"
 SAMPLE_COLUMNS = tuple(c for c in COLUMNS)
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 #: What each finished run records about its own quality (schema v2).
 RUN_QUALITY = ("stale_samples", "paused_s", "missed_ticks", "dropped_inputs")
@@ -38,7 +38,10 @@ class StoreError(RuntimeError):
     """A request the data does not allow (unknown id, a step out of order, …)."""
 
 
-_SAMPLE_COLS_SQL = ", ".join(f'"{c}" REAL' for c in SAMPLE_COLUMNS if c != "k")
+#: Columns a later schema version added to the samples table (not in v1's CREATE TABLE).
+_ADDED_SAMPLE_COLUMNS = {"view": 3}
+_SAMPLE_COLS_SQL = ", ".join(f'"{c}" REAL' for c in SAMPLE_COLUMNS
+                             if c != "k" and c not in _ADDED_SAMPLE_COLUMNS)
 
 MIGRATIONS = {
     1: f"""
@@ -146,6 +149,11 @@ MIGRATIONS = {
     DROP TABLE runs;
     ALTER TABLE runs_v2 RENAME TO runs;
     CREATE INDEX runs_subject ON runs(subject_id);
+    """,
+    # v3: every sample records the view the subject had (0 top-down, 1 chase); samples of
+    # runs recorded before v3 have NULL there (unknown, read as NaN).
+    3: """
+    ALTER TABLE samples ADD COLUMN "view" REAL
     """,
 }
 

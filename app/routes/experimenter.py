@@ -101,6 +101,15 @@ def _subject_row(request, s, study, sessions):
     sp = steps(s)
     cur = sp[s["step"]]
     live = sessions.runs.get(s["id"])
+    prev = sp[s["step"] - 1] if s["step"] > 0 else None
+    paused_for = sorted(live.pause_reasons) if live is not None else []
+    # What each run control can do now (the dashboard enables only those).
+    can = {"pause": live is not None and live.phase in ("countdown", "running", "paused")
+           and "experimenter" not in paused_for,
+           "resume": "experimenter" in paused_for,
+           "abort": live is not None,
+           "restart": live is not None or cur.kind in ("run", "familiarisation")
+           or (prev is not None and prev.kind in ("run", "familiarisation"))}
     return {"id": s["id"], "code": s["code"], "idx": s["idx"], "age": s["age"],
             "gender": s["gender"], "link": f"/s/{s['token']}",
             "order": json.loads(s["order_json"]), "labels": json.loads(s["labels_json"]),
@@ -109,9 +118,9 @@ def _subject_row(request, s, study, sessions):
             "condition": cur.condition, "trajectory": cur.trajectory,
             "live": None if live is None else {"phase": live.phase, "t": live.loop.k * 0.04,
                                                "duration": live.track.n_ticks * 0.04,
-                                               "paused_for": sorted(live.pause_reasons),
+                                               "paused_for": paused_for,
                                                "run_id": live.run["id"]},
-            "connected": s["id"] in sessions.channels}
+            "can": can, "connected": s["id"] in sessions.channels}
 
 
 @router.get("/api/x/studies/{study_id}/subjects")

@@ -15,6 +15,7 @@ from fastapi.responses import FileResponse
 from pydantic import TypeAdapter, ValidationError
 
 from study import store as st
+from study.config import subject_texts
 from study.protocol import ProtocolError, steps
 
 from ..deps import StoreDep, get_state
@@ -39,7 +40,10 @@ def _study(request, subject):
 
 @router.get("/s/{token}", include_in_schema=False)
 def subject_page(token: str, store: StoreDep):
-    _subject(store, token)
+    s = st.get_subject_by_token(store=store, token=token) if len(token) < 100 else None
+    if s is None:   # a person opened this link: a page that says what to do, not JSON
+        return FileResponse(STATIC / "unknown-link.html", media_type="text/html",
+                            status_code=404)
     return FileResponse(STATIC / "subject.html", media_type="text/html")
 
 
@@ -57,7 +61,9 @@ def subject_state(token: str, request: Request, store: StoreDep):
            "duration_s": (study.config.familiarisation_s if cur.kind == "familiarisation"
                           else study.config.run_s),
            "viewer_key": live.viewer_key if live else None,
-           "active": live is not None}
+           "active": live is not None,
+           "texts": subject_texts(study.config),
+           "view_choice": study.config.view == "subject-choice"}
     if cur.kind == "questionnaire":
         out["items"] = [{"id": i.id, "text": i.text, "low": i.low, "high": i.high,
                          "min": i.min, "max": i.max} for i in study.config.items]
@@ -187,8 +193,8 @@ async def subject_socket(websocket: WebSocket, token: str):
             elif msg.type == "ping":
                 ch.send({"type": "pong"})
             elif msg.type == "view":
-                if live is not None:
-                    live.top_down = msg.mode == "top"
+                if live is not None and live.set_view(msg.mode):
+                    ch.send(live.public_state())
     except WebSocketDisconnect:
         pass
     finally:

@@ -11,11 +11,15 @@ audit log.
 from __future__ import annotations
 
 import asyncio
+import functools
+import hashlib
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
-from fastapi.responses import FileResponse
+from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import Response
+
+from study import store as st
 
 router = APIRouter()
 
@@ -28,12 +32,36 @@ def _client_html() -> Path:
     return Path(viser.__file__).resolve().parent / "client" / "build" / "index.html"
 
 
+#: viser's own overlays, hidden in every embedded view: the control panel ("Connected"),
+#: its notifications (the "Software WebGL rendering detected" toast) and the share button.
+#: The subject page shows its own neutral notice when the view renders slowly. Class names
+#: of viser 1.1.1's client (pinned).
+HIDE_OVERLAYS = (b"<style>.mantine-Notifications-root,.mantine-Paper-root"
+                 b"{display:none!important}</style>")
+
+
+@functools.cache
+def _client_page(path: Path, mtime_ns: int) -> tuple[bytes, str]:
+    """viser's client page with its overlays hidden, and its ETag (one per viser build)."""
+    body = path.read_bytes()
+    i = body.find(b"</head>")
+    body = body[:i] + HIDE_OVERLAYS + body[i:] if i >= 0 else HIDE_OVERLAYS + body
+    return body, '"' + hashlib.sha256(body).hexdigest()[:32] + '"'
+
+
 @router.get("/viewer/", include_in_schema=False)
-def viewer_client():
+def viewer_client(request: Request):
+    """The 819 KB client, cached by the browser: a subject's view keeps one address for
+    the whole session (:func:`subject_viewer_socket`), so each run reloads it from the
+    cache; a changed viser build has a new ETag."""
     p = _client_html()
     if not p.is_file():
         raise HTTPException(503, "the viser client build is missing from the viser package")
-    return FileResponse(p, media_type="text/html", headers={"Cache-Control": "no-store"})
+    body, etag = _client_page(p, p.stat().st_mtime_ns)
+    headers = {"Cache-Control": "private, max-age=86400", "ETag": etag}
+    if etag in request.headers.get("if-none-match", ""):
+        return Response(status_code=304, headers=headers)
+    return Response(body, media_type="text/html", headers=headers)
 
 
 def _same_origin(websocket: WebSocket) -> bool:
@@ -68,6 +96,23 @@ async def viewer_socket(websocket: WebSocket, key: str):
         await _relay(state, hub, websocket, key)
     finally:
         hub.release(key)
+
+
+@router.websocket("/v/s/{token}")
+async def subject_viewer_socket(websocket: WebSocket, token: str):
+    """The subject's view: one address for the whole session (so the page is cached),
+    relayed to the viewer key of the subject's current run."""
+    state = websocket.app.state.lisc
+    hub = state.viewer
+    if hub is None or len(token) > 100 or not _same_origin(websocket):
+        await websocket.close(code=1008)
+        return
+    s = await asyncio.to_thread(st.get_subject_by_token, store=state.store, token=token)
+    live = state.sessions.runs.get(s["id"]) if s is not None else None
+    if live is None or live.viewer_key is None:
+        await websocket.close(code=1008, reason="no run to show")
+        return
+    await viewer_socket(websocket, live.viewer_key)
 
 
 async def _relay(state, hub, websocket: WebSocket, key: str) -> None:
@@ -117,5 +162,5 @@ async def _relay(state, hub, websocket: WebSocket, key: str) -> None:
         await upstream.close()
         try:
             await websocket.close()
-        except RuntimeError:   # already closed
+        except (RuntimeError, WebSocketDisconnect):   # already closed, or the client left
             pass

@@ -172,9 +172,12 @@ def test_blinding_scan(session):
     checked = 0
     for url, body in rec.bodies:
         if "/viewer/" in url:
-            # viser's own client bundle: byte-identical for every subject and condition
-            # (its compressed payload contains letter pairs like "FI" by chance).
-            assert body == viser_html
+            # viser's own client bundle, byte-identical for every subject and condition (its
+            # compressed payload contains letter pairs like "FI" by chance), with only the
+            # app's style that hides viser's overlays added.
+            from app.routes.viewer import HIDE_OVERLAYS
+            assert not FORBIDDEN_CODES.search(HIDE_OVERLAYS.decode())
+            assert body.replace(HIDE_OVERLAYS, b"", 1) == viser_html
             continue
         text = body.decode("utf-8", errors="replace")
         assert not FORBIDDEN_CODES.search(text), (url, FORBIDDEN_CODES.search(text))
@@ -255,18 +258,11 @@ def test_run_page_shows_the_scene(long_server, browser, tmp_path):
     page.click("#btn-start")
     wait_js(page, "live && live.phase === 'running' && live.t > 0.5", timeout=60000)
     # The HUD overlay is translucent; the property here is what the view itself renders.
-    page.evaluate("document.getElementById('overlay').style.display = 'none'")
+    page.evaluate("for (const id of ['overlay', 'slow']) document.getElementById(id).style.display = 'none'")
     png = tmp_path / "run.png"
     page.locator("#viewer").screenshot(path=str(png))
-    from PIL import Image
-    img = np.asarray(Image.open(png).convert("RGB"), dtype=int)
-    r, g, b = img[..., 0], img[..., 1], img[..., 2]
-    tractor = (g - r > 50) & (g - b > 30)
-    road = (abs(r - 205) < 12) & (abs(g - 205) < 12) & (abs(b - 200) < 12)
-    tip = (b > 150) & (r < 110) & (g < 130)
-    assert img.std() > 10, "blank view"
-    assert tractor.sum() > 300 and road.sum() > 2000 and tip.sum() > 30, \
-        (tractor.sum(), road.sum(), tip.sum())
+    from . import pixels
+    pixels.shows_the_scene(pixels.load(png))
     ctx.close()
 
 

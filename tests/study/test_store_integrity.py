@@ -24,10 +24,11 @@ def _v1_database(path):
     c.execute("INSERT INTO runs (id, subject_id, step, kind, condition, trajectory, attempt, "
               "status, started_at, n_samples, rmse) VALUES "
               "(7, 1, 3, 'trial', 'NC', 'step', 1, 'complete', 0, 2, 0.25)")
-    cols = ", ".join(f'"{x}"' for x in st.SAMPLE_COLUMNS)
+    v1 = [x for x in st.SAMPLE_COLUMNS if x != "view"]   # "view" came with v3
+    cols = ", ".join(f'"{x}"' for x in v1)
     for k in range(2):
         c.execute(f"INSERT INTO samples (run_id, {cols}) VALUES (7, {k}"
-                  + ", 0" * (len(st.SAMPLE_COLUMNS) - 1) + ")")
+                  + ", 0" * (len(v1) - 1) + ")")
     c.close()
 
 
@@ -40,7 +41,10 @@ def test_v1_database_migrates_with_every_row(tmp_path):
         run = st.get_run(store=store, run_id=7)
         assert (run["status"], run["n_samples"], run["rmse"]) == ("complete", 2, 0.25)
         assert all(k in run for k in st.RUN_QUALITY)
-        assert len(st.get_samples(store=store, run_id=7)) == 2
+        samples = st.get_samples(store=store, run_id=7)
+        assert len(samples) == 2
+        # v3's view column: unknown for samples recorded before it
+        assert np.isnan(samples[:, st.SAMPLE_COLUMNS.index("view")]).all()
         assert store.conn.execute("PRAGMA foreign_key_check").fetchall() == []
         assert store.conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
         # the new status is allowed, the old CHECK still refuses nonsense

@@ -1,0 +1,400 @@
+"""The subject's view and the dashboard as people use them (issue 12), in Debian's Chromium:
+what is drawn (pixels of screenshots) and what can be clicked, not only the routes."""
+import json
+import time
+
+import numpy as np
+import pytest
+
+from study import store as st
+
+from . import pixels
+from .conftest import TOKEN, Server, api, http
+from .test_web import wait_js
+
+STUDY = """
+name = "pages test"
+seed = 5
+familiarisation_s = 14.0
+run_s = 3.0
+trajectories = ["step"]
+view = "subject-choice"
+
+[texts]
+consent = "Consent text from the config: <b>not markup</b>.\\n\\nA second paragraph."
+done = "All done: thank you from the config."
+"""
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    s = Server(tmp_path_factory.mktemp("pages"), study_text=STUDY,
+               extra_args=["--countdown", "3"])
+    yield s
+    s.stop()
+
+
+def _subject_page(browser, server, code, *, viewport=(1280, 900), init=None):
+    s = api(server.url, "/api/x/studies/1/subjects", {"code": code})
+    ctx = browser.new_context(viewport={"width": viewport[0], "height": viewport[1]})
+    if init:
+        ctx.add_init_script(init)
+    page = ctx.new_page()
+    page.goto(server.url + s["link"])
+    return ctx, page, s
+
+
+def _view_shot(page, path):
+    """The view alone: the page's own overlays (countdown, notices) are hidden for it."""
+    page.evaluate("for (const id of ['overlay', 'slow']) document.getElementById(id).style.display = 'none'")
+    page.locator("#viewer").screenshot(path=str(path))
+    page.evaluate("for (const id of ['overlay', 'slow']) document.getElementById(id).style.display = ''")
+    return pixels.load(path)
+
+
+def _shot(locator, path):
+    locator.screenshot(path=str(path))
+    return pixels.load(path)
+
+
+def _store(server):
+    return st.open_store(str(server.db))
+
+
+def test_both_views_show_the_scene_and_every_switch_is_recorded(server, browser, tmp_path):
+    ctx, page, s = _subject_page(browser, server, "V01")
+    page.click("#btn-consent")
+    page.click("#btn-instructions")
+    page.wait_for_selector("#run.on")
+    assert page.is_visible("#view-row")        # the study lets the subject choose
+    page.click("#btn-start")
+    # The countdown already shows where the run starts (it was empty before: issue 12).
+    wait_js(page, "live && live.phase === 'countdown'", timeout=60000)
+    page.wait_for_timeout(1500)
+    assert page.evaluate("live.phase") == "countdown"
+    pixels.shows_the_scene(_view_shot(page, tmp_path / "countdown.png"))
+    wait_js(page, "live && live.phase === 'running' && live.t > 1", timeout=60000)
+    # the page's own notice stands for viser's toast: shown exactly when the measured frame
+    # rate is under 20 fps (it is measured every 2 s)
+    page.wait_for_timeout(2100)
+    fps, slow = page.evaluate("[fps, !document.getElementById('slow').classList.contains('hidden')]")
+    assert fps is not None and slow == (fps < 20), (fps, slow)
+    top = _view_shot(page, tmp_path / "top.png")
+    pixels.shows_the_scene(top)
+    page.click("#chase")
+    wait_js(page, "live && live.view === 'chase'")
+    page.wait_for_timeout(1500)
+    chase = _view_shot(page, tmp_path / "chase.png")
+    c = pixels.shows_the_scene(chase)
+    # a different picture, not the same one: from behind, the road runs up to the horizon
+    assert np.abs(top - chase).mean() > 10, c
+    # viser's own overlays are hidden in the frame itself
+    view = next(f for f in page.frames if "/viewer/" in f.url)
+    assert view.evaluate("[...document.querySelectorAll('.mantine-Paper-root, "
+                         ".mantine-Notifications-root')].every(e => getComputedStyle(e).display === 'none')")
+    page.click("#chase")
+    wait_js(page, "live && live.view === 'top'")
+    wait_js(page, "document.getElementById('practice-note').offsetParent === null || live === null",
+            timeout=60000)
+    ctx.close()
+    store = _store(server)
+    try:
+        run = next(r for r in st.list_runs(store=store, subject_id=s["id"]))
+        ev = [e for e in st.list_events(store=store, subject_id=s["id"])
+              if e["kind"] == "view_changed"]
+        assert [json.loads(e["detail_json"])["view"] for e in ev] == ["chase", "top"]
+        samples = st.get_samples(store=store, run_id=run["id"])
+        view_col = samples[:, st.SAMPLE_COLUMNS.index("view")]
+        k_chase, k_top = (json.loads(e["detail_json"])["k"] for e in ev)
+        assert (view_col[:k_chase] == 0).all() and (view_col[k_chase:k_top] == 1).all()
+        assert (view_col[k_top:] == 0).all() and k_top > k_chase + 10
+    finally:
+        store.close()
+
+
+def test_meters_move_with_the_keys(server, browser):
+    ctx, page, _ = _subject_page(browser, server, "M01")
+    page.click("#btn-consent")
+    page.click("#btn-instructions")
+    page.wait_for_selector("#run.on")
+    box = page.locator("#meter0").bounding_box()
+    assert box["width"] > 100 and box["height"] > 5    # a real bar, not a 0-wide span
+    assert page.locator("#m0").bounding_box()["width"] < 2
+    page.keyboard.down("ArrowRight")
+    page.wait_for_timeout(200)
+    assert page.locator("#m0").bounding_box()["width"] > 0.4 * box["width"]
+    assert page.inner_text("#v0") == "1.00"
+    page.keyboard.up("ArrowRight")
+    page.keyboard.down("ArrowUp")
+    page.wait_for_timeout(200)
+    assert page.locator("#m0").bounding_box()["width"] < 2
+    assert page.locator("#m1").bounding_box()["width"] > 0.4 * box["width"]
+    page.keyboard.up("ArrowUp")
+    ctx.close()
+
+
+# A virtual gamepad behind navigator.getGamepads: the test moves its left stick.
+GAMEPAD = """
+window.__pad = {id: "virtual pad", index: 0, connected: true, mapping: "standard",
+                axes: [0, 0, 0, 0], buttons: [], timestamp: 0};
+navigator.getGamepads = () => [window.__pad];
+"""
+
+
+def test_gamepad_stick_moves_the_tip_and_the_selector_switches(server, browser):
+    ctx, page, s = _subject_page(browser, server, "G01", init=GAMEPAD)
+    page.click("#btn-consent")
+    page.click("#btn-instructions")
+    page.evaluate("window.__pad.axes = [0.8, 0, 0, 0]")
+    wait_js(page, "document.getElementById('dev-active').textContent === 'gamepad'")
+    assert page.inner_text("#v0") == "0.80"
+    page.select_option("#device", "keyboard")     # the selector wins over the pad
+    wait_js(page, "document.getElementById('dev-active').textContent === 'keyboard'")
+    assert page.inner_text("#v0") == "0.00"
+    page.select_option("#device", "gamepad")
+    wait_js(page, "document.getElementById('v0').textContent === '0.80'")
+    page.click("#btn-start")
+    wait_js(page, "live && live.phase === 'running' && live.t > 2", timeout=60000)
+    page.evaluate("window.__pad.axes = [-0.6, 0, 0, 0]")
+    wait_js(page, "live && live.t > 4", timeout=60000)
+    api(server.url, f"/api/x/subjects/{s['id']}/abort", {"reason": "test done"})
+    ctx.close()
+    store = _store(server)
+    try:
+        run = st.list_runs(store=store, subject_id=s["id"])[0]
+        x = st.get_samples(store=store, run_id=run["id"])
+        a0 = x[:, st.SAMPLE_COLUMNS.index("axis_0")]
+        d_m = x[:, st.SAMPLE_COLUMNS.index("d_m")]
+        assert np.isclose(a0, 0.8).sum() > 25 and np.isclose(a0, -0.6).sum() > 10
+        # the stick moved the tip: outward (d_m up) while pushed, back while pulled
+        k = int(np.flatnonzero(np.isclose(a0, -0.6))[0])
+        assert d_m[k] > d_m[5] + 0.3 and d_m[-1] < d_m[k]
+    finally:
+        store.close()
+
+
+def test_a_whole_session_shows_only_what_is_true_now(server, browser):
+    """Config texts, a clean HUD between drives and at the end, the view page cached."""
+    ctx, page, s = _subject_page(browser, server, "H01")
+    cdp = ctx.new_cdp_session(page)
+    cdp.send("Network.enable")
+    viewer_ids, got = set(), {}
+    cdp.on("Network.requestWillBeSent", lambda e: viewer_ids.add(e["requestId"])
+           if "/viewer/" in e["request"]["url"] else None)
+    cdp.on("Network.loadingFinished", lambda e: got.__setitem__(e["requestId"],
+                                                                e["encodedDataLength"]))
+    page.wait_for_selector("#consent-text p")
+    paras = page.locator("#consent-text p").all_inner_texts()
+    assert paras == ["Consent text from the config: <b>not markup</b>.", "A second paragraph."]
+    assert page.inner_text("#hud-time") == "" and not page.is_visible("#hud-progress")
+    page.click("#btn-consent")
+    page.wait_for_selector("#instructions.on")
+    assert "from above" in page.inner_text("#instructions-text")
+    page.click("#btn-instructions")
+    srcs, drives = [], 0
+    deadline = time.time() + 180
+    while not page.is_visible("#done"):
+        assert time.time() < deadline, "the session did not end"
+        if page.is_visible("#run"):
+            wait_js(page, "!document.getElementById('btn-start').disabled", timeout=60000)
+            assert page.inner_text("#hud-time") == "" and not page.is_visible("#hud-progress")
+            page.click("#btn-start")
+            wait_js(page, "live && live.phase === 'running'", timeout=60000)
+            srcs.append(page.get_attribute("#viewer", "src"))
+            assert page.is_visible("#hud-progress") and "left" in page.inner_text("#hud-time")
+            wait_js(page, "live === null", timeout=60000)
+            drives += 1
+            # between drives: no time left, no bar
+            wait_js(page, "document.getElementById('hud-time').textContent === ''")
+            assert not page.is_visible("#hud-progress")
+        elif page.is_visible("#questionnaire"):
+            assert page.inner_text("#q-intro") == "Please rate the support you just drove with."
+            assert page.inner_text("#hud-time") == "" and not page.is_visible("#hud-progress")
+            for q in ("Q1", "Q2", "Q3"):
+                page.check(f"input[name={q}][value='5']")
+            page.click("#btn-q")
+            page.wait_for_timeout(500)
+        elif page.is_visible("#final"):
+            assert page.inner_text("#hud-time") == "" and not page.is_visible("#hud-progress")
+            page.click("#btn-final")
+            page.wait_for_timeout(500)
+        else:
+            page.wait_for_timeout(200)
+    assert drives == 4     # practice and one drive per condition
+    assert page.inner_text("#done-text") == "All done: thank you from the config."
+    assert page.inner_text("#hud-time") == "" and not page.is_visible("#hud-progress")
+    ctx.close()
+    # one address for the view for the whole session; only the first load transferred it
+    assert len(set(srcs)) == 1 and "/v/s/" in srcs[0]
+    sizes = [got.get(r, 0) for r in viewer_ids]
+    print("viewer page loads (bytes transferred):", sorted(sizes, reverse=True))
+    assert len(viewer_ids) >= 2 and sorted(sizes)[-2] < 50_000, sizes
+
+
+def test_refused_second_tab_and_a_bad_link(server, browser):
+    ctx, a, _ = _subject_page(browser, server, "R01")
+    a.wait_for_selector("#hud-conn.ok")
+    b = ctx.new_page()
+    b.goto(a.url)
+    b.wait_for_selector("#refused.on", timeout=10000)
+    b.wait_for_timeout(1500)
+    assert not b.is_visible("#hud-conn")      # no red "reconnecting…" on a refused tab
+    bad = ctx.new_page()
+    resp = bad.goto(server.url + "/s/not-a-real-link")
+    assert resp.status == 404 and "text/html" in resp.headers["content-type"]
+    assert "This link does not work" in bad.inner_text("body")
+    assert "detail" not in bad.content()
+    ctx.close()
+
+
+def test_default_study_fixes_the_view(tmp_path, browser):
+    srv = Server(tmp_path, study_text="familiarisation_s = 8.0\nrun_s = 3.0\n")
+    try:
+        ctx, page, _ = _subject_page(browser, srv, "D01")
+        page.click("#btn-consent")
+        page.click("#btn-instructions")
+        page.wait_for_selector("#run.on")
+        assert not page.is_visible("#view-row")
+        page.click("#btn-start")
+        wait_js(page, "live && live.phase === 'running'", timeout=60000)
+        page.evaluate("document.getElementById('chase').checked = true; "
+                      "document.getElementById('chase').dispatchEvent(new Event('change'))")
+        page.wait_for_timeout(800)
+        assert page.evaluate("live.view") == "top" and page.evaluate("live.view_choice") is False
+        ctx.close()
+    finally:
+        srv.stop()
+
+
+# -- the dashboard ------------------------------------------------------------------------
+def _dashboard(browser, server):
+    ctx = browser.new_context(viewport={"width": 1280, "height": 1000})
+    page = ctx.new_page()
+    page.on("dialog", lambda d: d.accept("a reason from the test"))
+    page.goto(f"{server.url}/login?token={TOKEN}")
+    page.wait_for_url("**/dashboard")
+    return ctx, page
+
+
+def _row(dash, code):
+    return dash.locator("#subjects tbody tr", has_text=code)
+
+
+def test_dashboard_run_controls_plot_and_form(server, browser, tmp_path):
+    ctx, dash = _dashboard(browser, server)
+    dash.fill("#code", "C01")
+    dash.fill("#age", "40")
+    dash.fill("#gender", "f")
+    dash.click("#add button[type=submit]")
+    wait_js(dash, "[...document.querySelectorAll('#subjects td')].some(td => td.textContent === 'C01')")
+    assert (dash.input_value("#code"), dash.input_value("#age"), dash.input_value("#gender")) == ("", "", "")
+    row = _row(dash, "C01")
+    for cls, enabled in (("w", True), ("p", False), ("r", False), ("a", False), ("rs", False)):
+        assert row.locator(f"button.{cls}").is_enabled() is enabled, cls
+    sctx = browser.new_context()
+    page = sctx.new_page()
+    page.goto(server.url + row.locator("a.sl").get_attribute("href"))
+    page.click("#btn-consent")
+    page.click("#btn-instructions")
+    page.click("#btn-start")
+    wait_js(page, "live && live.phase === 'running'", timeout=60000)
+    page.keyboard.down("ArrowRight")
+    dash.wait_for_timeout(2500)   # the table refreshes every 2 s
+    row = _row(dash, "C01")
+    for cls, enabled in (("p", True), ("r", False), ("a", True), ("rs", True)):
+        assert row.locator(f"button.{cls}").is_enabled() is enabled, cls
+    row.locator("button.w").click()
+    row.locator("button.p").click()           # the dialog gets a reason
+    wait_js(page, "live && live.phase === 'paused'")
+    dash.wait_for_timeout(2500)
+    row = _row(dash, "C01")
+    assert row.locator("button.r").is_enabled() and not row.locator("button.p").is_enabled()
+    assert "paused: experimenter" in row.inner_text()
+    row.locator("button.r").click()
+    wait_js(page, "live && live.phase === 'running'", timeout=30000)
+    text = dash.inner_text("main")
+    for bad in ("null", "undefined", "NaN"):
+        assert bad not in text, bad
+    assert "Abort" in dash.inner_text("#controls-help") and "Restart" in dash.inner_text("#controls-help")
+    legend = dash.inner_text("#legend")
+    assert "(m)" in legend and "(rad/s)" in legend
+    dash.wait_for_timeout(1000)
+    dash.locator("#plot").screenshot(path=str(tmp_path / "plot.png"))
+    img = pixels.load(tmp_path / "plot.png")
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    blue = (b > 180) & (r < 100) & (g > 80) & (g < 150)    # d_m's line
+    rows = np.flatnonzero(blue.any(axis=1))
+    assert blue.sum() > 100, blue.sum()
+    # the line stays inside the top panel (its frame is 2 px in; nothing clipped)
+    assert rows.min() > 2 and rows.max() < img.shape[0] // 2
+    page.keyboard.up("ArrowRight")
+    sctx.close()
+    ctx.close()
+
+
+def test_replay_opens_seeks_and_plays(server, browser, tmp_path):
+    # a finished run to replay: a scripted subject drives the practice to its end
+    ctx, page, s = _subject_page(browser, server, "P01")
+    page.click("#btn-consent")
+    page.click("#btn-instructions")
+    page.click("#btn-start")
+    page.keyboard.down("ArrowRight")
+    wait_js(page, "live && live.phase === 'running' && live.t > 6", timeout=60000)
+    page.keyboard.up("ArrowRight")
+    wait_js(page, "live === null", timeout=60000)
+    ctx.close()
+    dctx, dash = _dashboard(browser, server)
+    run = next(r for r in api(server.url, "/api/x/studies/1/runs")
+               if r["subject_id"] == s["id"] and r["status"] == "complete")
+    wait_js(dash, f"[...document.querySelectorAll('#replay-run option')].some(o => o.value === '{run['id']}')")
+    dash.select_option("#replay-run", str(run["id"]))
+    dash.click("#replay-open")
+    wait_js(dash, "!document.getElementById('replay-play').disabled")
+    assert dash.inner_text("#replay-err") == ""
+    dash.wait_for_timeout(4000)    # the viewer loads and shows the run's first sample
+    start = _shot(dash.locator("#replay-view"), tmp_path / "r0.png")
+    pixels.shows_the_scene(start)
+    # seek: drag the slider to where the arm was furthest out
+    n = int(dash.get_attribute("#replay-k", "max"))
+    rec = api(server.url, f"/api/x/runs/{run['id']}/samples")
+    d_m = np.array(rec["rows"])[:, rec["columns"].index("d_m")]
+    k = int(np.argmax(np.abs(d_m)))
+    assert abs(d_m[k]) > 0.5 and 0 < k <= n
+    dash.evaluate(f"const k = document.getElementById('replay-k'); k.value = {k}; "
+                  "k.dispatchEvent(new Event('input'))")
+    dash.wait_for_timeout(2500)
+    assert dash.inner_text("#replay-err") == ""
+    assert dash.inner_text("#replay-t") == f"{k * 0.04:.2f} s"
+    later = _shot(dash.locator("#replay-view"), tmp_path / "r1.png")
+    pixels.shows_the_scene(later)
+    # the tip is drawn where the run had it: off its start by d_m (top view: 1 m ≈ 20 px)
+    moved = np.hypot(*(pixels.centroid(later, "tip") - pixels.centroid(start, "tip")))
+    assert moved > 8 * abs(d_m[k]), (moved, d_m[k])
+    # play from the start: the slider runs on by itself
+    dash.evaluate("const k = document.getElementById('replay-k'); k.value = 0; "
+                  "k.dispatchEvent(new Event('input'))")
+    dash.click("#replay-play")
+    dash.wait_for_timeout(1500)
+    k1 = int(dash.input_value("#replay-k"))
+    assert 10 < k1 < n and dash.inner_text("#replay-play") == "Pause", k1
+    dash.click("#replay-play")
+    k2 = int(dash.input_value("#replay-k"))
+    dash.wait_for_timeout(600)
+    assert int(dash.input_value("#replay-k")) == k2    # paused
+    dctx.close()
+
+
+def test_viewer_page_is_cacheable(server):
+    code, body = http(server.url + "/viewer/")
+    assert code == 200 and b"mantine-Notifications-root" in body
+    import urllib.request
+    r = urllib.request.urlopen(server.url + "/viewer/")
+    etag, cc = r.headers["ETag"], r.headers["Cache-Control"]
+    assert etag and "max-age=" in cc
+    req = urllib.request.Request(server.url + "/viewer/", headers={"If-None-Match": etag})
+    try:
+        urllib.request.urlopen(req)
+        status = 200
+    except urllib.error.HTTPError as exc:
+        status = exc.code
+    assert status == 304
