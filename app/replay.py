@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import threading
 
+from controllers.plant import poses
 from controllers.references import TrackConfig, make_track
 from study import store as st
 
@@ -46,5 +47,8 @@ class Replays:
         if e["scene"] is None:
             e["scene"] = SceneView(e["client"], e["track"])
         k = min(k, len(e["samples"]) - 1)
-        e["scene"].update(k, e["samples"][k, 3:7])
+        x = e["samples"]
+        # the trail as the run drew it (the tip every 5th sample), not the path of the seeks
+        trail = [poses(e["track"], j, x[j, 3:7]).tip_xy for j in range(max(0, k - 595), k, 5)]
+        e["scene"].update(k, x[k, 3:7], trail=trail)
         return True

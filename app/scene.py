@@ -209,7 +209,7 @@ class SceneView:
                                   position=(0.0, -1.0, 1.0), **box)
             self.head = sc.add_box("/root/head", c["head"], (1.2, 0.5, 0.35),
                                    position=(0.0, -2.56, 0.3), **box)
-            self.tip = sc.add_icosphere("/root/tip", radius=0.25, color=c["tip"],
+            self.tip = sc.add_icosphere("/root/tip", radius=0.4, color=c["tip"],
                                         position=(0.0, -2.56, 0.75), cast_shadow=False,
                                         receive_shadow=False)
         self.view = view
@@ -231,8 +231,11 @@ class SceneView:
             _aim_camera(self.client)
             self.root.position, self.root.wxyz = pos, wxyz
 
-    def update(self, k: int, x) -> None:
-        """Move everything to sample k with state x (one atomic update, then flush)."""
+    def update(self, k: int, x, trail=None) -> None:
+        """Move everything to sample k with state x (one atomic update, then flush).
+
+        ``trail``: the tip's world (x, y) positions before k, for a view that jumps (a
+        replay's seek); a live run's trail grows from its own updates."""
         tr = self.track
         k = min(k, len(tr.t) - 1)
         p = poses(tr, k, x)
@@ -247,7 +250,9 @@ class SceneView:
         bx, by = local(*p.arm_base_xy)
         tx, ty = local(*p.tip_xy)
         c = self.client
-        if k % 5 == 0:
+        if trail is not None:
+            self._trail = [tuple(t) for t in trail][-120:]
+        elif k % 5 == 0:
             self._trail.append(p.tip_xy)
             self._trail = self._trail[-120:]
         length = max(0.1, math.hypot(tx - bx, ty - by))
@@ -260,7 +265,7 @@ class SceneView:
             if abs(length - self._length) > 0.01:  # a props message: only when it shows
                 self._length = length
                 self.arm.scale = (length, 1.0, 1.0)
-            if k % 5 == 0 and len(self._trail) > 1:
+            if (trail is not None or k % 5 == 0) and len(self._trail) > 1:
                 t = np.array(self._trail)
                 pts = np.concatenate([t, np.full((len(t), 1), 0.06)], axis=1)
                 self.trail.points = np.stack([pts[:-1], pts[1:]], axis=1)

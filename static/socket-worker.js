@@ -28,13 +28,20 @@ function open() {
 onmessage = (e) => {
   const m = e.data;
   if (m.type === "connect") { url = m.url; open(); }
-  else if (m.type === "axes") { axes = m.axes; device = m.device; active = m.active; }
+  else if (m.type === "axes") {
+    // A change goes out at once (a key press would otherwise wait up to 33 ms for the
+    // timer); the timer keeps repeating the held axes.
+    const changed = m.axes[0] !== axes[0] || m.axes[1] !== axes[1];
+    axes = m.axes; device = m.device; active = m.active;
+    if (changed) sendAxes();
+  }
   else if (m.type === "send") {
     if (ws && ws.readyState === 1) ws.send(JSON.stringify(m.msg));
     else if (outbox.length < 16) outbox.push(JSON.stringify(m.msg));
   }
 };
 
-setInterval(() => {
+function sendAxes() {
   if (active && ws && ws.readyState === 1) ws.send(JSON.stringify({type: "input", axes, device, seq: seq++}));
-}, 33);
+}
+setInterval(sendAxes, 33);

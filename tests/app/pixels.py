@@ -41,10 +41,11 @@ def shows_the_scene(img: np.ndarray) -> dict:
     are all in frame, and no white panel covers it."""
     c = classes(img)
     n = img.shape[0] * img.shape[1]
-    assert c["reference"] > 150, c
-    assert c["tip"] > 40, c
-    assert c["tractor"] > 150, c
-    assert c["boom"] > 30, c
+    f = min(1.0, n / (896 * 520))   # the counts below are for a view of 896 × 520 pixels
+    assert c["reference"] > 150 * f, c
+    assert c["tip"] > 40 * f, c
+    assert c["tractor"] > 150 * f, c
+    assert c["boom"] > 30 * f, c
     assert c["road"] > 0.02 * n, c
     assert c["ground"] > 0.2 * n, c
     assert c["white"] < 0.002 * n, c   # viser's white panels and toasts are hidden

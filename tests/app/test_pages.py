@@ -112,6 +112,27 @@ def test_both_views_show_the_scene_and_every_switch_is_recorded(server, browser,
         store.close()
 
 
+def test_a_small_window_fits_and_shows_the_scene(server, browser, tmp_path):
+    """480 × 320 with ?dpr=0.5 (the view at half resolution, for machines without a GPU):
+    the run page fits without scrolling and the top-down view still shows everything."""
+    s = api(server.url, "/api/x/studies/1/subjects", {"code": "W01"})
+    ctx = browser.new_context(viewport={"width": 480, "height": 320})
+    page = ctx.new_page()
+    page.goto(server.url + s["link"] + "?dpr=0.5")
+    page.click("#btn-consent")
+    page.click("#btn-instructions")
+    page.wait_for_selector("#run.on")
+    page.click("#btn-start")
+    wait_js(page, "live && live.phase === 'running' && live.t > 1", timeout=60000)
+    assert "fixedDpr=0.5" in page.get_attribute("#viewer", "src")
+    w, h = page.evaluate("[document.documentElement.scrollWidth, document.documentElement.scrollHeight]")
+    assert w <= 480 and h <= 320, (w, h)
+    box = page.locator("#viewer").bounding_box()
+    assert box["height"] > 150 and box["width"] > 400
+    pixels.shows_the_scene(_view_shot(page, tmp_path / "small.png"))
+    ctx.close()
+
+
 def test_meters_move_with_the_keys(server, browser):
     ctx, page, _ = _subject_page(browser, server, "M01")
     page.click("#btn-consent")
