@@ -212,36 +212,35 @@ def cmd_study_init(args) -> int:
 
 
 def _print_analysis(res) -> None:
-    d = res["descriptives"]
-    print(f"study #{res['study']['id']} {res['study']['name']!r}: n = {res['n']} complete of "
-          f"{res['n_enrolled']} ({res['study']['controllers']} controllers, v = {res['study']['v']})")
-    print(res["counterbalancing"]["note"])
-    for e in res["excluded"]:
+    st_ = res.study
+    print(f"study #{st_['id']} {st_['name']!r}: n = {res.n} complete of {res.n_enrolled} "
+          f"({st_['controllers']} controllers, v = {st_['v']})")
+    print(res.counterbalancing["note"])
+    for e in res.excluded:
         print(f"  excluded {e['subject']}: missing {', '.join(e['missing'])}")
     print("\nRMSE of d_m, mean (SD) in m")
-    for c, v in d.items():
+    for c, v in res.descriptives.items():
         print(f"  {c:5} {v['mean']:.4f} ({v['sd']:.4f})")
-    h1, h2 = res["H1"], res["H2"]
-    if h1 is None:
-        print(f"\n{res['tests_note']}")
-        return
-    print(f"\nH1 LISC better than NC: t({h1['df']}) = {h1['t']:.3f}, p = {h1['p']:.3g}, "
-          f"α = {h1['alpha']:g} (Bonferroni) → {'accepted' if h1['accepted'] else 'rejected'}; "
-          f"d_z = {h1.get('dz', float('nan')):.2f}, power {h1.get('power', float('nan')):.2f}, "
-          f"n for 80 % power {h1.get('n_for_80_power')}")
-    print(f"H2 FISC ≡ LISC within [{h2['low']:g}, {h2['upp']:g}] m: p = ({h2['p_lower']:.3g}, "
-          f"{h2['p_upper']:.3g}), 90 % CI [{h2['ci90'][0]:.4f}, {h2['ci90'][1]:.4f}], "
-          f"α = {h2['alpha']:g} → {'equivalent' if h2['equivalent'] else 'not shown equivalent'}")
-    for k, q in res["questionnaire"].items():
-        means = " / ".join(f"{c} {v['mean']:.2f}" for c, v in q["descriptives"].items())
-        if "H1" not in q:
-            print(f"{k}: {means} (n = {q['n']}: too few to test)")
+    if res.H1 is None and res.H2 is None:
+        print(f"\n{res.tests_note or 'no test is declared for RMSE'}")
+    for name, o in (("RMSE", res.rmse), *res.questionnaire.items()):
+        h1, h2 = o.H1, o.H2
+        if h1 is None and h2 is None:
+            if name != "RMSE":
+                print(f"{name}: n = {o.n}, not tested")
             continue
-        print(f"{k}: {means}; H1 p = {q['H1']['p']:.3g} → "
-              f"{'accepted' if q['H1']['accepted'] else 'rejected'}; H2 p = "
-              f"({q['H2']['p_lower']:.3g}, {q['H2']['p_upper']:.3g}) → "
-              f"{'equivalent' if q['H2']['equivalent'] else 'not shown equivalent'} within "
-              f"[{q['H2']['low']:g}, {q['H2']['upp']:g}]")
+        print(f"\n{name} ({o.unit})")
+        if h1 is not None:
+            es = "" if h1.effect is None else f", d_z = {h1.effect.dz:.2f} (≥ {h1.effect.ci.lo:.2f})"
+            side = f"≤ {h1.ci.hi:.4g}" if h1.alternative == "less" else f"≥ {h1.ci.lo:.4g}"
+            print(f"  H1 LISC better than NC: t({h1.df}) = {h1.t:.3f}, p = {h1.p:.3g}, adjusted "
+                  f"p = {h1.p_adjusted:.3g} vs α = {h1.family_alpha:g} ({h1.family}, "
+                  f"{h1.correction}) → {h1.decision}; LISC − NC = {h1.mean_diff:.4g}, "
+                  f"{100 * h1.ci.level:g} % CI {side}{es}")
+        if h2 is not None:
+            print(f"  H2 FISC ≡ LISC within [{h2.low:g}, {h2.upp:g}]: p = ({h2.p_lower:.3g}, "
+                  f"{h2.p_upper:.3g}), {100 * h2.ci.level:g} % CI [{h2.ci.lo:.4f}, "
+                  f"{h2.ci.hi:.4f}], α = {h2.alpha:g} → {h2.decision}")
 
 
 def cmd_analyze(args) -> int:
@@ -252,7 +251,7 @@ def cmd_analyze(args) -> int:
     except (AnalysisError, ValueError) as exc:
         raise _cli_error(str(exc)) from None
     if args.json:
-        print(json.dumps(res, indent=1))
+        print(json.dumps(res.to_dict(), indent=1))
     else:
         _print_analysis(res)
     return 0
@@ -286,6 +285,57 @@ def cmd_export(args) -> int:
         raise _cli_error(str(exc)) from None
     for p in paths:
         print(f"wrote {p}")
+    return 0
+
+
+def cmd_plan(args) -> int:
+    from study.analysis import AnalysisError
+    from study.planning import inputs_from_paper, inputs_from_pilot, plan, prereg_markdown
+    from study.config import ConfigError, StudyConfig, load_config
+    try:
+        cfg = load_config(args.study) if args.study else StudyConfig()
+    except ConfigError as exc:
+        raise _cli_error(f"--study: {exc}") from None
+    if args.source == "paper":
+        inputs = inputs_from_paper()
+    else:
+        if not Path(args.source).is_file():
+            raise _cli_error(f"--from: expected 'paper' or a pilot database, no such file: "
+                             f"{args.source}")
+        from study.store import StoreError, open_store
+        try:
+            store = open_store(args.source)
+        except StoreError as exc:
+            raise _cli_error(f"--from: {exc}") from None
+        try:
+            inputs = inputs_from_pilot(store=store)
+        except AnalysisError as exc:
+            raise _cli_error(f"--from {args.source}: {exc}") from None
+        finally:
+            store.close()
+    try:
+        p = plan(cfg, inputs, power=args.power)
+    except ValueError as exc:
+        raise _cli_error(f"--power: {exc}") from None
+    if args.prereg:
+        try:
+            Path(args.prereg).write_text(prereg_markdown(cfg, p))
+        except OSError as exc:
+            raise _cli_error(f"--prereg: cannot write {args.prereg}: {exc.strerror}") from None
+    if args.json:
+        d = p.to_dict()
+        print(json.dumps(d, indent=1))
+    else:
+        d = p.to_dict()
+        print(f"planning inputs ({d['source']}): {d['derivation']}")
+        h1, h2 = d["H1"], d["H2"]
+        print(f"H1 (RMSE, one-tailed paired t-test at α = {h1['alpha']:g}, d_z = "
+              f"{h1['d_z']:.3f}): n = {h1['n']} for power {h1['power']:g}")
+        print(f"H2 (RMSE, paired TOST at α = {h2['alpha']:g} within {h2['bounds']} m, true "
+              f"difference {h2['mean_diff']:.3f} m, SD {h2['sd_diff']:.3f} m): n = {h2['n']} "
+              f"for power {h2['power']:g} ({h2['method']})")
+        if args.prereg:
+            print(f"wrote {args.prereg}")
     return 0
 
 
@@ -459,6 +509,16 @@ def register(sub) -> None:
         else:
             a.add_argument("--out", required=True)
         a.set_defaults(fn=fn)
+
+    pl = sub.add_parser("plan", help="subjects needed for H1 and H2, before the study")
+    pl.add_argument("--study", default=None, help="study config TOML (default: the defaults)")
+    pl.add_argument("--from", dest="source", default="paper", metavar="paper|PILOT.db",
+                    help="the effects to plan with: the paper's results, or a pilot database")
+    pl.add_argument("--power", type=float, default=0.8)
+    pl.add_argument("--json", action="store_true")
+    pl.add_argument("--prereg", default=None, metavar="FILE.md",
+                    help="also write a preregistration draft")
+    pl.set_defaults(fn=cmd_plan)
 
     s = sub.add_parser("simulate", help="one headless run with a virtual subject")
     s.add_argument("--condition", required=True, choices=["NC", "FISC", "LISC"])

@@ -1,6 +1,7 @@
 """The analysis of a study database: which data count, the tables and the decisions."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -8,10 +9,12 @@ import numpy as np
 
 from . import statistics as stt
 from . import store as st
+from .config import StudyConfig, TestFamily, families_of
 from .protocol import steps
 from .service import load_study
 
-__all__ = ["collect", "analyze", "AnalysisError", "data_quality"]
+__all__ = ["collect", "analyze", "Analysis", "OutcomeResult", "FamilyResult", "AnalysisError",
+           "data_quality"]
 
 
 class AnalysisError(ValueError):
@@ -66,29 +69,139 @@ def _pair(values: dict, a: str, b: str):
     return (np.array([values[c][a] for c in codes]), np.array([values[c][b] for c in codes]))
 
 
-def _tests(values: dict, *, better: str, alpha1: float, alpha2: float, bounds) -> dict:
+@dataclasses.dataclass(frozen=True)
+class OutcomeResult:
+    """One outcome (RMSE or a questionnaire item): its descriptives and its H1 and H2 tests
+    (None when it is in no family of that hypothesis, or with fewer than 3 subjects)."""
+
+    outcome: str
+    text: str
+    unit: str
+    n: int
+    descriptives: dict
+    H1: stt.PairedTest | None = None
+    H2: stt.TOST | None = None
+
+    def to_dict(self) -> dict:
+        return {"outcome": self.outcome, "text": self.text, "unit": self.unit, "n": self.n,
+                "descriptives": self.descriptives,
+                "H1": None if self.H1 is None else self.H1.to_dict(),
+                "H2": None if self.H2 is None else self.H2.to_dict()}
+
+
+@dataclasses.dataclass(frozen=True)
+class FamilyResult:
+    """A test family as declared, with its tests after the family's correction."""
+
+    family: TestFamily
+    tests: tuple
+
+    def to_dict(self) -> dict:
+        f = self.family
+        return {"name": f.name, "hypothesis": f.hypothesis, "outcomes": list(f.outcomes),
+                "alpha": f.alpha, "correction": f.correction,
+                "m": f.m if f.m is not None else len(f.outcomes),
+                "tests": [{"outcome": t.outcome, "p": _finite(t.p),
+                           "p_adjusted": _finite(t.p_adjusted), "alpha": t.alpha,
+                           "decision": t.decision} for t in self.tests]}
+
+
+@dataclasses.dataclass(frozen=True)
+class Analysis:
+    """Everything ``lisc analyze`` reports; :meth:`to_dict` is its JSON."""
+
+    study: dict
+    n: int
+    n_enrolled: int
+    excluded: tuple
+    counterbalancing: dict
+    config: StudyConfig
+    rmse: OutcomeResult
+    questionnaire: dict
+    families: tuple
+    data_quality: dict
+    tests_note: str | None
+
+    @property
+    def H1(self) -> stt.PairedTest | None:
+        return self.rmse.H1
+
+    @property
+    def H2(self) -> stt.TOST | None:
+        return self.rmse.H2
+
+    @property
+    def descriptives(self) -> dict:
+        return self.rmse.descriptives
+
+    def to_dict(self) -> dict:
+        cfg = self.config
+        return _finite({
+            "study": self.study, "n": self.n, "n_enrolled": self.n_enrolled,
+            "excluded": list(self.excluded), "counterbalancing": self.counterbalancing,
+            "alpha_h1": cfg.alpha_h1, "bonferroni": cfg.bonferroni,
+            "alpha_h1_corrected": cfg.alpha_h1_corrected, "alpha_h2": cfg.alpha_h2,
+            "tost_bounds": {"rmse": list(cfg.tost_rmse), "items": list(cfg.tost_items)},
+            "bounds_justification": cfg.bounds_justification,
+            "descriptives": self.rmse.descriptives, "data_quality": self.data_quality,
+            "H1": None if self.H1 is None else self.H1.to_dict(),
+            "H2": None if self.H2 is None else self.H2.to_dict(),
+            "tests_note": self.tests_note,
+            "questionnaire": {k: v.to_dict() for k, v in self.questionnaire.items()},
+            "families": [f.to_dict() for f in self.families]})
+
+
+def _raw_tests(values: dict, *, better: str, bounds, outcome: str, unit: str) -> tuple:
+    """The H1 and H2 test of one outcome at a provisional α (the families set the real
+    one): ``(PairedTest, TOST)``."""
     lisc, nc = _pair(values, "LISC", "NC")
     fisc, lisc2 = _pair(values, "FISC", "LISC")
-    h1 = stt.paired_one_tailed(lisc, nc, alternative=better, alpha=alpha1)
-    d_h1 = (nc - lisc) if better == "less" else (lisc - nc)  # positive: LISC better
-    out_h1 = dict(h1)
-    n = len(lisc)
-    if n >= 3:
-        es = stt.effect_size_dz(d_h1)
-        out_h1.update(dz=es["dz"], dz_ci95=es["ci"],
-                      power=stt.power_one_sided(es["dz"], n, alpha1),
-                      n_for_80_power=stt.n_for_power(es["dz"], alpha1, 0.8),
-                      shapiro=stt.normality(d_h1),
-                      wilcoxon=stt.wilcoxon_one_tailed(lisc, nc, alternative=better))
-    h2 = stt.tost_paired(fisc, lisc2, bounds[0], bounds[1], alpha=alpha2)
-    if n >= 3:
-        h2["dz"] = stt.effect_size_dz(fisc - lisc2)["dz"]
-        h2["shapiro"] = stt.normality(fisc - lisc2)
-    return {"H1": out_h1, "H2": h2}
+    h1 = stt.paired_one_tailed(lisc, nc, alternative=better, alpha=0.05, outcome=outcome,
+                               unit=unit)
+    h2 = stt.tost_paired(fisc, lisc2, bounds[0], bounds[1], alpha=0.05, outcome=outcome,
+                         unit=unit)
+    return h1, h2, (lisc, nc, fisc, lisc2)
 
 
-def analyze(*, store: st.Store, study_id: int | None = None) -> dict:
-    """All tables and decisions (the structure of ``lisc analyze --json``)."""
+def _apply_families(families, raw: dict) -> tuple:
+    """Each family's tests at their corrected levels: ``(family results, {(hyp, outcome):
+    test})``. A test's ``alpha`` is the level its raw p is compared with (α/m for
+    Bonferroni, α/(m − rank) for Holm, α without correction), and its intervals are at
+    that level; the decision is the adjusted p against the family's α (the same)."""
+    done, results = {}, []
+    for fam in families:
+        present = [o for o in fam.outcomes if (fam.hypothesis, o) in raw]
+        m = fam.m if fam.m is not None else len(fam.outcomes)
+        ps = [raw[(fam.hypothesis, o)][0].p for o in present]
+        adj = stt.adjust(ps, method=fam.correction, m=m) if present else []
+        rank = {o: r for r, o in enumerate(sorted(present, key=lambda o: ps[present.index(o)]))}
+        tests = []
+        for o, pa in zip(present, adj):
+            if fam.correction == "none":
+                level = fam.alpha
+            elif fam.correction == "bonferroni":
+                level = fam.alpha / m
+            else:
+                level = fam.alpha / (m - rank[o])
+            test, data, bounds, better = raw[(fam.hypothesis, o)]
+            if fam.hypothesis == "H1":
+                lisc, nc = data
+                t = stt.paired_one_tailed(lisc, nc, alternative=better, alpha=level,
+                                          outcome=o, unit=test.unit)
+            else:
+                fisc, lisc2 = data
+                t = stt.tost_paired(fisc, lisc2, bounds[0], bounds[1], alpha=level,
+                                    outcome=o, unit=test.unit)
+            t = dataclasses.replace(t, family=fam.name, family_alpha=fam.alpha,
+                                    correction=fam.correction, p_adjusted=pa)
+            tests.append(t)
+            done[(fam.hypothesis, o)] = t
+        results.append(FamilyResult(fam, tuple(tests)))
+    return tuple(results), done
+
+
+def analyze(*, store: st.Store, study_id: int | None = None) -> Analysis:
+    """All tables and decisions (``Analysis.to_dict()`` is ``lisc analyze --json``)."""
     studies = st.list_studies(store=store)
     if not studies:
         raise AnalysisError("the database holds no study")
@@ -99,48 +212,50 @@ def analyze(*, store: st.Store, study_id: int | None = None) -> dict:
     cfg = study.config
     rmse_ok = {c: s["rmse"] for c, s in subs.items() if s["rmse_complete"]}
     q_ok = {c: s["answers"] for c, s in subs.items() if s["questionnaire_complete"]}
-    excluded = [{"subject": c, "missing": s["missing"], "at_step": s["at_step"]}
-                for c, s in subs.items() if s["missing"]]
+    excluded = tuple({"subject": c, "missing": s["missing"], "at_step": s["at_step"]}
+                     for c, s in subs.items() if s["missing"])
     n = len(rmse_ok)
     if n == 0:
         raise AnalysisError(f"no complete subject yet ({len(subs)} enrolled; incomplete: "
                             f"{', '.join(e['subject'] for e in excluded) or 'none'})")
     desc = {c: stt.descriptives([v[c] for v in rmse_ok.values()]) for c in cfg.conditions}
-    out = {
-        "study": {"id": study_id, "name": cfg.name, "seed": cfg.seed,
-                  "controllers": study.controllers.source, "v": study.params.v},
-        "n": n, "n_enrolled": len(subs), "excluded": excluded,
-        "counterbalancing": {
+    raw = {}   # (hypothesis, outcome) -> (provisional test, data, bounds, alternative)
+    outcomes = {"rmse": (rmse_ok, "less", cfg.tost_rmse, "m")}
+    q_values = {}
+    for it in cfg.items:
+        vals = {c: {k: a[k][it.id] for k in cfg.conditions} for c, a in q_ok.items()}
+        q_values[it.id] = vals
+        outcomes[it.id] = (vals, "greater", cfg.tost_items, "points")
+    for o, (vals, better, bounds, unit) in outcomes.items():
+        if len(vals) >= 3:
+            h1, h2, (lisc, nc, fisc, lisc2) = _raw_tests(vals, better=better, bounds=bounds,
+                                                         outcome=o, unit=unit)
+            raw[("H1", o)] = (h1, (lisc, nc), bounds, better)
+            raw[("H2", o)] = (h2, (fisc, lisc2), bounds, better)
+    fam_results, tests = _apply_families(families_of(cfg), raw)
+    rmse = OutcomeResult("rmse", "RMSE of the manipulator's tip (d_m)", "m", n, desc,
+                         tests.get(("H1", "rmse")), tests.get(("H2", "rmse")))
+    q = {}
+    for it in cfg.items:
+        vals = q_values[it.id]
+        q[it.id] = OutcomeResult(
+            it.id, it.text, "points", len(vals),
+            {k: stt.descriptives([v[k] for v in vals.values()]) for k in cfg.conditions},
+            tests.get(("H1", it.id)), tests.get(("H2", it.id)))
+    return Analysis(
+        study={"id": study_id, "name": cfg.name, "seed": cfg.seed,
+               "controllers": study.controllers.source, "v": study.params.v},
+        n=n, n_enrolled=len(subs), excluded=excluded,
+        counterbalancing={
             "sequences": 6, "balanced": n % 6 == 0,
             "note": ("balanced: every Williams sequence used equally often" if n % 6 == 0 else
                      f"N = {n} is not a multiple of 6: the Williams sequences are used "
                      "unequally, so carry-over is not fully balanced")},
-        "alpha_h1": cfg.alpha_h1, "bonferroni": cfg.bonferroni,
-        "alpha_h1_corrected": cfg.alpha_h1_corrected, "alpha_h2": cfg.alpha_h2,
-        "tost_bounds": {"rmse": list(cfg.tost_rmse), "items": list(cfg.tost_items)},
-        "descriptives": desc,
-        "data_quality": data_quality(store=store, study_id=study_id,
-                                     max_stale_fraction=cfg.max_stale_fraction),
-    }
-    if n >= 3:
-        out.update(_tests(rmse_ok, better="less", alpha1=cfg.alpha_h1_corrected,
-                          alpha2=cfg.alpha_h2, bounds=cfg.tost_rmse))
-    else:
-        out.update(H1=None, H2=None)
-    out["tests_note"] = None if n >= 3 else (
-        f"n = {n} complete subject(s): the tests need at least 3; descriptives only")
-    q = {}
-    for it in cfg.items:
-        vals = {c: {k: a[k][it.id] for k in cfg.conditions} for c, a in q_ok.items()}
-        entry = {"n": len(vals), "text": it.text,
-                 "descriptives": {k: stt.descriptives([v[k] for v in vals.values()])
-                                  for k in cfg.conditions}}
-        if len(vals) >= 3:
-            entry.update(_tests(vals, better="greater", alpha1=cfg.alpha_h1_corrected,
-                                alpha2=cfg.alpha_h2, bounds=cfg.tost_items))
-        q[it.id] = entry
-    out["questionnaire"] = q
-    return _finite(out)
+        config=cfg, rmse=rmse, questionnaire=q, families=fam_results,
+        data_quality=data_quality(store=store, study_id=study_id,
+                                  max_stale_fraction=cfg.max_stale_fraction),
+        tests_note=None if n >= 3 else (
+            f"n = {n} complete subject(s): the tests need at least 3; descriptives only"))
 
 
 def data_quality(*, store: st.Store, study_id: int, max_stale_fraction: float) -> dict:

@@ -10,8 +10,9 @@ from pathlib import Path
 from controllers.references import TRAJECTORY_TYPES
 from controllers.runtime import CONDITIONS
 
-__all__ = ["StudyConfig", "QuestionItem", "SubjectTexts", "ConfigError", "load_config",
-           "parse_config", "subject_texts", "DEFAULT_TOML", "VIEW_MODES"]
+__all__ = ["StudyConfig", "QuestionItem", "SubjectTexts", "TestFamily", "ConfigError",
+           "load_config", "parse_config", "subject_texts", "families_of", "DEFAULT_TOML",
+           "VIEW_MODES", "DEFAULT_BOUNDS_JUSTIFICATION"]
 
 #: Who decides the subject's view: fixed top-down, fixed chase, or the subject (a switch
 #: on the page; every switch is in the audit log and in each sample's ``view``).
@@ -47,6 +48,29 @@ PAPER_ITEMS = (
 
 
 @dataclasses.dataclass(frozen=True)
+class TestFamily:
+    """Tests whose error rate is controlled together: ``alpha`` family-wise, by
+    ``correction`` ("bonferroni", "holm" or "none") over ``m`` tests (default: the
+    family's own; more when its α also covers tests outside it)."""
+
+    name: str
+    hypothesis: str          # "H1" (LISC better than NC) or "H2" (FISC ≡ LISC)
+    outcomes: tuple          # "rmse" and questionnaire item ids
+    alpha: float
+    correction: str = "bonferroni"
+    m: int | None = None
+
+
+#: Why the default equivalence bounds are what they are (the report and the
+#: preregistration print it; a config that sets its own bounds must give its own).
+DEFAULT_BOUNDS_JUSTIFICATION = (
+    "lisc's defaults. RMSE ±0.1 m: about a third of the paper's FISC and LISC RMSE "
+    "(0.327 and 0.349 m), well inside the tip's working width; a smaller difference would "
+    "not change which support a driver could use. Questionnaire ±1 point on the 0–10 "
+    "scales: one scale step, the resolution of the answers.")
+
+
+@dataclasses.dataclass(frozen=True)
 class SubjectTexts:
     """The texts of the subject's pages (plain text; a blank line starts a paragraph).
     None: a default written from the study's own numbers (:func:`subject_texts`)."""
@@ -73,6 +97,8 @@ class StudyConfig:
     alpha_h2: float = 0.05
     tost_rmse: tuple = (-0.1, 0.1)          # m, FISC − LISC
     tost_items: tuple = (-1.0, 1.0)         # points, FISC − LISC
+    bounds_justification: str = DEFAULT_BOUNDS_JUSTIFICATION
+    families: tuple | None = None           # None: families_of() builds the paper's
     input_timeout_s: float = 0.5            # no input message for this long pauses the run
     max_stale_fraction: float = 0.02        # a trial run with more stale samples is invalid
     view: str = "top"                       # one of VIEW_MODES
@@ -95,6 +121,9 @@ class StudyConfig:
         d = dict(d)
         d["items"] = tuple(QuestionItem(**i) for i in d["items"])
         d["texts"] = SubjectTexts(**d.get("texts", {}))
+        if d.get("families") is not None:
+            d["families"] = tuple(TestFamily(**{**f, "outcomes": tuple(f["outcomes"])})
+                                  for f in d["families"])
         for k in ("conditions", "trajectories", "tost_rmse", "tost_items"):
             d[k] = tuple(d[k])
         return cls(**d)
@@ -176,6 +205,31 @@ bonferroni = 2              # H1's alpha is divided by this (0.02 / 2 = 0.01)
 alpha_h2 = 0.05
 tost_rmse = [-0.1, 0.1]     # equivalence bounds for RMSE (m), on FISC − LISC
 tost_items = [-1.0, 1.0]    # equivalence bounds for Q1-Q3 (points), on FISC − LISC
+# Why differences inside the bounds do not matter: required when you change the bounds
+# (the report and `lisc plan --prereg` print it).
+# bounds_justification = "..."
+# The test families (default: the paper's, as below). Each family controls its error rate
+# together: alpha family-wise, correction "bonferroni", "holm" or "none", over m tests
+# (default: the family's own number).
+# [[hypotheses.families]]
+# name = "H1 on RMSE"
+# hypothesis = "H1"
+# outcomes = ["rmse"]
+# alpha = 0.02
+# correction = "bonferroni"
+# m = 2
+# [[hypotheses.families]]
+# name = "H1 on the questionnaire"
+# hypothesis = "H1"
+# outcomes = ["Q1", "Q2", "Q3"]
+# alpha = 0.01
+# correction = "holm"
+# [[hypotheses.families]]
+# name = "H2 on each outcome"
+# hypothesis = "H2"
+# outcomes = ["rmse", "Q1", "Q2", "Q3"]
+# alpha = 0.05
+# correction = "none"
 
 # The questionnaire after each condition: 0..10 scales with the paper's anchors.
 [[items]]
@@ -258,7 +312,8 @@ def parse_config(data: dict) -> StudyConfig:
     h = data.get("hypotheses", {})
     if not isinstance(h, dict):
         raise ConfigError("hypotheses: expected a table")
-    unknown_h = set(h) - {"alpha_h1", "bonferroni", "alpha_h2", "tost_rmse", "tost_items"}
+    unknown_h = set(h) - {"alpha_h1", "bonferroni", "alpha_h2", "tost_rmse", "tost_items",
+                          "bounds_justification", "families"}
     if unknown_h:
         raise ConfigError(f"hypotheses: unknown field(s) {sorted(unknown_h)}")
     bonf = h.get("bonferroni", base.bonferroni)
@@ -294,9 +349,84 @@ def parse_config(data: dict) -> StudyConfig:
         alpha_h2=_num(h, "alpha_h2", base.alpha_h2, prob=True),
         tost_rmse=_bounds(h, "tost_rmse", base.tost_rmse),
         tost_items=_bounds(h, "tost_items", base.tost_items),
+        bounds_justification=_justification(h),
+        families=_families(h, items),
         input_timeout_s=_input_timeout(data, base.input_timeout_s),
         max_stale_fraction=_stale_fraction(data, base.max_stale_fraction),
         view=_view(data, base.view), texts=_texts(data))
+
+
+def _justification(h) -> str:
+    if "bounds_justification" not in h:
+        base = StudyConfig()
+        if (_bounds(h, "tost_rmse", base.tost_rmse) != base.tost_rmse
+                or _bounds(h, "tost_items", base.tost_items) != base.tost_items):
+            raise ConfigError("hypotheses.bounds_justification: required with your own "
+                              "tost_rmse/tost_items: say why a difference inside the bounds "
+                              "does not matter (the report and the preregistration print it)")
+        return DEFAULT_BOUNDS_JUSTIFICATION
+    val = h["bounds_justification"]
+    if not isinstance(val, str) or len(val.strip()) < 20:
+        raise ConfigError("hypotheses.bounds_justification: expected a sentence or more "
+                          "(at least 20 characters)")
+    return val.strip()
+
+
+def _families(h, items) -> tuple | None:
+    raw = h.get("families")
+    if raw is None:
+        return None
+    if not isinstance(raw, list) or not raw:
+        raise ConfigError("hypotheses.families: expected a list of tables")
+    outcomes = {"rmse", *(i.id for i in items)}
+    seen, out = set(), []
+    for i, f in enumerate(raw):
+        where = f"hypotheses.families[{i}]"
+        if not isinstance(f, dict):
+            raise ConfigError(f"{where}: expected a table")
+        unknown = set(f) - {"name", "hypothesis", "outcomes", "alpha", "correction", "m"}
+        if unknown:
+            raise ConfigError(f"{where}: unknown field(s) {sorted(unknown)}")
+        name = f.get("name")
+        if not isinstance(name, str) or not name.strip():
+            raise ConfigError(f"{where}.name: expected a non-empty string")
+        hyp = f.get("hypothesis")
+        if hyp not in ("H1", "H2"):
+            raise ConfigError(f"{where}.hypothesis: expected 'H1' or 'H2', got {hyp!r}")
+        outs = f.get("outcomes")
+        if (not isinstance(outs, list) or not outs
+                or any(o not in outcomes for o in outs) or len(set(outs)) != len(outs)):
+            raise ConfigError(f"{where}.outcomes: expected distinct names from "
+                              f"{sorted(outcomes)}, got {outs!r}")
+        for o in outs:
+            if (hyp, o) in seen:
+                raise ConfigError(f"{where}: {hyp} on {o!r} is already in another family")
+            seen.add((hyp, o))
+        alpha = _num(f, "alpha", None, prob=True)
+        corr = f.get("correction", "bonferroni")
+        if corr not in ("bonferroni", "holm", "none"):
+            raise ConfigError(f"{where}.correction: expected 'bonferroni', 'holm' or "
+                              f"'none', got {corr!r}")
+        m = f.get("m")
+        if m is not None and (isinstance(m, bool) or not isinstance(m, int) or m < len(outs)):
+            raise ConfigError(f"{where}.m: expected an integer ≥ the family's "
+                              f"{len(outs)} tests, got {m!r}")
+        out.append(TestFamily(name.strip(), hyp, tuple(outs), alpha, corr, m))
+    return tuple(out)
+
+
+def families_of(cfg: StudyConfig) -> tuple:
+    """The study's test families: its own, else the paper's. H1 on RMSE at α_H1 with
+    Bonferroni over ``bonferroni`` tests (the paper: 0.02 halved, because the data also
+    serve H2); H1 on the questionnaire items at the same corrected α, Holm across the
+    items; H2 on each outcome at α_H2 (each TOST its own claim)."""
+    if cfg.families is not None:
+        return cfg.families
+    ids = tuple(i.id for i in cfg.items)
+    return (TestFamily("H1 on RMSE", "H1", ("rmse",), cfg.alpha_h1, "bonferroni",
+                       cfg.bonferroni),
+            TestFamily("H1 on the questionnaire", "H1", ids, cfg.alpha_h1_corrected, "holm"),
+            TestFamily("H2 on each outcome", "H2", ("rmse", *ids), cfg.alpha_h2, "none"))
 
 
 def _view(d, default) -> str:

@@ -140,7 +140,7 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
         w.writerow(["key", "value"])
         try:
             flat = []
-            _flatten("", analyze(store=store, study_id=sid), flat)
+            _flatten("", analyze(store=store, study_id=sid).to_dict(), flat)
             w.writerows(flat)
         except ValueError as exc:
             w.writerow(["error", str(exc)])

@@ -57,57 +57,78 @@ def _env():
     return env
 
 
+def _ci(iv, nd=3) -> str:
+    """An interval as text: one-sided ones with their open end."""
+    lo = "−∞" if iv.lo == float("-inf") else _f(iv.lo, nd)
+    hi = "∞" if iv.hi == float("inf") else _f(iv.hi, nd)
+    return f"{round(100 * iv.level, 1):g} % CI [{lo}, {hi}]"
+
+
 def _h1(name, r, measure) -> dict:
-    ok = r["accepted"]
+    ok = r.supported
+    es = "" if r.effect is None else f"; d_z = {_f(r.effect.dz, 2)}, {_ci(r.effect.ci, 2)}"
     return {"hyp": "H1", "name": name, "ok": ok, "text":
             f"LISC {'is' if ok else 'is not shown to be'} better than NC on {measure} "
-            f"(one-tailed paired t-test, t({r['df']}) = {_f(r['t'])}, p = {_f(r['p'], 4)}, "
-            f"α = {_f(r['alpha'], 3)} after Bonferroni): H1 {'accepted' if ok else 'rejected'}."}
+            f"(one-tailed paired t-test, t({r.df}) = {_f(r.t)}, p = {_f(r.p, 4)}, "
+            f"adjusted p = {_f(r.p_adjusted, 4)} against α = {_f(r.family_alpha, 3)} "
+            f"({r.family}, {r.correction}); LISC − NC = {_f(r.mean_diff)} {r.unit}, "
+            f"{_ci(r.ci)}{es}): H1 {r.decision}."}
 
 
 def _h2(name, r, measure, unit) -> dict:
-    ok = r["equivalent"]
-    ci = r.get("ci90") or r.get("ci")
+    ok = r.equivalent
     return {"hyp": "H2", "name": name, "ok": ok, "text":
             f"FISC and LISC {'are' if ok else 'are not shown to be'} equivalent on {measure} "
-            f"within [{_f(r['low'])}, {_f(r['upp'])}] {unit} (paired TOST on FISC − LISC: "
-            f"mean {_f(r['mean_diff'])}, {round(100 * r['ci_level'])} % CI [{_f(ci[0])}, "
-            f"{_f(ci[1])}], p = [{_f(r['p_lower'], 4)}, {_f(r['p_upper'], 4)}]; equivalence "
-            f"needs both p < {_f(r['alpha'], 2)}): H2 {'accepted' if ok else 'rejected'}."}
+            f"within [{_f(r.low)}, {_f(r.upp)}] {unit} (paired TOST on FISC − LISC: "
+            f"mean {_f(r.mean_diff)}, {_ci(r.ci)}, p = [{_f(r.p_lower, 4)}, "
+            f"{_f(r.p_upper, 4)}]; equivalence needs both p < {_f(r.alpha, 3)}): "
+            f"{r.decision}."}
 
 
 def _tests_rows(res) -> list:
-    h1, h2 = res["H1"], res["H2"]
-    ci = h1.get("dz_ci95") or [None, None]
-    return [
-        ["H1 t-test LISC < NC", f"t({h1['df']}) = {_f(h1['t'])}", _f(h1["p"], 4),
-         f"d_z = {_f(h1.get('dz'))} [{_f(ci[0])}, {_f(ci[1])}]",
-         f"power {_f(h1.get('power'))}; n for 80 %: {h1.get('n_for_80_power')}"],
-        ["robustness: Wilcoxon", f"W = {_f(h1['wilcoxon']['W'])}", _f(h1["wilcoxon"]["p"], 4),
-         "", f"Shapiro–Wilk on differences p = {_f(h1['shapiro']['p'], 3)}"],
-        ["H2 TOST FISC − LISC", f"t = {_f(h2['t_lower'])}, {_f(h2['t_upper'])}",
-         f"{_f(h2['p_lower'], 4)}, {_f(h2['p_upper'], 4)}", f"mean diff {_f(h2['mean_diff'])}",
-         ""]]
+    h1, h2 = res.H1, res.H2
+    rows = [["H1 t-test LISC < NC", f"t({h1.df}) = {_f(h1.t)}", _f(h1.p, 4),
+             f"{_f(h1.mean_diff)} m, {_ci(h1.ci)}",
+             "" if h1.effect is None else f"d_z = {_f(h1.effect.dz, 2)}, {_ci(h1.effect.ci, 2)}"]]
+    if h1.wilcoxon is not None:
+        rows.append(["beside it: Wilcoxon signed-rank", f"W = {_f(h1.wilcoxon.W)}",
+                     _f(h1.wilcoxon.p, 4), "", f"Shapiro–Wilk on LISC − NC: W = "
+                     f"{_f(h1.shapiro.W)}, p = {_f(h1.shapiro.p, 3)}"])
+    rows.append(["H2 TOST FISC − LISC", f"t = {_f(h2.t_lower)}, {_f(h2.t_upper)}",
+                 f"{_f(h2.p_lower, 4)}, {_f(h2.p_upper, 4)}",
+                 f"{_f(h2.mean_diff)} m, {_ci(h2.ci)}",
+                 "" if h2.effect is None else f"d_z = {_f(h2.effect.dz, 2)}, {_ci(h2.effect.ci, 2)}"
+                 + ("" if h2.shapiro is None else f"; Shapiro–Wilk p = {_f(h2.shapiro.p, 3)}")])
+    return rows
+
+
+def _family_rows(res) -> list:
+    return [[f.family.name, f.family.hypothesis, t.outcome, _f(t.p, 4), _f(t.p_adjusted, 4),
+             f"{f.family.correction}, m = {f.family.m or len(f.family.outcomes)}",
+             _f(f.family.alpha, 3), t.decision]
+            for f in res.families for t in f.tests]
 
 
 def build_report(*, store: st.Store, study_id: int | None = None) -> str:
     """The report as an HTML string (``study/templates/report.html``, Jinja2, autoescaped)."""
     from markupsafe import Markup
     res = analyze(store=store, study_id=study_id)
-    sid = res["study"]["id"]
+    sid = res.study["id"]
     data = collect(store=store, study_id=sid)
     study, subs = data["study"], data["subjects"]
     cfg, cs = study.config, study.controllers
     conds = list(cfg.conditions)
     decisions = []
-    if res["H1"] is not None:
-        decisions += [_h1("RMSE", res["H1"], "the manipulator RMSE"),
-                      _h2("RMSE", res["H2"], "the manipulator RMSE", "m")]
+    if res.H1 is not None:
+        decisions.append(_h1("RMSE", res.H1, "the manipulator RMSE"))
+    if res.H2 is not None:
+        decisions.append(_h2("RMSE", res.H2, "the manipulator RMSE", "m"))
     for it in cfg.items:
-        q = res["questionnaire"][it.id]
-        if "H1" in q:
-            decisions += [_h1(it.id, q["H1"], f"{it.id} ({it.text})"),
-                          _h2(it.id, q["H2"], it.id, "points")]
+        q = res.questionnaire[it.id]
+        if q.H1 is not None:
+            decisions.append(_h1(it.id, q.H1, f"{it.id} ({it.text})"))
+        if q.H2 is not None:
+            decisions.append(_h2(it.id, q.H2, it.id, "points"))
     p = study.params
     subject_rows = [
         [code, s["sequence_index"], " → ".join(s["order"]),
@@ -116,32 +137,32 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
          "complete" if not s["missing"] else "missing " + ", ".join(s["missing"])]
         for code, s in sorted(subs.items(), key=lambda kv: kv[1]["idx"])]
     pub = dict(zip(("NC", "FISC", "LISC"), PUBLISHED.rmse))
-    d = res["descriptives"]
+    d = res.descriptives
     rm = {c: s["rmse"] for c, s in subs.items() if s["rmse_complete"]}
     q_rows, q_figs = [], []
     for it in cfg.items:
-        q = res["questionnaire"][it.id]
+        q = res.questionnaire[it.id]
         pq = {"Q1": PUBLISHED.q1, "Q2": PUBLISHED.q2, "Q3": PUBLISHED.q3}.get(it.id)
         q_rows.append([f"{it.id} {it.text} (0 {it.low} – 10 {it.high})",
-                       *[f"{_f(q['descriptives'][c]['mean'], 2)} "
-                         f"({_f(q['descriptives'][c]['sd'], 2)})" for c in conds],
+                       *[f"{_f(q.descriptives[c]['mean'], 2)} "
+                         f"({_f(q.descriptives[c]['sd'], 2)})" for c in conds],
                        (" / ".join(f"{m:.2f}" for m, _ in pq) if pq else "–"),
-                       _f(q["H1"]["p"], 4) if "H1" in q else "–",
-                       (f"{_f(q['H2']['p_lower'], 3)}, {_f(q['H2']['p_upper'], 3)}"
-                        if "H2" in q else "–")])
+                       _f(q.H1.p, 4) if q.H1 is not None else "–",
+                       (f"{_f(q.H2.p_lower, 3)}, {_f(q.H2.p_upper, 3)}"
+                        if q.H2 is not None else "–")])
         vals = {c: {k: s["answers"][k][it.id] for k in conds} for c, s in subs.items()
                 if s["questionnaire_complete"]}
         if vals:
             q_figs.append(Markup(svg(paired_figure(vals, conds, ylabel="answer (0–10)",
                                                    title=it.id))))
-    dq = res["data_quality"]
+    dq = res.data_quality
     counts = ", ".join(f"{k} {v}" for k, v in sorted(dq["by_status"].items()))
     example_note, example_figs = _examples(store, sid, study, subs, conds)
     ctx = {
-        "css": Markup(_CSS), "name": cfg.name, "sid": sid, "n": res["n"],
-        "n_enrolled": res["n_enrolled"],
+        "css": Markup(_CSS), "name": cfg.name, "sid": sid, "n": res.n,
+        "n_enrolled": res.n_enrolled,
         "generated": datetime.datetime.now().strftime("%Y-%m-%d %H:%M"),
-        "not_tested": res["tests_note"] if res["H1"] is None else None,
+        "not_tested": res.tests_note if res.H1 is None else None,
         "decisions": decisions, "source": cs.source,
         "params": f"v = {p.v} m/s; L = {p.L} m, α_e = {p.alpha_e} rad, a_e = {p.a_e} m",
         "gains": [["K_NC on [d_v, dθ]", _f(np.round(cs.K_NC, 3).tolist())],
@@ -153,24 +174,27 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
                      f"condition one run per trajectory type ({', '.join(cfg.trajectories)}, "
                      f"{cfg.run_s:g} s each) and the questionnaire. Condition order: Williams "
                      "design (6 sequences), subject i gets sequence i mod 6. "
-                     f"{res['counterbalancing']['note']}. Subjects saw only neutral labels; "
+                     f"{res.counterbalancing['note']}. Subjects saw only neutral labels; "
                      "the mapping below is the experimenter's."),
         "subject_rows": subject_rows,
         "excluded": ", ".join(f"{e['subject']} ({', '.join(e['missing'])})"
-                              for e in res["excluded"]),
-        "hypotheses": (f"H1: LISC better than NC, one-tailed paired t-test, α = "
-                       f"{cfg.alpha_h1:g} Bonferroni-corrected over {cfg.bonferroni} → "
-                       f"{cfg.alpha_h1_corrected:g}. H2: FISC and LISC equivalent, paired TOST "
-                       f"at α = {cfg.alpha_h2:g} ({round(100 * (1 - 2 * cfg.alpha_h2))} % CI) "
-                       f"with the declared bounds RMSE [{cfg.tost_rmse[0]:g}, "
-                       f"{cfg.tost_rmse[1]:g}] m and Q1–Q3 [{cfg.tost_items[0]:g}, "
-                       f"{cfg.tost_items[1]:g}] points on FISC − LISC. Equivalence requires "
-                       "both one-sided p-values below α."),
+                              for e in res.excluded),
+        "hypotheses": ("H1: LISC better than NC, one-tailed paired t-tests. H2: FISC and "
+                       "LISC equivalent, paired TOST with the declared bounds RMSE "
+                       f"[{cfg.tost_rmse[0]:g}, {cfg.tost_rmse[1]:g}] m and the items "
+                       f"[{cfg.tost_items[0]:g}, {cfg.tost_items[1]:g}] points on FISC − "
+                       "LISC; equivalence requires both one-sided p-values below α. Each "
+                       "test belongs to one declared family, whose correction sets the "
+                       "adjusted p compared with the family's α (table below). Every test "
+                       "reports its mean difference with a CI at its own level (one-sided "
+                       "1 − α for H1, 1 − 2α for a TOST) and d_z with a CI at the same level."),
+        "justification": cfg.bounds_justification,
+        "family_rows": _family_rows(res),
         "rmse_header": ["", *conds],
         "rmse_rows": [["mean (SD), m, ours",
                        *[f"{_f(d[c]['mean'])} ({_f(d[c]['sd'])})" for c in conds]],
                       ["paper, n = 16", *[f"{pub[c][0]:.3f} ({pub[c][1]:.3f})" for c in conds]]],
-        "tests_rows": _tests_rows(res) if res["H1"] is not None else None,
+        "tests_rows": _tests_rows(res) if res.H1 is not None else None,
         "rmse_figs": [Markup(svg(paired_figure(
             rm, conds, ylabel="RMSE of d_m / m",
             title="RMSE per subject (lines pair a subject's conditions)")))],
@@ -189,7 +213,7 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
                                    "reason", "samples", "stale_samples")]
                         for r in dq["not_counted"]],
         "example_note": example_note, "example_figs": example_figs,
-        "results_json": json.dumps(res, indent=1),
+        "results_json": json.dumps(res.to_dict(), indent=1),
     }
     return _env().get_template("report.html").render(**ctx)
 

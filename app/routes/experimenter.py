@@ -227,7 +227,7 @@ async def restart(subject_id: RowId, body: ReasonIn, request: Request, _: Experi
 @router.get("/api/x/studies/{study_id}/analysis")
 def analysis(study_id: RowId, _: ExperimenterDep, store: StoreDep):
     try:
-        return analyze(store=store, study_id=study_id)
+        return analyze(store=store, study_id=study_id).to_dict()
     except (AnalysisError, st.StoreError) as exc:
         raise HTTPException(409, str(exc)) from None
 

@@ -29,12 +29,21 @@ def test_analyze_json_shape(pilot_db, capsys):
     res = json.loads(capsys.readouterr().out)
     assert res["n"] == 6 and res["counterbalancing"]["balanced"]
     assert set(res["descriptives"]) == {"NC", "FISC", "LISC"}
-    assert {"t", "df", "p", "alpha", "accepted"} <= set(res["H1"])
-    assert {"low", "upp", "p_lower", "p_upper", "ci90", "alpha", "equivalent"} <= set(res["H2"])
-    assert res["H1"]["alpha"] == pytest.approx(0.01)
+    assert {"t", "df", "p", "alpha", "supported", "decision", "ci", "effect"} <= set(res["H1"])
+    assert {"low", "upp", "p_lower", "p_upper", "ci", "ci_level", "alpha", "equivalent",
+            "decision"} <= set(res["H2"])
+    assert res["H1"]["decision"] in ("supported", "not supported")
+    assert res["H2"]["decision"] in ("equivalence shown", "equivalence not shown")
+    assert res["H1"]["alpha"] == pytest.approx(0.01)          # 0.02 halved (the paper)
+    assert res["H1"]["p_adjusted"] == pytest.approx(min(1, 2 * res["H1"]["p"]))
+    assert "power" not in json.dumps(res)                      # no observed power
     for q in ("Q1", "Q2", "Q3"):
         assert {"H1", "H2"} <= set(res["questionnaire"][q])
     assert res["tost_bounds"] == {"rmse": [-0.1, 0.1], "items": [-1.0, 1.0]}
+    fams = {f["name"]: f for f in res["families"]}
+    assert set(fams) == {"H1 on RMSE", "H1 on the questionnaire", "H2 on each outcome"}
+    assert fams["H1 on the questionnaire"]["correction"] == "holm"
+    assert [t["outcome"] for t in fams["H2 on each outcome"]["tests"]] == ["rmse", "Q1", "Q2", "Q3"]
 
 
 def test_export_files(pilot_db, tmp_path):
@@ -85,8 +94,8 @@ def test_partial_data_is_analysed_on_complete_subjects(pilot_db):
     study = load_study(store=store, study_id=1)
     enrol(store=store, study=study, code="LATE")
     res = analyze(store=store)
-    assert res["n"] == 6 and res["n_enrolled"] == 7
-    assert res["excluded"][0]["subject"] == "LATE"
+    assert res.n == 6 and res.n_enrolled == 7
+    assert res.excluded[0]["subject"] == "LATE"
     store.close()
 
 
@@ -99,3 +108,88 @@ def test_bad_inputs(tmp_path, capsys):
     assert "no study" in capsys.readouterr().err
     with pytest.raises(AnalysisError):
         analyze(store=st.open_store(str(tmp_path / "empty.db")))
+
+
+@pytest.mark.parametrize("a1,a2", [(0.01, 0.01), (0.05, 0.05), (0.10, 0.10), (0.02, 0.10)])
+def test_whole_pipeline_at_other_alphas(tmp_path, capsys, a1, a2):
+    """Any α works end to end (α_H2 ≠ 0.05 once renamed the CI key and crashed analyze and
+    report): the levels, the CI levels and the decisions follow the config."""
+    cfg = tmp_path / "study.toml"
+    assert main(["study", "init", str(cfg)]) == 0
+    text = cfg.read_text().replace("run_s = 100.0", "run_s = 10.0").replace(
+        "familiarisation_s = 250.0", "familiarisation_s = 2.0").replace(
+        "alpha_h1 = 0.02", f"alpha_h1 = {a1}").replace("alpha_h2 = 0.05", f"alpha_h2 = {a2}")
+    cfg.write_text(text)
+    db = tmp_path / "p.db"
+    assert main(["pilot", "--subjects", "4", "--db", str(db), "--study", str(cfg)]) == 0
+    capsys.readouterr()
+    assert main(["analyze", "--db", str(db)]) == 0
+    text_out = capsys.readouterr().out
+    assert "H2 FISC ≡ LISC" in text_out and f"{100 * (1 - 2 * a2):g} % CI" in text_out
+    assert main(["analyze", "--db", str(db), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    h1, h2 = res["H1"], res["H2"]
+    assert h1["alpha"] == pytest.approx(a1 / 2) and h1["family_alpha"] == pytest.approx(a1)
+    assert h1["ci"]["level"] == pytest.approx(1 - a1 / 2)
+    assert h1["supported"] == (h1["p"] < a1 / 2)
+    assert h2["alpha"] == pytest.approx(a2) and h2["ci_level"] == pytest.approx(1 - 2 * a2)
+    assert h2["equivalent"] == (h2["p_lower"] < a2 and h2["p_upper"] < a2)
+    for q in ("Q1", "Q2", "Q3"):
+        t = res["questionnaire"][q]["H2"]
+        assert t["ci"]["level"] == pytest.approx(1 - 2 * a2)
+    out = tmp_path / "r.html"
+    assert main(["report", "--db", str(db), "--out", str(out)]) == 0
+    html = out.read_text()
+    assert f"{round(100 * (1 - 2 * a2), 1):g} % CI" in html and "H1 on RMSE" in html
+    assert "accepted" not in html and "rejected" not in html
+
+
+def test_declared_families_and_their_corrections(tmp_path, capsys):
+    """A config's own families: Holm across RMSE and Q1 for H1, Bonferroni over the TOSTs;
+    the adjusted p and the decisions follow statsmodels' multipletests."""
+    from statsmodels.stats.multitest import multipletests
+    cfg = tmp_path / "study.toml"
+    assert main(["study", "init", str(cfg)]) == 0
+    text = cfg.read_text().replace("run_s = 100.0", "run_s = 10.0").replace(
+        "familiarisation_s = 250.0", "familiarisation_s = 2.0").replace(
+        "[hypotheses]", """[hypotheses]
+[[hypotheses.families]]
+name = "H1 main"
+hypothesis = "H1"
+outcomes = ["rmse", "Q1"]
+alpha = 0.05
+correction = "holm"
+[[hypotheses.families]]
+name = "H2 all"
+hypothesis = "H2"
+outcomes = ["rmse", "Q1", "Q2", "Q3"]
+alpha = 0.05
+correction = "bonferroni"
+""", 1)
+    # the [[families]] tables must follow the [hypotheses] keys: move those keys up
+    head, rest = text.split("[[hypotheses.families]]", 1)
+    keys = "\n".join(line for line in rest.split("[[items]]")[0].splitlines()
+                     if line.split("=")[0].strip() in ("alpha_h1", "bonferroni", "alpha_h2",
+                                                       "tost_rmse", "tost_items"))
+    rest = "\n".join(line for line in rest.splitlines()
+                     if line.split("=")[0].strip() not in ("alpha_h1", "bonferroni",
+                                                           "alpha_h2", "tost_rmse",
+                                                           "tost_items"))
+    cfg.write_text(head + keys + "\n[[hypotheses.families]]" + rest)
+    db = tmp_path / "p.db"
+    assert main(["pilot", "--subjects", "4", "--db", str(db), "--study", str(cfg)]) == 0
+    capsys.readouterr()
+    store = st.open_store(str(db))
+    res = analyze(store=store)
+    store.close()
+    h1 = [res.H1, res.questionnaire["Q1"].H1]
+    assert [t.family for t in h1] == ["H1 main", "H1 main"]
+    assert res.questionnaire["Q2"].H1 is None          # in no H1 family: not tested
+    ref = multipletests([t.p for t in h1], alpha=0.05, method="holm")
+    assert [t.p_adjusted for t in h1] == pytest.approx(list(ref[1]), abs=1e-12)
+    assert [t.supported for t in h1] == list(ref[0])
+    h2 = [res.H2] + [res.questionnaire[q].H2 for q in ("Q1", "Q2", "Q3")]
+    assert all(t.alpha == pytest.approx(0.05 / 4) for t in h2)
+    assert all(t.ci.level == pytest.approx(1 - 2 * 0.05 / 4) for t in h2)
+    d = res.to_dict()
+    assert [f["name"] for f in d["families"]] == ["H1 main", "H2 all"]
