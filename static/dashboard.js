@@ -160,7 +160,7 @@ $("analyze").onclick = async () => {
       (a.H1 === null ? `\n${a.tests_note || "no H1 test declared for RMSE"}` :
       `\nH1 LISC better than NC: p = ${a.H1.p.toPrecision(3)}, adjusted ${a.H1.p_adjusted.toPrecision(3)} at α = ${a.H1.family_alpha} (${a.H1.family}) → ${a.H1.decision}`) +
       (a.H2 === null ? "" :
-      `\nH2 FISC ≡ LISC within [${a.H2.low}, ${a.H2.upp}] m: p = (${a.H2.p_lower.toPrecision(3)}, ${a.H2.p_upper.toPrecision(3)}) → ${a.H2.decision}`));
+      `\nH2 FISC ≡ LISC within [${a.H2.low}, ${a.H2.upp}] m: p = (${a.H2.p_lower.toPrecision(3)}, ${a.H2.p_upper.toPrecision(3)}) → ${a.H2.decision}`);
   } catch (e) { $("analysis").textContent = e.message; }
 };
 

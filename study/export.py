@@ -1,16 +1,28 @@
-"""``lisc export``: the study as CSV files (unblinded: experimenter side only)."""
+"""``lisc export``: a bundle someone redoes the analysis from (unblinded: experimenter side).
+
+One folder: README.md, codebook.csv, subjects.csv, runs.csv, questionnaires.csv (long),
+samples.csv, events.csv, results.csv, the study config (study.toml as entered, and
+study.json as stored), the controller design (design.json) and manifest.sha256 over all of
+them. Tables are written with pandas; timestamps are ISO 8601 UTC; no cell holds JSON.
+"""
 from __future__ import annotations
 
-import csv
+import datetime
+import hashlib
 import json
 from pathlib import Path
 
+import numpy as np
+
 from . import store as st
 from .analysis import analyze
+from .protocol import steps
 
-__all__ = ["export_csv", "EXPORT_FILES", "safe_cell"]
+__all__ = ["export_csv", "EXPORT_FILES", "safe_cell", "CODEBOOK"]
 
-EXPORT_FILES = ("samples.csv", "runs.csv", "questionnaires.csv", "subjects.csv", "results.csv")
+EXPORT_FILES = ("README.md", "codebook.csv", "subjects.csv", "runs.csv", "questionnaires.csv",
+                "samples.csv", "events.csv", "results.csv", "study.json", "design.json",
+                "manifest.sha256")
 
 
 #: A text cell starting with one of these is read as a formula by spreadsheet programs.
@@ -26,30 +38,175 @@ def safe_cell(v):
     return v
 
 
-class _SafeWriter:
-    """``csv.writer`` with :func:`safe_cell` applied to every cell."""
+_COND = "NC, FISC, LISC"
+#: Every fixed column of every table: (type, unit, meaning, allowed values). Columns made
+#: per condition or per audit detail are described by the patterns in :func:`_codebook`.
+CODEBOOK = {
+    "subjects.csv": {
+        "subject": ("text", "", "the subject's code, as the experimenter entered it", ""),
+        "idx": ("integer", "", "enrolment index (0 = first)", "≥ 0"),
+        "sequence_index": ("integer", "", "the Williams sequence given (idx mod 6)", "0–5"),
+        "age": ("integer", "years", "age as entered", "1–129 or empty"),
+        "gender": ("text", "", "as entered", ""),
+        "step": ("integer", "", "the protocol step the subject is at (0 = consent)", "≥ 0"),
+        "at_step": ("text", "", "that step's kind", "consent, instructions, familiarisation, "
+                    "run, questionnaire, final, done"),
+        "virtual": ("boolean", "", "a virtual subject of `lisc pilot`, not a person",
+                    "True, False"),
+        "final_notes": ("text", "", "the subject's last free-text notes", ""),
+        "created_at": ("timestamp", "ISO 8601 UTC", "enrolment time", ""),
+    },
+    "runs.csv": {
+        "run_id": ("integer", "", "the run attempt's id (samples.csv refers to it)", "≥ 1"),
+        "subject": ("text", "", "subject code", ""),
+        "kind": ("text", "", "practice or trial run", "familiarisation, trial"),
+        "condition": ("text", "", "the controller that ran (familiarisation: NC, free "
+                      "practice)", _COND),
+        "label": ("text", "", "the neutral label the subject saw", "Practice, Controller A/B/C"),
+        "period": ("integer", "", "the condition's position in the subject's order "
+                   "(0 = familiarisation)", "0–3"),
+        "position": ("integer", "", "the run's position within its condition", "1, 2"),
+        "trajectory": ("text", "", "the reference course", "step, v"),
+        "step": ("integer", "", "the protocol step of the run", "≥ 0"),
+        "attempt": ("integer", "", "attempt number of this step (repeats after interruptions)",
+                    "≥ 1"),
+        "status": ("text", "", "how the attempt ended", "running, complete, interrupted, "
+                   "restarted, aborted, invalid"),
+        "counted": ("boolean", "", "enters the analysis: the latest complete trial attempt "
+                    "of its subject, condition and trajectory", "True, False"),
+        "reason": ("text", "", "why an attempt did not complete", ""),
+        "n_samples": ("integer", "ticks", "samples recorded (25 per second)", "≥ 0"),
+        "stale_fraction": ("number", "", "share of samples whose input was stale "
+                           "(older than 0.2 s, recorded as zero)", "0–1"),
+        "rmse": ("number", "m", "RMSE of d_m over the run", "≥ 0"),
+        "started_at": ("timestamp", "ISO 8601 UTC", "start of the attempt", ""),
+        "ended_at": ("timestamp", "ISO 8601 UTC", "end of the attempt", ""),
+        "stale_samples": ("integer", "ticks", "samples with stale input", "≥ 0"),
+        "paused_s": ("number", "s", "time the run spent paused", "≥ 0"),
+        "missed_ticks": ("integer", "ticks", "ticks later than one period", "≥ 0"),
+        "dropped_inputs": ("integer", "", "out-of-order input messages dropped", "≥ 0"),
+    },
+    "questionnaires.csv": {
+        "subject": ("text", "", "subject code", ""),
+        "condition": ("text", "", "the condition rated", _COND),
+        "label": ("text", "", "the neutral label the subject saw", "Controller A/B/C"),
+        "item": ("text", "", "questionnaire item id (study.json: items)", ""),
+        "answer": ("integer", "points", "the answer on the item's scale", "min–max of the item"),
+        "notes": ("text", "", "the subject's notes on this condition", ""),
+        "submitted_at": ("timestamp", "ISO 8601 UTC", "submission time", ""),
+    },
+    "samples.csv": {
+        "run_id": ("integer", "", "runs.csv run_id", "≥ 1"),
+        "subject": ("text", "", "subject code", ""),
+        "condition": ("text", "", "the controller that ran", _COND),
+        "trajectory": ("text", "", "the reference course", "step, v"),
+        "attempt": ("integer", "", "runs.csv attempt", "≥ 1"),
+        "status": ("text", "", "runs.csv status", ""),
+        "k": ("integer", "ticks", "sample index (t = k·0.04 s)", "≥ 0"),
+        "t": ("number", "s", "time in the run", "≥ 0"),
+        "s": ("number", "m", "path coordinate along the course", "≥ 0"),
+        "d_m": ("number", "m", "the tip's lateral error to the red line (outward positive)", ""),
+        "d_alpha": ("number", "rad", "the manipulator's orientation error", ""),
+        "d_v": ("number", "m", "the vehicle's lateral error (left positive)", ""),
+        "d_theta": ("number", "rad", "the vehicle's orientation error", ""),
+        "r_m": ("number", "m", "the red line's offset from its nominal reach", ""),
+        "kappa": ("number", "1/m", "road curvature", ""),
+        "u_a": ("number", "rad", "the automation's steering angle", ""),
+        "uh_a": ("number", "m/s", "the human's arm extension rate", ""),
+        "uh_alpha": ("number", "rad/s", "the human's arm swing rate", ""),
+        "axis_0": ("number", "", "input axis in/out as held", "−1–1"),
+        "axis_1": ("number", "", "input axis forward/back as held", "−1–1"),
+        "stale": ("number", "", "the input was stale this tick", "0, 1"),
+        "paused": ("number", "", "the first tick after a pause", "0, 1"),
+        "lateness": ("number", "s", "the tick's start after its deadline", "≥ 0"),
+        "view": ("number", "", "the subject's view this tick (empty: before schema v3)",
+                 "0 top-down, 1 chase"),
+    },
+    "events.csv": {
+        "event_id": ("integer", "", "audit log id (in order)", "≥ 1"),
+        "at": ("timestamp", "ISO 8601 UTC", "when it happened", ""),
+        "kind": ("text", "", "what happened (consent, run_paused, run_resumed, "
+                 "experimenter_pause, run_restart, run_crashed, view_changed, …)", ""),
+        "subject": ("text", "", "subject code, if any", ""),
+        "run_id": ("integer", "", "runs.csv run_id, if any", ""),
+    },
+    "results.csv": {
+        "key": ("text", "", "a path into `lisc analyze --json`", ""),
+        "value": ("text or number", "", "its value", ""),
+    },
+}
 
-    def __init__(self, f):
-        self._w = csv.writer(f)
 
-    def writerow(self, row):
-        self._w.writerow([safe_cell(v) for v in row])
-
-    def writerows(self, rows):
-        for r in rows:
-            self.writerow(r)
+def _iso(t):
+    if t is None or (isinstance(t, float) and not np.isfinite(t)):
+        return None
+    return datetime.datetime.fromtimestamp(float(t), tz=datetime.timezone.utc).isoformat(
+        timespec="milliseconds")
 
 
-README = """# lisc export
+def _write(df, path: Path) -> Path:
+    """A table as CSV: text cells through :func:`safe_cell`, numbers as numbers."""
+    df = df.copy()
+    for c in df.columns:
+        if df[c].dtype == object:
+            df[c] = df[c].map(safe_cell)
+    df.to_csv(path, index=False)
+    return path
 
-Files: subjects.csv, runs.csv (one row per attempt, with its data-quality columns),
-questionnaires.csv, samples.csv (every tick of every run), results.csv (the analysis as
-key,value rows).
 
-Text cells: a text cell that begins with =, +, -, @, a tab or a carriage return is written
-with a leading ' (apostrophe), so that a spreadsheet shows it as text instead of running it
-as a formula (OWASP, CSV injection). Remove that one leading ' to get the text as entered.
-Numbers are written as numbers.
+def _codebook(tables: dict) -> list:
+    rows = []
+    for name, df in tables.items():
+        fixed = CODEBOOK[name]
+        for col in df.columns:
+            if col in fixed:
+                typ, unit, meaning, allowed = fixed[col]
+            elif col.startswith("order_"):
+                typ, unit, meaning, allowed = ("text", "", f"the condition in period "
+                                               f"{col[6:]} of the subject's order", _COND)
+            elif col.startswith("label_"):
+                typ, unit, meaning, allowed = ("text", "", f"the neutral label of {col[6:]} "
+                                               "for this subject", "Controller A/B/C")
+            elif col.startswith("trajectory_"):
+                cond, pos = col[len("trajectory_"):].rsplit("_", 1)
+                typ, unit, meaning, allowed = ("text", "", f"the course of {cond}'s run "
+                                               f"{pos}", "step, v")
+            elif col.startswith("detail_"):
+                typ, unit, meaning, allowed = ("text or number", "", f"the event's "
+                                               f"'{col[7:]}' detail", "")
+            else:
+                raise KeyError(f"{name}: column {col!r} has no codebook entry")
+            rows.append({"table": name, "column": col, "type": typ, "unit": unit,
+                         "meaning": meaning, "allowed_values": allowed})
+    return rows
+
+
+README = """# lisc export: study #{sid} {name!r}
+
+Written by `lisc export` (lisc {version}) on {when} from `{db}`. Unblinded: it maps the
+neutral labels to the conditions; keep it on the experimenter's side.
+
+| file | what it holds |
+|---|---|
+| codebook.csv | every column of every table: type, unit, meaning, allowed values |
+| subjects.csv | one row per enrolled subject: the condition order, the labels, the course order |
+| runs.csv | one row per run attempt: condition and label, period and position, status and reason, samples, stale fraction, RMSE; `counted` marks the attempts the analysis uses |
+| questionnaires.csv | one row per answer (subject, condition, label, item, answer) |
+| samples.csv | every tick of every attempt (25 per second) |
+| events.csv | the audit log: consent, pauses with their reasons, restarts, aborts, errors, view switches |
+| results.csv | the analysis (`lisc analyze --json`) as key, value rows |
+| study.toml, study.json | the study config as entered (TOML, if it was given as a file) and as stored |
+| design.json | the controller gains and the model parameters the study ran |
+| manifest.sha256 | SHA-256 of every file above (`sha256sum -c manifest.sha256`) |
+
+The analysis in results.csv can be redone from runs.csv alone: per subject and condition the
+mean RMSE of the `counted` trial runs (one per trajectory); H1 a one-tailed paired t-test of
+LISC against NC, H2 a paired TOST of FISC − LISC within the bounds in study.json.
+
+Timestamps are ISO 8601 in UTC. Text cells: a text cell that begins with =, +, -, @, a tab or
+a carriage return is written with a leading ' (apostrophe), so that a spreadsheet shows it as
+text instead of running it as a formula (OWASP, CSV injection). Remove that one leading ' to
+get the text as entered. Numbers are written as numbers.
 """
 
 
@@ -57,95 +214,165 @@ def _flatten(prefix, o, out):
     if isinstance(o, dict):
         for k, v in o.items():
             _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
-    elif isinstance(o, list) and all(not isinstance(v, (dict, list)) for v in o):
-        out.append((prefix, json.dumps(o)))
-    elif isinstance(o, list):
+    elif isinstance(o, (list, tuple)):
         for i, v in enumerate(o):
             _flatten(f"{prefix}[{i}]", v, out)
     else:
         out.append((prefix, o))
 
 
-def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list:
-    """Write the five CSV files into ``out_dir``; return their paths.
+def _counted(runs) -> set:
+    latest = {}
+    for r in runs:
+        if r["kind"] != "trial" or r["status"] != "complete":
+            continue
+        key = (r["subject_id"], r["condition"], r["trajectory"])
+        if key not in latest or r["attempt"] > latest[key]["attempt"]:
+            latest[key] = r
+    return {r["id"] for r in latest.values()}
 
-    results.csv holds the analysis flattened to ``key,value`` rows; if the data are too
-    incomplete to test, it holds the reason instead.
-    """
+
+def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list:
+    """Write the bundle into ``out_dir``; return the paths of its files."""
+    import pandas as pd
+    from importlib.metadata import PackageNotFoundError, version
     studies = st.list_studies(store=store)
     if not studies:
         raise ValueError("the database holds no study")
     sid = study_id if study_id is not None else studies[-1]["id"]
+    study = st.get_study(store=store, study_id=sid)
+    cfg = json.loads(study["config_json"])
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    subjects = {s["id"]: s for s in st.list_subjects(store=store, study_id=sid)}
+    subjects = st.list_subjects(store=store, study_id=sid)
+    by_id = {s["id"]: s for s in subjects}
     runs = st.list_runs(store=store, study_id=sid)
+    counted = _counted(runs)
+    events = [e for e in st.list_events(store=store)
+              if e["study_id"] == sid or e["subject_id"] in by_id]
+    virtual = {e["subject_id"] for e in events if e["kind"] == "virtual_subject"}
+    tables = {}
+
+    rows = []
+    for s in subjects:
+        order = json.loads(s["order_json"])
+        labels = json.loads(s["labels_json"])
+        trajs = json.loads(s["trajectories_json"])
+        row = {"subject": s["code"], "idx": s["idx"], "sequence_index": s["sequence_index"]}
+        row.update({f"order_{i + 1}": c for i, c in enumerate(order)})
+        row.update({f"label_{c}": labels.get(c) for c in cfg["conditions"]})
+        for c in cfg["conditions"]:
+            row.update({f"trajectory_{c}_{i + 1}": t for i, t in enumerate(trajs.get(c, []))})
+        row.update({"age": s["age"], "gender": s["gender"], "step": s["step"],
+                    "at_step": steps(s)[s["step"]].kind, "virtual": s["id"] in virtual,
+                    "final_notes": s["final_notes"], "created_at": _iso(s["created_at"])})
+        rows.append(row)
+    tables["subjects.csv"] = pd.DataFrame(rows, columns=list(rows[0]) if rows else
+                                          list(CODEBOOK["subjects.csv"]))
+
+    rows = []
+    for r in runs:
+        s = by_id[r["subject_id"]]
+        order = json.loads(s["order_json"])
+        labels = json.loads(s["labels_json"])
+        trajs = json.loads(s["trajectories_json"])
+        fam = r["kind"] == "familiarisation"
+        cond = r["condition"] or "NC"     # familiarisation drives with NC (free practice)
+        n = r["n_samples"] or 0
+        rows.append({
+            "run_id": r["id"], "subject": r["subject_code"], "kind": r["kind"],
+            "condition": cond, "label": "Practice" if fam else labels.get(cond),
+            "period": 0 if fam else order.index(cond) + 1,
+            "position": 1 if fam else trajs.get(cond, []).index(r["trajectory"]) + 1,
+            "trajectory": r["trajectory"], "step": r["step"], "attempt": r["attempt"],
+            "status": r["status"], "counted": r["id"] in counted, "reason": r["reason"],
+            "n_samples": n,
+            "stale_fraction": (r["stale_samples"] or 0) / n if n else None,
+            "rmse": r["rmse"], "started_at": _iso(r["started_at"]),
+            "ended_at": _iso(r["ended_at"]), **{k: r[k] for k in st.RUN_QUALITY}})
+    tables["runs.csv"] = pd.DataFrame(rows, columns=list(CODEBOOK["runs.csv"]))
+
+    rows = []
+    for q in st.list_questionnaires(store=store, study_id=sid):
+        labels = json.loads(by_id[q["subject_id"]]["labels_json"])
+        for item, ans in json.loads(q["answers_json"]).items():
+            rows.append({"subject": q["subject_code"], "condition": q["condition"],
+                         "label": labels.get(q["condition"]), "item": item, "answer": ans,
+                         "notes": q["notes"], "submitted_at": _iso(q["submitted_at"])})
+    tables["questionnaires.csv"] = pd.DataFrame(rows, columns=list(CODEBOOK["questionnaires.csv"]))
+
+    rows = []
+    for e in events:
+        row = {"event_id": e["id"], "at": _iso(e["at"]), "kind": e["kind"],
+               "subject": by_id[e["subject_id"]]["code"] if e["subject_id"] in by_id else None,
+               "run_id": e["run_id"]}
+        for k, v in sorted(json.loads(e["detail_json"] or "{}").items()):
+            row[f"detail_{k}"] = v if isinstance(v, (int, float, str, bool)) or v is None \
+                else "; ".join(map(str, v)) if isinstance(v, list) else str(v)
+        rows.append(row)
+    ev = pd.DataFrame(rows)
+    if ev.empty:
+        ev = pd.DataFrame(columns=list(CODEBOOK["events.csv"]))
+    fixed = list(CODEBOOK["events.csv"])
+    tables["events.csv"] = ev[fixed + sorted(c for c in ev.columns if c not in fixed)]
+
     paths = []
+    for name in ("subjects.csv", "runs.csv", "questionnaires.csv", "events.csv"):
+        paths.append(_write(tables[name], out / name))
 
-    p = out / "subjects.csv"
-    with p.open("w", newline="") as f:
-        w = _SafeWriter(f)
-        w.writerow(["subject", "idx", "sequence_index", "order", "labels", "trajectories", "age",
-                    "gender", "step", "final_notes", "created_at"])
-        for s in subjects.values():
-            w.writerow([s["code"], s["idx"], s["sequence_index"], " ".join(json.loads(s["order_json"])),
-                        json.dumps(json.loads(s["labels_json"])), s["trajectories_json"],
-                        s["age"], s["gender"], s["step"], s["final_notes"], s["created_at"]])
-    paths.append(p)
-
-    p = out / "runs.csv"
-    with p.open("w", newline="") as f:
-        w = _SafeWriter(f)
-        w.writerow(["run_id", "subject", "kind", "condition", "trajectory", "step", "attempt",
-                    "status", "rmse", "n_samples", "started_at", "ended_at", "reason",
-                    *st.RUN_QUALITY])
-        for r in runs:
-            w.writerow([r["id"], r["subject_code"], r["kind"], r["condition"], r["trajectory"],
-                        r["step"], r["attempt"], r["status"], r["rmse"], r["n_samples"],
-                        r["started_at"], r["ended_at"], r["reason"],
-                        *[r[k] for k in st.RUN_QUALITY]])
-    paths.append(p)
-
-    p = out / "questionnaires.csv"
-    qs = st.list_questionnaires(store=store, study_id=sid)
-    item_ids = sorted({k for q in qs for k in json.loads(q["answers_json"])})
-    with p.open("w", newline="") as f:
-        w = _SafeWriter(f)
-        w.writerow(["subject", "condition", *item_ids, "notes", "submitted_at"])
-        for q in qs:
-            a = json.loads(q["answers_json"])
-            w.writerow([q["subject_code"], q["condition"], *[a.get(i) for i in item_ids],
-                        q["notes"], q["submitted_at"]])
-    paths.append(p)
-
+    # samples: one run at a time (a study can hold millions of rows)
+    cols = list(st.SAMPLE_COLUMNS)
     p = out / "samples.csv"
-    cols = st.SAMPLE_COLUMNS
-    with p.open("w", newline="") as f:
-        # The sample values are numbers (written as text by %.9g, so a negative one starts
-        # with "-"): only the text columns go through safe_cell.
-        w = csv.writer(f)
-        w.writerow(["run_id", "subject", "condition", "trajectory", "attempt", "status", *cols])
-        for r in runs:
-            samples = st.get_samples(store=store, run_id=r["id"])
-            pre = [r["id"], *map(safe_cell, (r["subject_code"], r["condition"] or "",
-                                             r["trajectory"])),
-                   r["attempt"], r["status"]]
-            for row in samples:
-                w.writerow([*pre, int(row[0]), *(f"{v:.9g}" for v in row[1:])])
+    head = ["run_id", "subject", "condition", "trajectory", "attempt", "status", *cols]
+    pd.DataFrame(columns=head).to_csv(p, index=False)
+    for r in runs:
+        x = st.get_samples(store=store, run_id=r["id"])
+        if not len(x):
+            continue
+        df = pd.DataFrame(x, columns=cols)
+        df["k"] = df["k"].astype(int)
+        for c, v in (("status", r["status"]), ("attempt", r["attempt"]),
+                     ("trajectory", r["trajectory"]), ("condition", r["condition"] or "NC"),
+                     ("subject", safe_cell(r["subject_code"])), ("run_id", r["id"])):
+            df.insert(0, c, v)
+        df[head].to_csv(p, mode="a", header=False, index=False, float_format="%.9g")
+    tables["samples.csv"] = pd.DataFrame(columns=head)
     paths.append(p)
 
-    p = out / "results.csv"
-    with p.open("w", newline="") as f:
-        w = _SafeWriter(f)
-        w.writerow(["key", "value"])
-        try:
-            flat = []
-            _flatten("", analyze(store=store, study_id=sid).to_dict(), flat)
-            w.writerows(flat)
-        except ValueError as exc:
-            w.writerow(["error", str(exc)])
+    flat = []
+    try:
+        _flatten("", analyze(store=store, study_id=sid).to_dict(), flat)
+    except ValueError as exc:
+        flat = [("error", str(exc))]
+    tables["results.csv"] = pd.DataFrame(flat, columns=["key", "value"])
+    paths.append(_write(tables["results.csv"], out / "results.csv"))
+
+    paths.append(_write(pd.DataFrame(_codebook(tables)), out / "codebook.csv"))
+    p = out / "study.json"
+    p.write_text(json.dumps(cfg, indent=1, ensure_ascii=False))
     paths.append(p)
+    if study["config_toml"]:
+        p = out / "study.toml"
+        p.write_text(study["config_toml"])
+        paths.append(p)
+    p = out / "design.json"
+    p.write_text(json.dumps({"controllers": json.loads(study["controllers_json"]),
+                             "params": json.loads(study["params_json"])}, indent=1))
+    paths.append(p)
+    try:
+        ver = version("lisc")
+    except PackageNotFoundError:
+        ver = "not installed"
     p = out / "README.md"
-    p.write_text(README)
+    p.write_text(README.format(sid=sid, name=study["name"], version=ver, db=store.path,
+                               when=_iso(datetime.datetime.now().timestamp())))
+    paths.append(p)
+    p = out / "manifest.sha256"
+    lines = []
+    for q in paths:
+        with open(q, "rb") as f:   # in chunks: samples.csv can be gigabytes
+            h = hashlib.file_digest(f, "sha256").hexdigest()
+        lines.append(f"{h}  {Path(q).name}")
+    p.write_text("\n".join(lines) + "\n")
     paths.append(p)
     return paths

@@ -16,7 +16,7 @@ from controllers.references import TRAJECTORY_TYPES, TrackConfig, make_track
 from controllers.runtime import CONDITIONS, make_controller
 
 from .blinding import assign_labels
-from .store import list_subjects
+from .store import list_subjects, log_event
 from .latin_square import williams_design
 from .virtual_subject import SubjectTraits, VirtualSubject, draw_cohort
 
@@ -145,6 +145,9 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
     for i, traits in enumerate(cohort):
         subj = enrol(store=store, study=study, code=f"V{existing + i + 1:03d}")
         sid = subj["id"]
+        # marks the data as synthetic: the report and the export say so
+        log_event(store=store, kind="virtual_subject", study_id=study.id, subject_id=sid,
+                  detail={"source": "lisc pilot", "seed": seed, "index": i})
         codes.append(subj["code"])
         proto.consent(sid)
         proto.instructions_done(sid)

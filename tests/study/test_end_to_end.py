@@ -51,14 +51,66 @@ def test_export_files(pilot_db, tmp_path):
     out = tmp_path / "x"
     assert main(["export", "--db", str(db), "--out", str(out)]) == 0
     runs = list(csv.DictReader((out / "runs.csv").open()))
-    assert {"subject", "condition", "trajectory", "status", "rmse"} <= set(runs[0])
+    assert {"subject", "condition", "label", "period", "position", "trajectory", "status",
+            "rmse", "stale_fraction", "counted"} <= set(runs[0])
     trials = [r for r in runs if r["kind"] == "trial"]
     assert len(trials) == 36 and {r["condition"] for r in trials} == {"NC", "FISC", "LISC"}
+    fam = [r for r in runs if r["kind"] == "familiarisation"]
+    assert {r["condition"] for r in fam} == {"NC"} and {r["label"] for r in fam} == {"Practice"}
     subjects = list(csv.DictReader((out / "subjects.csv").open()))
-    assert len(subjects) == 6 and all("Controller" in s["labels"] for s in subjects)
+    assert len(subjects) == 6 and all(s["label_NC"].startswith("Controller") for s in subjects)
+    assert all(s["virtual"] == "True" for s in subjects)
     n_samples = sum(1 for _ in (out / "samples.csv").open()) - 1
     assert n_samples == 6 * (6 * 500 + 125)
     assert (out / "results.csv").read_text().count("H1.p") >= 1
+
+
+def test_export_bundle_redoes_the_analysis(pilot_db, tmp_path):
+    """The bundle alone: every file in the manifest with its hash, every column in the
+    codebook, ISO timestamps, no JSON in a cell, and H1/H2 recomputed from runs.csv."""
+    import hashlib
+
+    import pandas as pd
+    import scipy.stats as ss
+    d, db = pilot_db
+    out = tmp_path / "bundle"
+    assert main(["export", "--db", str(db), "--out", str(out)]) == 0
+    manifest = dict(reversed(line.split("  ")) for line in
+                    (out / "manifest.sha256").read_text().splitlines())
+    files = {p.name for p in out.iterdir()} - {"manifest.sha256"}
+    assert set(manifest) == files
+    for name, h in manifest.items():
+        assert hashlib.sha256((out / name).read_bytes()).hexdigest() == h, name
+    assert {"README.md", "codebook.csv", "subjects.csv", "runs.csv", "questionnaires.csv",
+            "samples.csv", "events.csv", "results.csv", "study.json", "design.json",
+            "study.toml"} <= files
+    book = pd.read_csv(out / "codebook.csv")
+    for name in ("subjects.csv", "runs.csv", "questionnaires.csv", "samples.csv",
+                 "events.csv", "results.csv"):
+        cols = set(pd.read_csv(out / name, nrows=5).columns)
+        assert cols <= set(book[book.table == name].column), (name, cols - set(book.column))
+    runs = pd.read_csv(out / "runs.csv")
+    assert pd.to_datetime(runs.started_at).dt.tz is not None      # ISO 8601, UTC
+    for name in ("subjects.csv", "runs.csv", "questionnaires.csv", "events.csv"):
+        text = (out / name).read_text()
+        assert "{" not in text and "[" not in text, name                 # no JSON in cells
+    q = pd.read_csv(out / "questionnaires.csv")
+    assert len(q) == 6 * 3 * 3 and set(q.item) == {"Q1", "Q2", "Q3"}
+    # H1 and H2 from runs.csv alone
+    cfg = json.loads((out / "study.json").read_text())
+    per = runs[runs.counted].groupby(["subject", "condition"]).rmse.mean().unstack()
+    t = ss.ttest_rel(per.LISC, per.NC, alternative="less")
+    store = st.open_store(str(db))
+    res = analyze(store=store)
+    store.close()
+    assert t.pvalue == pytest.approx(res.H1.p, abs=1e-12)
+    dd = per.FISC - per.LISC
+    lo, hi = cfg["tost_rmse"]
+    p_lo = ss.ttest_1samp(dd, lo, alternative="greater").pvalue
+    p_hi = ss.ttest_1samp(dd, hi, alternative="less").pvalue
+    assert (p_lo, p_hi) == pytest.approx((res.H2.p_lower, res.H2.p_upper), abs=1e-12)
+    ev = pd.read_csv(out / "events.csv")
+    assert {"consented", "virtual_subject"} <= set(ev.kind)
 
 
 def test_report_opens_in_chromium(pilot_db, tmp_path):
