@@ -17,6 +17,7 @@ import numpy as np
 from . import store as st
 from .analysis import analyze
 from .protocol import steps
+from .tables import iso_utc, runs_frame
 
 __all__ = ["export_csv", "EXPORT_FILES", "safe_cell", "CODEBOOK"]
 
@@ -137,13 +138,6 @@ CODEBOOK = {
 }
 
 
-def _iso(t):
-    if t is None or (isinstance(t, float) and not np.isfinite(t)):
-        return None
-    return datetime.datetime.fromtimestamp(float(t), tz=datetime.timezone.utc).isoformat(
-        timespec="milliseconds")
-
-
 def _write(df, path: Path) -> Path:
     """A table as CSV: text cells through :func:`safe_cell`, numbers as numbers."""
     df = df.copy()
@@ -221,17 +215,6 @@ def _flatten(prefix, o, out):
         out.append((prefix, o))
 
 
-def _counted(runs) -> set:
-    latest = {}
-    for r in runs:
-        if r["kind"] != "trial" or r["status"] != "complete":
-            continue
-        key = (r["subject_id"], r["condition"], r["trajectory"])
-        if key not in latest or r["attempt"] > latest[key]["attempt"]:
-            latest[key] = r
-    return {r["id"] for r in latest.values()}
-
-
 def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list:
     """Write the bundle into ``out_dir``; return the paths of its files."""
     import pandas as pd
@@ -247,7 +230,6 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
     subjects = st.list_subjects(store=store, study_id=sid)
     by_id = {s["id"]: s for s in subjects}
     runs = st.list_runs(store=store, study_id=sid)
-    counted = _counted(runs)
     events = [e for e in st.list_events(store=store)
               if e["study_id"] == sid or e["subject_id"] in by_id]
     virtual = {e["subject_id"] for e in events if e["kind"] == "virtual_subject"}
@@ -265,32 +247,12 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
             row.update({f"trajectory_{c}_{i + 1}": t for i, t in enumerate(trajs.get(c, []))})
         row.update({"age": s["age"], "gender": s["gender"], "step": s["step"],
                     "at_step": steps(s)[s["step"]].kind, "virtual": s["id"] in virtual,
-                    "final_notes": s["final_notes"], "created_at": _iso(s["created_at"])})
+                    "final_notes": s["final_notes"], "created_at": iso_utc(s["created_at"])})
         rows.append(row)
     tables["subjects.csv"] = pd.DataFrame(rows, columns=list(rows[0]) if rows else
                                           list(CODEBOOK["subjects.csv"]))
 
-    rows = []
-    for r in runs:
-        s = by_id[r["subject_id"]]
-        order = json.loads(s["order_json"])
-        labels = json.loads(s["labels_json"])
-        trajs = json.loads(s["trajectories_json"])
-        fam = r["kind"] == "familiarisation"
-        cond = r["condition"] or "NC"     # familiarisation drives with NC (free practice)
-        n = r["n_samples"] or 0
-        rows.append({
-            "run_id": r["id"], "subject": r["subject_code"], "kind": r["kind"],
-            "condition": cond, "label": "Practice" if fam else labels.get(cond),
-            "period": 0 if fam else order.index(cond) + 1,
-            "position": 1 if fam else trajs.get(cond, []).index(r["trajectory"]) + 1,
-            "trajectory": r["trajectory"], "step": r["step"], "attempt": r["attempt"],
-            "status": r["status"], "counted": r["id"] in counted, "reason": r["reason"],
-            "n_samples": n,
-            "stale_fraction": (r["stale_samples"] or 0) / n if n else None,
-            "rmse": r["rmse"], "started_at": _iso(r["started_at"]),
-            "ended_at": _iso(r["ended_at"]), **{k: r[k] for k in st.RUN_QUALITY}})
-    tables["runs.csv"] = pd.DataFrame(rows, columns=list(CODEBOOK["runs.csv"]))
+    tables["runs.csv"] = runs_frame(store=store, study_id=sid)
 
     rows = []
     for q in st.list_questionnaires(store=store, study_id=sid):
@@ -298,12 +260,12 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
         for item, ans in json.loads(q["answers_json"]).items():
             rows.append({"subject": q["subject_code"], "condition": q["condition"],
                          "label": labels.get(q["condition"]), "item": item, "answer": ans,
-                         "notes": q["notes"], "submitted_at": _iso(q["submitted_at"])})
+                         "notes": q["notes"], "submitted_at": iso_utc(q["submitted_at"])})
     tables["questionnaires.csv"] = pd.DataFrame(rows, columns=list(CODEBOOK["questionnaires.csv"]))
 
     rows = []
     for e in events:
-        row = {"event_id": e["id"], "at": _iso(e["at"]), "kind": e["kind"],
+        row = {"event_id": e["id"], "at": iso_utc(e["at"]), "kind": e["kind"],
                "subject": by_id[e["subject_id"]]["code"] if e["subject_id"] in by_id else None,
                "run_id": e["run_id"]}
         for k, v in sorted(json.loads(e["detail_json"] or "{}").items()):
@@ -365,7 +327,7 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
         ver = "not installed"
     p = out / "README.md"
     p.write_text(README.format(sid=sid, name=study["name"], version=ver, db=store.path,
-                               when=_iso(datetime.datetime.now().timestamp())))
+                               when=iso_utc(datetime.datetime.now().timestamp())))
     paths.append(p)
     p = out / "manifest.sha256"
     lines = []

@@ -23,7 +23,9 @@ h1{font-size:1.6em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-to
 table{border-collapse:collapse;margin:.6em 0;font-size:.92em}
 td,th{border:1px solid #ccc;padding:.25em .6em;text-align:right}th{background:#f3f3f3}
 td.l,th.l{text-align:left}.dec{padding:.6em 1em;border-left:4px solid #888;background:#f8f8f8;
-margin:.6em 0}.yes{border-color:#2a7}.no{border-color:#c63}.figs{display:flex;flex-wrap:wrap;gap:1em}
+margin:.6em 0}.banner{position:fixed;top:0;left:0;right:0;background:#c0392b;color:#fff;
+text-align:center;padding:.35em;font-weight:700;z-index:9}body.synthetic{padding-top:2.4em}
+.yes{border-color:#2a7}.no{border-color:#c63}.figs{display:flex;flex-wrap:wrap;gap:1em}
 .figs>div{flex:1 1 460px}svg{max-width:100%;height:auto}code{background:#f3f3f3;padding:0 .2em}
 """
 
@@ -109,6 +111,156 @@ def _family_rows(res) -> list:
             for f in res.families for t in f.tests]
 
 
+def _versions() -> list:
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+    out = [["Python", platform.python_version()]]
+    for pkg in ("lisc", "numpy", "scipy", "pandas", "statsmodels", "cvxpy", "clarabel",
+                "fastapi", "viser", "jinja2", "matplotlib"):
+        try:
+            out.append([pkg, version(pkg)])
+        except PackageNotFoundError:
+            out.append([pkg, "not installed"])
+    return out
+
+
+def _git_commit() -> str | None:
+    """The commit of the lisc source this report ran from, if it is a git checkout."""
+    import subprocess
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    if not (root / ".git").exists():
+        return None
+    try:
+        r = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                           text=True, timeout=5)
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True, text=True,
+                               timeout=5).stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return (r.stdout.strip() + (" (with uncommitted changes)" if dirty else "")) \
+        if r.returncode == 0 else None
+
+
+def _db_sha256(store) -> str:
+    """SHA-256 of the database file, after folding its write-ahead log in when nothing
+    else holds it (a live server may keep writing: the hash is of this moment)."""
+    import hashlib
+    import sqlite3
+    try:
+        with store.lock:
+            store.conn.execute("PRAGMA wal_checkpoint(PASSIVE)")
+    except sqlite3.Error:
+        pass
+    with open(store.path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def _flow(res, subs) -> list:
+    n_enr = len(subs)
+    started = sum(1 for s in subs.values() if s["at_step"] not in ("consent",))
+    rmse_ok = sum(1 for s in subs.values() if s["rmse_complete"])
+    q_ok = sum(1 for s in subs.values() if s["questionnaire_complete"])
+    both = sum(1 for s in subs.values() if not s["missing"])
+    return [["enrolled", n_enr, ""],
+            ["consented", started, f"{n_enr - started} not yet" if n_enr - started else ""],
+            ["complete runs in every condition (RMSE tests)", rmse_ok, ""],
+            ["every questionnaire (questionnaire tests)", q_ok, ""],
+            ["complete", both, ""],
+            *[[f"excluded: {e['subject']}", "", f"missing {', '.join(e['missing'])} "
+               f"(at {e['at_step']})"] for e in res.excluded]]
+
+
+def _lateness_p99(store, run_ids) -> dict:
+    """Each run's 99th percentile of tick lateness (s), by SQLite's own sort."""
+    out = {}
+    with store.lock:
+        for rid in run_ids:
+            n = store.conn.execute("SELECT COUNT(*) FROM samples WHERE run_id = ?",
+                                   (rid,)).fetchone()[0]
+            if not n:
+                continue
+            off = max(0, int(n * 0.01) - 1)
+            row = store.conn.execute("SELECT lateness FROM samples WHERE run_id = ? "
+                                     "ORDER BY lateness DESC LIMIT 1 OFFSET ?",
+                                     (rid, off)).fetchone()
+            out[rid] = row[0] if row else None
+    return out
+
+
+def _quality_rows(runs, p99, limit: int = 400) -> tuple:
+    """Per trial attempt: status, reason, samples, stale fraction, pauses, missed ticks,
+    lateness p99. With more than ``limit`` attempts, only those with a finding."""
+    t = runs[runs.kind == "trial"]
+    issue = (~t.counted) | (t.paused_s.fillna(0) > 0) | (t.stale_samples.fillna(0) > 0) \
+        | (t.missed_ticks.fillna(0) > 0)
+    shown = t if len(t) <= limit else t[issue]
+    import pandas as pd
+
+    def num(v, nd):   # NULL in the database (runs recorded without quality figures): "–"
+        return "–" if v is None or pd.isna(v) else _f(float(v), nd)
+    rows = [[r.subject, r.condition, r.label, r.trajectory, r.attempt, r.status,
+             r.reason or "", r.n_samples, num(r.stale_fraction, 4), num(r.paused_s, 1),
+             "–" if pd.isna(r.missed_ticks) else int(r.missed_ticks),
+             num(None if p99.get(r.run_id) is None else 1000 * p99[r.run_id], 1),
+             "yes" if r.counted else "no"]
+            for r in shown.itertuples()]
+    note = (f"All {len(t)} trial attempts." if len(t) <= limit else
+            f"{len(shown)} of {len(t)} trial attempts: those not counted or with pauses, "
+            "stale input or missed ticks.")
+    return rows, note
+
+
+def _assumption_rows(res) -> list:
+    rows = []
+    for name, o in (("RMSE", res.rmse), *res.questionnaire.items()):
+        h1, h2 = o.H1, o.H2
+        if h1 is None and h2 is None:
+            continue
+        rows.append([name,
+                     "–" if h1 is None or h1.shapiro is None else
+                     f"W = {_f(h1.shapiro.W)}, p = {_f(h1.shapiro.p, 3)}",
+                     "–" if h1 is None else _f(h1.p, 4),
+                     "–" if h1 is None or h1.wilcoxon is None else _f(h1.wilcoxon.p, 4),
+                     "–" if h2 is None or h2.shapiro is None else
+                     f"W = {_f(h2.shapiro.W)}, p = {_f(h2.shapiro.p, 3)}"])
+    return rows
+
+
+def _methods(res, study, cfg, runs) -> str:
+    from .config import families_of
+    fams = "; ".join(f"{f.name} ({f.hypothesis} on {', '.join(f.outcomes)}: α = {f.alpha:g}, "
+                     f"{f.correction}{'' if f.m is None else f' over m = {f.m}'})"
+                     for f in families_of(cfg))
+    trials = runs[runs.kind == "trial"]
+    return (
+        f"Within-subject design with three conditions (NC, FISC, LISC). Each subject saw "
+        f"them under neutral labels drawn per subject (Controller A, B, C; the mapping is in "
+        f"the subject table), in the order of a Williams design of 6 sequences (subject i: "
+        f"sequence i mod 6). After {cfg.familiarisation_s:g} s of free practice, each "
+        f"condition had one run of {cfg.run_s:g} s on each trajectory "
+        f"({', '.join(cfg.trajectories)}; their order drawn per subject), then the "
+        f"questionnaire ({', '.join(i.id for i in cfg.items)}, 0–10). The controllers: "
+        f"{study.controllers.source} set at v = {study.params.v} m/s, 25 Hz. n = {res.n} "
+        f"complete subjects of {res.n_enrolled} enrolled; {len(trials)} trial attempts, of "
+        f"which {int(trials.counted.sum())} counted. Outcome: the RMSE of the tip's lateral "
+        f"error d_m per run, averaged over the trajectories of a condition; the items' "
+        f"answers. Tests: H1 one-tailed paired t-tests (LISC vs NC), H2 paired TOST "
+        f"(FISC − LISC) within RMSE [{cfg.tost_rmse[0]:g}, {cfg.tost_rmse[1]:g}] m and items "
+        f"[{cfg.tost_items[0]:g}, {cfg.tost_items[1]:g}] points. Families: {fams}. Beside "
+        f"each t-test: Shapiro–Wilk on the differences and a Wilcoxon signed-rank test; a "
+        f"secondary linear mixed model of every counted run. Exclusions: a run with stale "
+        f"input in more than {cfg.max_stale_fraction:.1%} of its samples is invalid and "
+        f"repeated; incomplete subjects are left out of the tests they lack data for. "
+        f"Software: lisc (versions below), scipy and statsmodels.")
+
+
+def _mixed_rows(mm) -> list:
+    return [[t[0], _f(t[1], 4), _f(t[2], 4), _f(t[3], 2), _f(t[4], 4),
+             f"[{_f(t[5], 4)}, {_f(t[6], 4)}]"] for t in mm.terms]
+
+
 def build_report(*, store: st.Store, study_id: int | None = None) -> str:
     """The report as an HTML string (``study/templates/report.html``, Jinja2, autoescaped)."""
     from markupsafe import Markup
@@ -158,6 +310,16 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
     dq = res.data_quality
     counts = ", ".join(f"{k} {v}" for k, v in sorted(dq["by_status"].items()))
     example_note, example_figs = _examples(store, sid, study, subs, conds)
+    from .mixed_model import fit_mixed_model
+    from .tables import runs_frame
+    runs = runs_frame(store=store, study_id=sid)
+    p99 = _lateness_p99(store, runs[runs.kind == "trial"].run_id.tolist())
+    quality_rows, quality_note = _quality_rows(runs, p99)
+    counted = runs[runs.counted]
+    mm = fit_mixed_model(counted, trajectories=cfg.trajectories) if len(counted) else None
+    virtual = {e["subject_id"] for e in st.list_events(store=store)
+               if e["kind"] == "virtual_subject" and e["study_id"] == sid}
+    n_virtual = sum(1 for s in st.list_subjects(store=store, study_id=sid) if s["id"] in virtual)
     ctx = {
         "css": Markup(_CSS), "name": cfg.name, "sid": sid, "n": res.n,
         "n_enrolled": res.n_enrolled,
@@ -214,6 +376,17 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
                         for r in dq["not_counted"]],
         "example_note": example_note, "example_figs": example_figs,
         "results_json": json.dumps(res.to_dict(), indent=1),
+        "synthetic": (None if not n_virtual else
+                      "synthetic subjects (lisc pilot): not evidence about people"
+                      + ("" if n_virtual == len(subs) else
+                         f" ({n_virtual} of {len(subs)} subjects are synthetic)")),
+        "methods": _methods(res, study, cfg, runs),
+        "flow_rows": _flow(res, subs),
+        "quality_rows": quality_rows, "quality_note": quality_note,
+        "assumption_rows": _assumption_rows(res),
+        "mixed": mm, "mixed_rows": _mixed_rows(mm) if mm else None,
+        "versions": _versions(), "commit": _git_commit(), "db_sha256": _db_sha256(store),
+        "db_path": store.path,
     }
     return _env().get_template("report.html").render(**ctx)
 

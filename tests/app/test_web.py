@@ -204,6 +204,7 @@ def test_report_downloads_from_dashboard(session, server):
     path = dl.value.path()
     text = Path(path).read_text()
     assert "<svg" in text and "study report" in text
+    assert 'id="synthetic"' not in text       # people, not `lisc pilot`: no banner
     with dash.expect_download() as dl2:
         dash.click("#dl-export")
     import zipfile

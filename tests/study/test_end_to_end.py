@@ -139,6 +139,52 @@ def test_report_opens_in_chromium(pilot_db, tmp_path):
     assert img.shape[0] > 3000  # the whole report, figures included
 
 
+def test_report_sections(pilot_db, tmp_path):
+    """Methods, subject flow, assumption checks, the mixed model, data quality per run,
+    provenance (versions, commit, the database's SHA-256) and the synthetic banner."""
+    import hashlib
+    import re
+
+    import pandas as pd
+    import statsmodels.formula.api as smf
+    from playwright.sync_api import sync_playwright
+    d, db = pilot_db
+    out = tmp_path / "report.html"
+    assert main(["report", "--db", str(db), "--out", str(out)]) == 0
+    html = out.read_text()
+    for sec in ('id="methods"', 'id="flow"', 'id="assumptions"', 'id="mixed"',
+                'id="quality"', 'id="provenance"'):
+        assert sec in html, sec
+    assert "Williams design" in html and "Families: H1 on RMSE" in html
+    assert hashlib.sha256(db.read_bytes()).hexdigest() in html
+    assert re.search(r"<td[^>]*>statsmodels</td><td[^>]*>\d", html)
+    # the mixed model's LISC coefficient, refitted independently from the export
+    bundle = tmp_path / "x"
+    assert main(["export", "--db", str(db), "--out", str(bundle)]) == 0
+    runs = pd.read_csv(bundle / "runs.csv")
+    runs = runs[runs.counted]
+    fit = smf.mixedlm("rmse ~ C(condition, Treatment('NC')) + C(period) + C(trajectory)",
+                      runs, groups=runs["subject"]).fit(reml=True)
+    coef = fit.fe_params["C(condition, Treatment('NC'))[T.LISC]"]
+    m = re.search(r"condition LISC</td><td[^>]*>(-?[0-9.e-]+)</td>", html)
+    assert m and float(m.group(1)) == pytest.approx(coef, abs=6e-5)
+    # per-run data quality: one row per trial attempt, lateness p99 in ms
+    assert html.count(">Controller ") >= 36 and "lateness p99 (ms)" in html
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path="/usr/bin/chromium",
+                              args=["--no-sandbox", "--disable-gpu"])
+        page = b.new_page(viewport={"width": 1100, "height": 900})
+        page.goto(out.as_uri())
+        banner = page.locator("#synthetic")
+        assert banner.inner_text() == "synthetic subjects (lisc pilot): not evidence about people"
+        # fixed at the top: on screen while scrolling and on every printed page
+        assert page.evaluate("getComputedStyle(document.getElementById('synthetic')).position") == "fixed"
+        page.evaluate("window.scrollTo(0, document.body.scrollHeight / 2)")
+        box = banner.bounding_box()
+        assert box["y"] == 0 and box["height"] > 20
+        b.close()
+
+
 def test_partial_data_is_analysed_on_complete_subjects(pilot_db):
     d, db = pilot_db
     store = st.open_store(str(db))

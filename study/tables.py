@@ -1,0 +1,67 @@
+"""The study's runs as one table (pandas): what the export writes as runs.csv and what the
+report's data quality and mixed model read."""
+from __future__ import annotations
+
+import datetime
+import json
+
+import numpy as np
+
+from . import store as st
+
+__all__ = ["runs_frame", "counted_runs", "iso_utc", "RUN_COLUMNS"]
+
+RUN_COLUMNS = ("run_id", "subject", "kind", "condition", "label", "period", "position",
+               "trajectory", "step", "attempt", "status", "counted", "reason", "n_samples",
+               "stale_fraction", "rmse", "started_at", "ended_at", *st.RUN_QUALITY)
+
+
+def iso_utc(t):
+    """A Unix time as ISO 8601 in UTC (milliseconds), None for none."""
+    if t is None or (isinstance(t, float) and not np.isfinite(t)):
+        return None
+    return datetime.datetime.fromtimestamp(float(t), tz=datetime.timezone.utc).isoformat(
+        timespec="milliseconds")
+
+
+def counted_runs(runs) -> set:
+    """Ids of the attempts the analysis uses: the latest complete trial attempt of each
+    subject, condition and trajectory."""
+    latest = {}
+    for r in runs:
+        if r["kind"] != "trial" or r["status"] != "complete":
+            continue
+        key = (r["subject_id"], r["condition"], r["trajectory"])
+        if key not in latest or r["attempt"] > latest[key]["attempt"]:
+            latest[key] = r
+    return {r["id"] for r in latest.values()}
+
+
+def runs_frame(*, store: st.Store, study_id: int):
+    """One row per run attempt (columns :data:`RUN_COLUMNS`). Familiarisation shows the
+    controller it ran (NC, free practice), the label "Practice" and period 0; ``period`` is
+    the condition's position in the subject's order, ``position`` the run's within it."""
+    import pandas as pd
+    subjects = {s["id"]: s for s in st.list_subjects(store=store, study_id=study_id)}
+    runs = st.list_runs(store=store, study_id=study_id)
+    counted = counted_runs(runs)
+    rows = []
+    for r in runs:
+        s = subjects[r["subject_id"]]
+        order = json.loads(s["order_json"])
+        labels = json.loads(s["labels_json"])
+        trajs = json.loads(s["trajectories_json"])
+        fam = r["kind"] == "familiarisation"
+        cond = r["condition"] or "NC"
+        n = r["n_samples"] or 0
+        rows.append({
+            "run_id": r["id"], "subject": r["subject_code"], "kind": r["kind"],
+            "condition": cond, "label": "Practice" if fam else labels.get(cond),
+            "period": 0 if fam else order.index(cond) + 1,
+            "position": 1 if fam else trajs.get(cond, []).index(r["trajectory"]) + 1,
+            "trajectory": r["trajectory"], "step": r["step"], "attempt": r["attempt"],
+            "status": r["status"], "counted": r["id"] in counted, "reason": r["reason"],
+            "n_samples": n, "stale_fraction": (r["stale_samples"] or 0) / n if n else None,
+            "rmse": r["rmse"], "started_at": iso_utc(r["started_at"]),
+            "ended_at": iso_utc(r["ended_at"]), **{k: r[k] for k in st.RUN_QUALITY}})
+    return pd.DataFrame(rows, columns=list(RUN_COLUMNS))
