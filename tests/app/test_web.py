@@ -209,7 +209,8 @@ def test_report_downloads_from_dashboard(session, server):
         dash.click("#dl-export")
     import zipfile
     names = zipfile.ZipFile(dl2.value.path()).namelist()
-    assert {"runs.csv", "samples.csv", "questionnaires.csv", "subjects.csv", "results.csv"} <= set(names)
+    assert {"runs.csv", "samples.csv", "questionnaires.csv", "subjects.csv", "results.csv",
+            "events.csv", "codebook.csv", "design.json", "manifest.sha256", "README.md"} <= set(names)
 
 
 def _get(url, token=None, method="GET", body=None):
