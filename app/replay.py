@@ -5,8 +5,8 @@ import json
 import threading
 
 from controllers.plant import poses
-from controllers.references import TrackConfig, make_track
 from study import store as st
+from study.protocol import course
 
 from .scene import SceneView
 
@@ -22,10 +22,7 @@ class Replays:
         samples = st.get_samples(store=state.store, run_id=run["id"])
         subject = st.get_subject(store=state.store, subject_id=run["subject_id"])
         study = state.study(subject["study_id"])
-        duration = study.config.familiarisation_s if run["kind"] == "familiarisation" \
-            else study.config.run_s
-        track = make_track(TrackConfig(kind=run["trajectory"], duration=duration,
-                                       v=study.params.v))
+        track = course(run["kind"], run["trajectory"], study.config, study.params.v)
         entry = {"samples": samples, "track": track, "client": None, "scene": None}
 
         def connected(client):

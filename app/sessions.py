@@ -33,10 +33,9 @@ import orjson
 from controllers.human_input import HeldInput
 from controllers.loop import ClosedLoop
 from controllers.plant import Plant
-from controllers.references import TrackConfig, make_track
 from controllers.runtime import make_controller
 from study import store as st
-from study.protocol import steps
+from study.protocol import course, steps
 
 from .scheduler import FixedRateScheduler, GcWatch, TickInfo, TickStats
 
@@ -91,10 +90,7 @@ class LiveRun:
         self.step = step
         self.study = study
         cfg = study.config
-        fam = step.kind == "familiarisation"
-        duration = cfg.familiarisation_s if fam else cfg.run_s
-        self.track = make_track(TrackConfig(kind=step.trajectory or "step", duration=duration,
-                                            v=study.params.v))
+        self.track = course(step.kind, step.trajectory, cfg, study.params.v)
         # Familiarisation is driven with the plain vehicle controller (free practice).
         self.loop = ClosedLoop(self.track, make_controller(step.condition or "NC",
                                                            study.controllers),

@@ -19,11 +19,14 @@ import math
 
 import numpy as np
 
-__all__ = ["TrackConfig", "Track", "make_track", "TRAJECTORY_TYPES", "DEFAULT_SEEDS"]
+__all__ = ["TrackConfig", "Track", "make_track", "TRAJECTORY_TYPES", "DEFAULT_SEEDS",
+           "FAMILIARISATION_SEED"]
 
 TRAJECTORY_TYPES = ("step", "v")
 #: One fixed course per type.
 DEFAULT_SEEDS = {"step": 101, "v": 202}
+#: The familiarisation's own step course (not the trial step course's first part).
+FAMILIARISATION_SEED = 303
 
 
 @dataclasses.dataclass(frozen=True)

@@ -43,7 +43,8 @@ async function refresh() {
   for (const s of subs) {
     const tr = document.createElement("tr");
     const what = [s.condition, s.trajectory].filter((x) => x != null && x !== "");
-    const prog = `${s.step_index + 1}/${s.n_steps} ${s.step}` + (what.length ? ` (${what.join(", ")})` : "") +
+    const prog = (s.withdrawn ? `withdrawn (${s.withdrawn_reason}) at ` : "") +
+      `${s.step_index + 1}/${s.n_steps} ${s.step}` + (what.length ? ` (${what.join(", ")})` : "") +
       (s.live ? ` — ${s.live.phase} ${s.live.t.toFixed(1)}/${s.live.duration.toFixed(0)} s` +
        (s.live.paused_for.length ? ` [paused: ${s.live.paused_for.join(", ")}]` : "") : "") +
       (s.connected ? " ●" : "");
@@ -53,7 +54,8 @@ async function refresh() {
     open.href = s.link; open.target = "_blank";
     links.append(copy, " ", open);
     for (const [cls, text, can] of [["w", "watch", true], ["p", "pause", s.can.pause],
-        ["r", "resume", s.can.resume], ["a", "abort", s.can.abort], ["rs", "restart", s.can.restart]]) {
+        ["r", "resume", s.can.resume], ["a", "abort", s.can.abort], ["rs", "restart", s.can.restart],
+        ["wd", "withdraw", s.can.withdraw]]) {
       const b = button(text, cls);
       b.disabled = !can;   // only what can act now
       controls.append(b, " ");
@@ -73,6 +75,7 @@ async function refresh() {
     tr.querySelector(".r").onclick = act("resume", false);
     tr.querySelector(".a").onclick = act("abort", true);
     tr.querySelector(".rs").onclick = act("restart", true);
+    tr.querySelector(".wd").onclick = act("withdraw", true);
     tb.appendChild(tr);
   }
   const runs = await j(`/api/x/studies/${studyId}/runs`);

@@ -51,12 +51,16 @@ def collect(*, store: st.Store, study_id: int) -> dict:
             if q["subject_id"] == s["id"]:
                 answers[q["condition"]] = json.loads(q["answers_json"])
         missing_q = [c for c in cfg.conditions if c not in answers]
+        if s.get("withdrawn_at") is not None:   # a drop-out: their data enter no test
+            missing = [f"withdrawn ({s['withdrawn_reason']})"]
+            missing_q = []
         by_subject[s["code"]] = {
             "idx": s["idx"], "sequence_index": s["sequence_index"],
             "order": json.loads(s["order_json"]), "labels": json.loads(s["labels_json"]),
             "trajectories": json.loads(s["trajectories_json"]), "rmse": rmse,
             "answers": answers, "rmse_complete": not missing,
-            "questionnaire_complete": not missing_q,
+            "questionnaire_complete": not missing_q and s.get("withdrawn_at") is None,
+            "withdrawn": s.get("withdrawn_at") is not None,
             "missing": missing + [f"{c} questionnaire" for c in missing_q],
             "at_step": sp[s["step"]].kind, "runs": {f"{k[0]}/{k[1]}": v["rmse"]
                                                     for k, v in latest.items()},
@@ -246,16 +250,30 @@ def analyze(*, store: st.Store, study_id: int | None = None) -> Analysis:
         study={"id": study_id, "name": cfg.name, "seed": cfg.seed,
                "controllers": study.controllers.source, "v": study.params.v},
         n=n, n_enrolled=len(subs), excluded=excluded,
-        counterbalancing={
-            "sequences": 6, "balanced": n % 6 == 0,
-            "note": ("balanced: every Williams sequence used equally often" if n % 6 == 0 else
-                     f"N = {n} is not a multiple of 6: the Williams sequences are used "
-                     "unequally, so carry-over is not fully balanced")},
+        counterbalancing=_counterbalancing(cfg, [subs[c] for c in rmse_ok]),
         config=cfg, rmse=rmse, questionnaire=q, families=fam_results,
         data_quality=data_quality(store=store, study_id=study_id,
                                   max_stale_fraction=cfg.max_stale_fraction),
         tests_note=None if n >= 3 else (
             f"n = {n} complete subject(s): the tests need at least 3; descriptives only"))
+
+
+def _counterbalancing(cfg, analysed) -> dict:
+    """Positions, carry-over and course orders of the analysed subjects, counted."""
+    from .allocation import balance
+    b = balance([s["order"] for s in analysed], cfg.conditions,
+                [s["trajectories"] for s in analysed])
+    if b["balanced"]:
+        note = (f"balanced: in the {b['n']} analysed subjects every condition is equally often "
+                "in each period, every ordered pair equally often as carry-over, and each "
+                "course order equally often within each condition")
+    else:
+        parts = [k for k, ok in (("positions", b["positions_balanced"]),
+                                 ("carry-over", b["carryover_balanced"]),
+                                 ("course orders", b.get("courses_balanced", True))) if not ok]
+        note = (f"not balanced in the {b['n']} analysed subjects ({', '.join(parts)}; counts "
+                "in the report): only whole blocks of 6 sequences balance")
+    return {"sequences": 6, **b, "note": note}
 
 
 def data_quality(*, store: st.Store, study_id: int, max_stale_fraction: float) -> dict:

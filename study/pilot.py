@@ -15,12 +15,13 @@ from controllers.plant import Plant
 from controllers.references import TRAJECTORY_TYPES, TrackConfig, make_track
 from controllers.runtime import CONDITIONS, make_controller
 
-from .blinding import assign_labels
+from .allocation import allocate
+from .config import StudyConfig
+from .protocol import course
 from .store import list_subjects, log_event
-from .latin_square import williams_design
 from .virtual_subject import SubjectTraits, VirtualSubject, draw_cohort
 
-__all__ = ["PilotRun", "PilotResult", "run_pilot", "simulate_run", "subject_plan",
+__all__ = ["PilotRun", "PilotResult", "run_pilot", "simulate_run",
            "run_pilot_db", "synthetic_answers"]
 
 
@@ -57,15 +58,6 @@ class PilotResult:
                 for c, v in per.items()}
 
 
-def subject_plan(i: int, rng: np.random.Generator) -> dict:
-    """Subject i's order (Williams sequence i mod 6), labels and trajectory orders."""
-    seq = williams_design(len(CONDITIONS))[i % 6]
-    order = [CONDITIONS[j] for j in seq]
-    labels = assign_labels(CONDITIONS, rng)
-    traj = {c: list(rng.permutation(TRAJECTORY_TYPES)) for c in CONDITIONS}
-    return {"order": order, "labels": labels, "trajectories": traj}
-
-
 def simulate_run(condition: str, trajectory: str, cs: ControllerSet, params: VMParams,
                  traits: SubjectTraits, *, duration: float = 100.0, dt: float = 0.04,
                  input_map: InputMap = InputMap(), track=None) -> ClosedLoop:
@@ -92,13 +84,15 @@ def run_pilot(n_subjects: int, cs: ControllerSet, params: VMParams, *, seed: int
               for k in TRAJECTORY_TYPES}
     runs = []
     total = n_subjects * len(CONDITIONS) * len(TRAJECTORY_TYPES)
+    # The allocation of `lisc serve` (one path): slot i, enrolment index i, the pilot seed.
+    cfg = StudyConfig(seed=seed, run_s=duration)
     for i, traits in enumerate(cohort):
-        plan = subject_plan(i, rng)
+        _, order, labels, courses = allocate(cfg, i, i)
         pos = 0
-        for c in plan["order"]:
-            for traj in plan["trajectories"][c]:
+        for c in order:
+            for traj in courses[c]:
                 loop = simulate_run(c, traj, cs, params, traits, track=tracks[traj])
-                runs.append(PilotRun(i, pos, c, plan["labels"][c], traj, loop.rmse(),
+                runs.append(PilotRun(i, pos, c, labels[c], traj, loop.rmse(),
                                      loop.samples))
                 pos += 1
                 if progress:
@@ -136,9 +130,8 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
     cfg, cs, params, proto = study.config, study.controllers, study.params, study.protocol
     rng = np.random.default_rng(seed)
     cohort = draw_cohort(n_subjects, rng)
-    tracks = {k: make_track(TrackConfig(kind=k, duration=cfg.run_s, v=params.v))
-              for k in cfg.trajectories}
-    fam = make_track(TrackConfig(kind="step", duration=cfg.familiarisation_s, v=params.v))
+    tracks = {k: course("run", k, cfg, params.v) for k in cfg.trajectories}
+    fam = course("familiarisation", None, cfg, params.v)
     existing = len(list_subjects(store=store, study_id=study.id))
     total = n_subjects * (1 + len(cfg.conditions) * len(cfg.trajectories))
     done, codes = 0, []

@@ -211,9 +211,11 @@ def prereg_markdown(cfg: StudyConfig, p: Plan) -> str:
         "excluded subject with the reason.",
         "",
         "## Randomisation",
-        f"The i-th enrolled subject gets Williams sequence i mod 6; the track order within "
-        f"each condition and the neutral labels are drawn per subject from seed {cfg.seed} "
-        "and recorded at enrolment, before the subject's first run.",
+        f"Subjects fill slots in enrolment order; the 6 Williams sequences are allocated in "
+        f"randomised permuted blocks of 6 slots (seed {cfg.seed}), a withdrawn subject's "
+        "slot goes to the next enrolled subject, the course order within each condition is "
+        "counterbalanced within each block, and the neutral labels are drawn per subject; "
+        "all of it is recorded at enrolment, before the subject's first run.",
         "",
     ]
     return "\n".join(lines)

@@ -14,14 +14,10 @@ import dataclasses
 import json
 import math
 
-import numpy as np
-
 from . import store as st
-from .blinding import assign_labels
 from .config import StudyConfig
-from .latin_square import williams_design
 
-__all__ = ["Step", "steps", "plan_for_subject", "Protocol", "ProtocolError"]
+__all__ = ["Step", "steps", "plan_for_subject", "course", "Protocol", "ProtocolError"]
 
 
 class ProtocolError(ValueError):
@@ -36,20 +32,21 @@ class Step:
     index: int = 0                # the run's number among the trial runs (1..6), 0 otherwise
 
 
-def plan_for_subject(config: StudyConfig, idx: int):
-    """``(sequence_index, order, labels, trajectories)`` of the idx-th subject, from the seed.
+def plan_for_subject(config: StudyConfig, idx: int, slot: int | None = None):
+    """``(sequence_index, order, labels, trajectories)`` of the subject enrolled idx-th in
+    ``slot`` (default: idx), by :func:`study.allocation.allocate` (permuted blocks)."""
+    from .allocation import allocate
+    return allocate(config, idx if slot is None else slot, idx)
 
-    The Williams sequence is ``idx mod 6``; labels and the trajectory order inside each
-    condition are drawn from ``default_rng([seed, idx])``, so they are reproducible.
-    """
-    seqs = williams_design(len(config.conditions))
-    seq = idx % len(seqs)
-    order = [config.conditions[j] for j in seqs[seq]]
-    rng = np.random.default_rng([config.seed, idx])
-    labels = assign_labels(config.conditions, rng)
-    trajs = {c: [str(t) for t in rng.permutation(list(config.trajectories))]
-             for c in config.conditions}
-    return seq, order, labels, trajs
+
+def course(kind: str, trajectory: str | None, config: StudyConfig, v: float):
+    """The track a run drives: a trial run's course of its type, or the familiarisation's own
+    course (another seed: practice must not rehearse the trial step course)."""
+    from controllers.references import FAMILIARISATION_SEED, TrackConfig, make_track
+    if kind == "familiarisation":
+        return make_track(TrackConfig(kind="step", duration=config.familiarisation_s, v=v,
+                                      seed=FAMILIARISATION_SEED))
+    return make_track(TrackConfig(kind=trajectory, duration=config.run_s, v=v))
 
 
 def steps(subject: dict) -> list:
@@ -82,7 +79,13 @@ class Protocol:
         return steps(s)[s["step"]]
 
     # -- transitions ------------------------------------------------------------------
+    @staticmethod
+    def _active(subject: dict) -> None:
+        if subject.get("withdrawn_at") is not None:
+            raise ProtocolError("this subject has withdrawn from the study")
+
     def _advance(self, subject: dict, expect_kind: str, event: str, detail=None) -> Step:
+        self._active(subject)
         sp = steps(subject)
         cur = sp[subject["step"]]
         if cur.kind != expect_kind:
@@ -100,6 +103,7 @@ class Protocol:
     def start_run(self, subject_id: int) -> tuple:
         """Open a new attempt of the current run (or familiarisation); ``(run, step)``."""
         s = self.subject(subject_id)
+        self._active(s)
         cur = steps(s)[s["step"]]
         if cur.kind not in ("run", "familiarisation"):
             raise ProtocolError(f"no run to start: the subject is at '{cur.kind}'")
@@ -181,6 +185,7 @@ class Protocol:
         if not isinstance(notes, str) or len(notes) > 5000:
             raise ProtocolError("notes: expected text of at most 5000 characters")
         s = self.subject(subject_id)
+        self._active(s)
         sp = steps(s)
         cur = sp[s["step"]]
         if cur.kind != "questionnaire":
@@ -202,5 +207,6 @@ class Protocol:
         if not isinstance(notes, str) or len(notes) > 5000:
             raise ProtocolError("notes: expected text of at most 5000 characters")
         s = self.subject(subject_id)
+        self._active(s)
         st.set_final_notes(store=self.store, subject_id=subject_id, notes=notes)
         return self._advance(s, "final", "finished")

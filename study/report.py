@@ -237,10 +237,10 @@ def _methods(res, study, cfg, runs) -> str:
     return (
         f"Within-subject design with three conditions (NC, FISC, LISC). Each subject saw "
         f"them under neutral labels drawn per subject (Controller A, B, C; the mapping is in "
-        f"the subject table), in the order of a Williams design of 6 sequences (subject i: "
-        f"sequence i mod 6). After {cfg.familiarisation_s:g} s of free practice, each "
+        f"the subject table), in the order of a Williams design of 6 sequences, allocated in randomised "
+        f"permuted blocks of 6. After {cfg.familiarisation_s:g} s of free practice, each "
         f"condition had one run of {cfg.run_s:g} s on each trajectory "
-        f"({', '.join(cfg.trajectories)}; their order drawn per subject), then the "
+        f"({', '.join(cfg.trajectories)}; their order counterbalanced within each block), then the "
         f"questionnaire ({', '.join(i.id for i in cfg.items)}, 0–10). The controllers: "
         f"{study.controllers.source} set at v = {study.params.v} m/s, 25 Hz. n = {res.n} "
         f"complete subjects of {res.n_enrolled} enrolled; {len(trials)} trial attempts, of "
@@ -335,10 +335,16 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
         "protocol": (f"Within-subject; familiarisation {cfg.familiarisation_s:g} s, then per "
                      f"condition one run per trajectory type ({', '.join(cfg.trajectories)}, "
                      f"{cfg.run_s:g} s each) and the questionnaire. Condition order: Williams "
-                     "design (6 sequences), subject i gets sequence i mod 6. "
+                     "design (6 sequences) allocated in randomised permuted blocks of 6 slots "
+                     "(a withdrawn subject's slot goes to the next enrolled); course orders "
+                     "counterbalanced within each block. "
                      f"{res.counterbalancing['note']}. Subjects saw only neutral labels; "
                      "the mapping below is the experimenter's."),
         "subject_rows": subject_rows,
+        "carry_rows": [[k, v] for k, v in res.counterbalancing["carryover"].items()],
+        "position_rows": [[c, *v] for c, v in res.counterbalancing["positions"].items()],
+        "course_rows": [[c, o, n] for c, v in res.counterbalancing.get("course_orders", {}).items()
+                        for o, n in v.items()],
         "excluded": ", ".join(f"{e['subject']} ({', '.join(e['missing'])})"
                               for e in res.excluded),
         "hypotheses": ("H1: LISC better than NC, one-tailed paired t-tests. H2: FISC and "

@@ -53,5 +53,5 @@ def enrol(*, store: st.Store, study: LoadedStudy, code: str, age: int | None = N
     if gender is not None and (not isinstance(gender, str) or len(gender) > 32):
         raise ValueError("gender: expected text of at most 32 characters")
     return st.add_subject(store=store, study_id=study.id, code=code.strip(),
-                          plan_for=lambda idx: plan_for_subject(study.config, idx),
+                          plan_for=lambda idx, slot: plan_for_subject(study.config, idx, slot),
                           age=age, gender=gender)

@@ -20,7 +20,7 @@ from controllers.loop import COLUMNS
 
 __all__ = ["Store", "open_store", "StoreError", "SCHEMA_VERSION", "SAMPLE_COLUMNS",
            "create_study", "get_study", "list_studies", "add_subject", "get_subject",
-           "get_subject_by_token", "list_subjects", "set_subject_step", "create_run",
+           "get_subject_by_token", "list_subjects", "withdraw_subject", "set_subject_step", "create_run",
            "finish_run", "get_run", "list_runs", "interrupt_running_runs", "save_questionnaire",
            "list_questionnaires", "log_event", "list_events", "insert_samples", "get_samples",
            "set_final_notes", "DEFAULT_DB", "complete_run", "RUN_QUALITY", "DatabaseInUse", "lock_database",
@@ -28,7 +28,7 @@ __all__ = ["Store", "open_store", "StoreError", "SCHEMA_VERSION", "SAMPLE_COLUMN
 
 DEFAULT_DB = "data/lisc.db"
 SAMPLE_COLUMNS = tuple(c for c in COLUMNS)
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 #: What each finished run records about its own quality (schema v2).
 RUN_QUALITY = ("stale_samples", "paused_s", "missed_ticks", "dropped_inputs")
@@ -154,6 +154,14 @@ MIGRATIONS = {
     # runs recorded before v3 have NULL there (unknown, read as NaN).
     3: """
     ALTER TABLE samples ADD COLUMN "view" REAL
+    """,
+    # v4: allocation by slots in permuted blocks (a withdrawn subject's slot is reused by
+    # the next enrolment); subjects enrolled before v4 keep slot = idx.
+    4: """
+    ALTER TABLE subjects ADD COLUMN slot INTEGER;
+    ALTER TABLE subjects ADD COLUMN withdrawn_at REAL;
+    ALTER TABLE subjects ADD COLUMN withdrawn_reason TEXT;
+    UPDATE subjects SET slot = idx
     """,
 }
 
@@ -361,11 +369,14 @@ def list_studies(*, store: Store) -> list:
 
 def add_subject(*, store: Store, study_id: int, code: str, plan_for, age: int | None = None,
                 gender: str | None = None) -> dict:
-    """Enrol a subject; ``plan_for(idx)`` gives ``(sequence_index, order, labels, trajectories)``.
+    """Enrol a subject; ``plan_for(idx, slot)`` gives ``(sequence_index, order, labels,
+    trajectories)``.
 
-    The enrolment index and the plan are decided inside the same transaction, so two
-    concurrent enrolments cannot get the same index.
+    The enrolment index, the slot (the lowest one no active subject holds: a withdrawn
+    subject's is reused) and the plan are decided inside the same transaction, so two
+    concurrent enrolments cannot get the same index or slot.
     """
+    from .allocation import next_slot
     with store.tx() as c:
         if c.execute("SELECT 1 FROM studies WHERE id = ?", (study_id,)).fetchone() is None:
             raise StoreError(f"no study {study_id}")
@@ -374,17 +385,40 @@ def add_subject(*, store: Store, study_id: int, code: str, plan_for, age: int | 
             raise StoreError(f"subject {code!r} already exists in this study")
         idx = c.execute("SELECT COUNT(*) FROM subjects WHERE study_id = ?",
                         (study_id,)).fetchone()[0]
-        seq, order, labels, trajs = plan_for(idx)
+        slot = next_slot(r[0] for r in c.execute(
+            "SELECT slot FROM subjects WHERE study_id = ? AND withdrawn_at IS NULL",
+            (study_id,)))
+        seq, order, labels, trajs = plan_for(idx, slot)
         token = secrets.token_urlsafe(24)
         cur = c.execute(
-            "INSERT INTO subjects (study_id, code, idx, sequence_index, order_json, labels_json,"
-            " trajectories_json, token, age, gender, created_at) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
-            (study_id, code, idx, seq, json.dumps(order), json.dumps(labels), json.dumps(trajs),
-             token, age, gender, time.time()))
+            "INSERT INTO subjects (study_id, code, idx, slot, sequence_index, order_json, "
+            "labels_json, trajectories_json, token, age, gender, created_at) "
+            "VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
+            (study_id, code, idx, slot, seq, json.dumps(order), json.dumps(labels),
+             json.dumps(trajs), token, age, gender, time.time()))
         sid = cur.lastrowid
         _event(c, "subject_added", study_id=study_id, subject_id=sid,
-               detail={"code": code, "idx": idx})
+               detail={"code": code, "idx": idx, "slot": slot, "sequence": seq,
+                       "order": order})
         return dict(c.execute("SELECT * FROM subjects WHERE id = ?", (sid,)).fetchone())
+
+
+def withdraw_subject(*, store: Store, subject_id: int, reason: str) -> dict:
+    """The subject drops out: their data stay but enter no analysis, they start no run, and
+    their slot (their sequence) goes to the next subject enrolled."""
+    if not isinstance(reason, str) or not reason.strip():
+        raise StoreError("withdraw: a reason is required")
+    with store.tx() as c:
+        r = c.execute("SELECT * FROM subjects WHERE id = ?", (subject_id,)).fetchone()
+        if r is None:
+            raise StoreError(f"no subject {subject_id}")
+        if r["withdrawn_at"] is not None:
+            raise StoreError(f"subject {r['code']!r} is already withdrawn")
+        c.execute("UPDATE subjects SET withdrawn_at = ?, withdrawn_reason = ? WHERE id = ?",
+                  (time.time(), reason.strip(), subject_id))
+        _event(c, "subject_withdrawn", study_id=r["study_id"], subject_id=subject_id,
+               detail={"reason": reason.strip(), "slot": r["slot"]})
+        return dict(c.execute("SELECT * FROM subjects WHERE id = ?", (subject_id,)).fetchone())
 
 
 def get_subject(*, store: Store, subject_id: int) -> dict:

@@ -110,6 +110,10 @@ def _subject_row(request, s, study, sessions):
            "abort": live is not None,
            "restart": live is not None or cur.kind in ("run", "familiarisation")
            or (prev is not None and prev.kind in ("run", "familiarisation"))}
+    withdrawn = s.get("withdrawn_at") is not None
+    if withdrawn:
+        can = {k: False for k in can}
+    can["withdraw"] = not withdrawn
     return {"id": s["id"], "code": s["code"], "idx": s["idx"], "age": s["age"],
             "gender": s["gender"], "link": f"/s/{s['token']}",
             "order": json.loads(s["order_json"]), "labels": json.loads(s["labels_json"]),
@@ -120,7 +124,9 @@ def _subject_row(request, s, study, sessions):
                                                "duration": live.track.n_ticks * 0.04,
                                                "paused_for": paused_for,
                                                "run_id": live.run["id"]},
-            "can": can, "connected": s["id"] in sessions.channels}
+            "can": can, "connected": s["id"] in sessions.channels,
+            "slot": s.get("slot"), "withdrawn": withdrawn,
+            "withdrawn_reason": s.get("withdrawn_reason")}
 
 
 @router.get("/api/x/studies/{study_id}/subjects")
@@ -222,6 +228,23 @@ async def restart(subject_id: RowId, body: ReasonIn, request: Request, _: Experi
         raise HTTPException(409, str(exc)) from None
     state.sessions.push(subject_id, {"type": "step_changed"})
     return {"ok": True, "step": step.kind}
+
+
+@router.post("/api/x/subjects/{subject_id}/withdraw")
+async def withdraw(subject_id: RowId, body: ReasonIn, request: Request, _: ExperimenterDep,
+                   store: StoreDep):
+    """The subject drops out: a live run is aborted, their data stay but enter no test, and
+    their slot (sequence) goes to the next subject enrolled."""
+    state = get_state(request)
+    await asyncio.to_thread(_subject_or_404, store, subject_id)
+    await state.sessions.stop_run(subject_id, "aborted", f"withdrawn: {body.reason}")
+    try:
+        await asyncio.to_thread(st.withdraw_subject, store=store, subject_id=subject_id,
+                                reason=body.reason)
+    except st.StoreError as exc:
+        raise HTTPException(409, str(exc)) from None
+    state.sessions.push(subject_id, {"type": "step_changed"})
+    return {"ok": True}
 
 
 @router.get("/api/x/studies/{study_id}/analysis")

@@ -56,7 +56,8 @@ def subject_state(token: str, request: Request, store: StoreDep):
     labels = json.loads(s["labels_json"])
     state = get_state(request)
     live = state.sessions.runs.get(s["id"])
-    out = {"step": cur.kind, "run": cur.index, "n_runs": sum(1 for x in sp if x.kind == "run"),
+    out = {"step": "done" if s.get("withdrawn_at") is not None else cur.kind,
+           "run": cur.index, "n_runs": sum(1 for x in sp if x.kind == "run"),
            "label": labels.get(cur.condition) if cur.condition else None,
            "duration_s": (study.config.familiarisation_s if cur.kind == "familiarisation"
                           else study.config.run_s),

@@ -419,3 +419,31 @@ def test_viewer_page_is_cacheable(server):
     except urllib.error.HTTPError as exc:
         status = exc.code
     assert status == 304
+
+
+def test_dashboard_withdraw_gives_the_slot_to_the_next_subject(server, browser):
+    ctx, dash = _dashboard(browser, server)
+    dash.fill("#code", "X01")
+    dash.click("#add button[type=submit]")
+    wait_js(dash, "[...document.querySelectorAll('#subjects td')].some(td => td.textContent === 'X01')")
+    before = {s["code"]: s for s in api(server.url, "/api/x/studies/1/subjects")}
+    _row(dash, "X01").locator("button.wd").click()      # the dialog gets a reason
+    wait_js(dash, "[...document.querySelectorAll('#subjects tr')].some(tr => "
+                  "tr.textContent.includes('X01') && tr.textContent.includes('withdrawn'))")
+    row = _row(dash, "X01")
+    for cls in ("p", "r", "a", "rs", "wd"):
+        assert not row.locator(f"button.{cls}").is_enabled(), cls
+    dash.fill("#code", "X02")
+    dash.click("#add button[type=submit]")
+    wait_js(dash, "[...document.querySelectorAll('#subjects td')].some(td => td.textContent === 'X02')")
+    after = {s["code"]: s for s in api(server.url, "/api/x/studies/1/subjects")}
+    assert after["X02"]["slot"] == before["X01"]["slot"]
+    assert after["X02"]["order"] == before["X01"]["order"]
+    # the withdrawn subject's own page ends, and they cannot start a run
+    page = ctx.new_page()
+    page.goto(server.url + after["X01"]["link"])
+    page.wait_for_selector("#done.on")
+    code, _ = http(server.url + "/api/x/subjects/%d/withdraw" % after["X01"]["id"],
+                   method="POST", data=b'{"reason": "twice"}', token=TOKEN)
+    assert code == 409
+    ctx.close()

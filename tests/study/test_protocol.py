@@ -63,9 +63,8 @@ def test_reopening_does_not_migrate_twice(tmp_path):
 def test_plan_reproducible_from_the_seed():
     cfg = StudyConfig(seed=7)
     assert plan_for_subject(cfg, 3) == plan_for_subject(cfg, 3)
-    assert plan_for_subject(cfg, 0)[0] == 0 and plan_for_subject(cfg, 7)[0] == 1
     orders = {tuple(plan_for_subject(cfg, i)[1]) for i in range(6)}
-    assert len(orders) == 6
+    assert len(orders) == 6          # a block of 6 slots uses every sequence once
 
 
 def _walk_to_first_run(proto, sid):
