@@ -29,7 +29,7 @@ done = "All done: thank you from the config."
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     s = Server(tmp_path_factory.mktemp("pages"), study_text=STUDY,
-               extra_args=["--countdown", "3"])
+               extra_args=["--countdown", "5"])
     yield s
     s.stop()
 
@@ -52,6 +52,21 @@ def _view_shot(page, path):
     return pixels.load(path)
 
 
+def _scene_shot(page, path, locator="#viewer", tries=8):
+    """A screenshot of the view that shows the whole scene, retried for a few seconds:
+    software WebGL under load draws a frame late, and viser's adaptive resolution resizes
+    the canvas, which shows blank until the next frame. Fails with the last counts."""
+    for i in range(tries):
+        img = (_view_shot(page, path) if locator == "#viewer"
+               else _shot(page.locator(locator), path))
+        try:
+            return img, pixels.shows_the_scene(img)
+        except AssertionError:
+            if i == tries - 1:
+                raise
+            page.wait_for_timeout(700)
+
+
 def _shot(locator, path):
     locator.screenshot(path=str(path))
     return pixels.load(path)
@@ -70,22 +85,20 @@ def test_both_views_show_the_scene_and_every_switch_is_recorded(server, browser,
     page.click("#btn-start")
     # The countdown already shows where the run starts (it was empty before: issue 12).
     wait_js(page, "live && live.phase === 'countdown'", timeout=60000)
-    page.wait_for_timeout(1500)
-    assert page.evaluate("live.phase") == "countdown"
-    pixels.shows_the_scene(_view_shot(page, tmp_path / "countdown.png"))
+    page.wait_for_timeout(800)
+    _scene_shot(page, tmp_path / "countdown.png", tries=5)
+    assert page.evaluate("live.phase") == "countdown"   # still counting down
     wait_js(page, "live && live.phase === 'running' && live.t > 1", timeout=60000)
     # the page's own notice stands for viser's toast: shown exactly when the measured frame
     # rate is under 20 fps (it is measured every 2 s)
     page.wait_for_timeout(2100)
     fps, slow = page.evaluate("[fps, !document.getElementById('slow').classList.contains('hidden')]")
     assert fps is not None and slow == (fps < 20), (fps, slow)
-    top = _view_shot(page, tmp_path / "top.png")
-    pixels.shows_the_scene(top)
+    top, _ = _scene_shot(page, tmp_path / "top.png")
     page.click("#chase")
     wait_js(page, "live && live.view === 'chase'")
     page.wait_for_timeout(1500)
-    chase = _view_shot(page, tmp_path / "chase.png")
-    c = pixels.shows_the_scene(chase)
+    chase, c = _scene_shot(page, tmp_path / "chase.png")
     # a different picture, not the same one: from behind, the road runs up to the horizon
     assert np.abs(top - chase).mean() > 10, c
     # viser's own overlays are hidden in the frame itself
@@ -129,7 +142,7 @@ def test_a_small_window_fits_and_shows_the_scene(server, browser, tmp_path):
     assert w <= 480 and h <= 320, (w, h)
     box = page.locator("#viewer").bounding_box()
     assert box["height"] > 150 and box["width"] > 400
-    pixels.shows_the_scene(_view_shot(page, tmp_path / "small.png"))
+    _scene_shot(page, tmp_path / "small.png")
     ctx.close()
 
 
@@ -373,8 +386,7 @@ def test_replay_opens_seeks_and_plays(server, browser, tmp_path):
     wait_js(dash, "!document.getElementById('replay-play').disabled")
     assert dash.inner_text("#replay-err") == ""
     dash.wait_for_timeout(4000)    # the viewer loads and shows the run's first sample
-    start = _shot(dash.locator("#replay-view"), tmp_path / "r0.png")
-    pixels.shows_the_scene(start)
+    start, _ = _scene_shot(dash, tmp_path / "r0.png", "#replay-view")
     # seek: drag the slider to where the arm was furthest out
     n = int(dash.get_attribute("#replay-k", "max"))
     rec = api(server.url, f"/api/x/runs/{run['id']}/samples")
@@ -386,8 +398,7 @@ def test_replay_opens_seeks_and_plays(server, browser, tmp_path):
     dash.wait_for_timeout(2500)
     assert dash.inner_text("#replay-err") == ""
     assert dash.inner_text("#replay-t") == f"{k * 0.04:.2f} s"
-    later = _shot(dash.locator("#replay-view"), tmp_path / "r1.png")
-    pixels.shows_the_scene(later)
+    later, _ = _scene_shot(dash, tmp_path / "r1.png", "#replay-view")
     # the tip is drawn where the run had it: off its start by d_m (top view: 1 m ≈ 20 px)
     moved = np.hypot(*(pixels.centroid(later, "tip") - pixels.centroid(start, "tip")))
     assert moved > 8 * abs(d_m[k]), (moved, d_m[k])
