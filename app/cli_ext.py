@@ -132,7 +132,9 @@ def cmd_pilot(args) -> int:
         except OSError as exc:
             raise _cli_error(f"--out: cannot write {out}: {exc}") from None
     if args.json:
+        from study.virtual_subject import COHORT
         print(json.dumps({"n_subjects": res.n_subjects, "conditions": table,
+                          "cohort": {"seed": args.seed, "traits": COHORT.to_dict()},
                           "elapsed_s": res.elapsed_s}))
         return 0
     _print_rmse_table(table, f"RMSE of d_m per condition, mean (SD) over {res.n_subjects} "
@@ -188,7 +190,9 @@ def _pilot_db(args) -> int:
             raise _cli_error(f"--out: cannot write {args.out}: {exc}") from None
     store.close()
     if args.json:
+        from study.virtual_subject import COHORT
         print(json.dumps({"n_subjects": args.subjects, "conditions": table,
+                          "cohort": {"seed": args.seed, "traits": COHORT.to_dict()},
                           "elapsed_s": elapsed, "db": args.db, "study_id": sid}))
         return 0
     _print_rmse_table(table, f"study #{sid} in {args.db}: {args.subjects} virtual subjects "
@@ -236,10 +240,10 @@ def _print_analysis(res) -> None:
             print(f"  H1 LISC better than NC: t({h1.df}) = {h1.t:.3f}, p = {h1.p:.3g}, adjusted "
                   f"p = {h1.p_adjusted:.3g} vs α = {h1.family_alpha:g} ({h1.family}, "
                   f"{h1.correction}) → {h1.decision}; LISC − NC = {h1.mean_diff:.4g}, "
-                  f"{100 * h1.ci.level:g} % CI {side}{es}")
+                  f"{100 * h1.ci.level:.4g} % CI {side}{es}")
         if h2 is not None:
             print(f"  H2 FISC ≡ LISC within [{h2.low:g}, {h2.upp:g}]: p = ({h2.p_lower:.3g}, "
-                  f"{h2.p_upper:.3g}), {100 * h2.ci.level:g} % CI [{h2.ci.lo:.4f}, "
+                  f"{h2.p_upper:.3g}), {100 * h2.ci.level:.4g} % CI [{h2.ci.lo:.4f}, "
                   f"{h2.ci.hi:.4f}], α = {h2.alpha:g} → {h2.decision}")
 
 

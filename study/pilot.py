@@ -3,6 +3,7 @@ per condition, virtual subjects in every run (``lisc pilot``)."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from typing import Callable
 
@@ -19,10 +20,10 @@ from .allocation import allocate
 from .config import StudyConfig
 from .protocol import course
 from .store import list_subjects, log_event
-from .virtual_subject import SubjectTraits, VirtualSubject, draw_cohort
+from .virtual_subject import SubjectTraits, VirtualSubject, draw_cohort, draw_lq_cohort
 
 __all__ = ["PilotRun", "PilotResult", "run_pilot", "simulate_run",
-           "run_pilot_db", "synthetic_answers"]
+           "run_pilot_db", "QuestionnaireModel", "QUESTIONNAIRE", "run_effort"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,26 +61,32 @@ class PilotResult:
 
 def simulate_run(condition: str, trajectory: str, cs: ControllerSet, params: VMParams,
                  traits: SubjectTraits, *, duration: float = 100.0, dt: float = 0.04,
-                 input_map: InputMap = InputMap(), track=None) -> ClosedLoop:
-    """One headless run driven by a virtual subject; returns the finished loop."""
+                 input_map: InputMap = InputMap(), track=None,
+                 run_index: int | None = None) -> ClosedLoop:
+    """One headless run driven by a virtual subject; returns the finished loop.
+    ``run_index`` (the subject's how-many-th run) gives the run its own noise stream and
+    sets learning and fatigue."""
     track = track if track is not None else make_track(
         TrackConfig(kind=trajectory, duration=duration, v=params.v, dt=dt))
     loop = ClosedLoop(track, make_controller(condition, cs), Plant.make(params, dt), input_map)
-    vs = VirtualSubject(traits, condition, cs, params, input_map=input_map, dt=dt)
+    vs = VirtualSubject(traits, condition, cs, params, input_map=input_map, dt=dt,
+                        run_index=run_index)
     while not loop.done:
         loop.tick(vs.act(loop.x, loop.u_a))
     return loop
 
 
 def run_pilot(n_subjects: int, cs: ControllerSet, params: VMParams, *, seed: int = 0,
-              duration: float = 100.0, progress: Callable[[int, int], None] | None = None
-              ) -> PilotResult:
+              duration: float = 100.0, progress: Callable[[int, int], None] | None = None,
+              cohort: str = "calibrated") -> PilotResult:
     """Run ``n_subjects`` virtual subjects through the protocol's six runs each."""
     if n_subjects < 1:
         raise ValueError(f"subjects: expected ≥ 1, got {n_subjects}")
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
-    cohort = draw_cohort(n_subjects, rng)
+    if cohort not in ("calibrated", "lq"):
+        raise ValueError(f"cohort: expected 'calibrated' or 'lq', got {cohort!r}")
+    cohort = (draw_cohort if cohort == "calibrated" else draw_lq_cohort)(n_subjects, rng)
     tracks = {k: make_track(TrackConfig(kind=k, duration=duration, v=params.v))
               for k in TRAJECTORY_TYPES}
     runs = []
@@ -91,7 +98,8 @@ def run_pilot(n_subjects: int, cs: ControllerSet, params: VMParams, *, seed: int
         pos = 0
         for c in order:
             for traj in courses[c]:
-                loop = simulate_run(c, traj, cs, params, traits, track=tracks[traj])
+                loop = simulate_run(c, traj, cs, params, traits, track=tracks[traj],
+                                    run_index=pos + 1)
                 runs.append(PilotRun(i, pos, c, labels[c], traj, loop.rmse(),
                                      loop.samples))
                 pos += 1
@@ -100,17 +108,55 @@ def run_pilot(n_subjects: int, cs: ControllerSet, params: VMParams, *, seed: int
     return PilotResult(n_subjects=n_subjects, runs=runs, elapsed_s=time.perf_counter() - t0)
 
 
-def synthetic_answers(rmse_by_condition: dict, items, rng: np.random.Generator) -> dict:
-    """A virtual subject's questionnaire: a documented toy model, not a claim about people.
+@dataclasses.dataclass(frozen=True)
+class QuestionnaireModel:
+    """A virtual subject's answers, item by item (docs/virtual-subjects.md).
 
-    Each answer is ``round(9.5 − 30·RMSE + N(0, 1))`` clipped to the item's range, with
-    RMSE the subject's mean over that condition's two runs: better tracking, better ratings.
+    Each answer is ``round(m + sd·(w_b·b + w_p·z_perf + w_s·z_support + w_e·ε))`` clipped to
+    the scale, with b the subject's own leniency (one draw per subject, for every item),
+    z_perf = (0.502 − RMSE)/0.264 their performance in the condition, z_support =
+    (E_NC − E)/sd_E how much less they had to steer than a subject with NC typically does
+    (E: the mean absolute arm rates), ε a fresh draw per answer. Under NC the z terms are
+    about standard normal, so with w_b² + w_p² + w_s² + w_e² = 1 the NC answers have the
+    paper's NC mean m and SD sd (calibrated there; FISC and LISC follow). Q1 (own
+    performance) leans on performance, Q2/Q3 (the support) on the support's help.
     """
-    out = {}
-    for c, r in rmse_by_condition.items():
-        out[c] = {it.id: int(np.clip(round(9.5 - 30.0 * r + rng.normal(0, 1.0)), it.min, it.max))
-                  for it in items}
-    return out
+
+    items: tuple = (("Q1", 4.94, 2.21, 0.40, 0.75, 0.25),
+                    ("Q2", 4.00, 2.10, 0.45, 0.35, 0.70),
+                    ("Q3", 3.50, 2.28, 0.40, 0.45, 0.70))
+    rmse_ref: tuple = (0.502, 0.264)        # the paper's NC RMSE mean, SD (m)
+    effort_ref: tuple = (0.0, 1.0)          # NC effort mean, SD (fitted, set below)
+
+    def weights(self, item_id: str):
+        for it in self.items:
+            if it[0] == item_id:
+                m, sd, wb, wp, ws = it[1:]
+                we = math.sqrt(max(0.0, 1 - wb * wb - wp * wp - ws * ws))
+                return m, sd, wb, wp, ws, we
+        return 5.0, 2.0, 0.4, 0.5, 0.5, math.sqrt(1 - 0.66)
+
+    def answers(self, items, *, rmse: float, effort: float, leniency: float,
+                rng: np.random.Generator) -> dict:
+        z_perf = (self.rmse_ref[0] - rmse) / self.rmse_ref[1]
+        z_sup = (self.effort_ref[0] - effort) / self.effort_ref[1]
+        out = {}
+        for it in items:
+            m, sd, wb, wp, ws, we = self.weights(it.id)
+            v = m + sd * (wb * leniency + wp * z_perf + ws * z_sup + we * rng.normal())
+            out[it.id] = int(np.clip(round(v), it.min, it.max))
+        return out
+
+
+def run_effort(samples) -> float:
+    """The human's steering effort in a run: mean |ȧ| + mean |α̇| (m/s, rad/s)."""
+    from controllers.loop import COLUMNS
+    a, b = COLUMNS.index("uh_a"), COLUMNS.index("uh_alpha")
+    return float(np.mean(np.abs(samples[:, a])) + np.mean(np.abs(samples[:, b])))
+
+
+#: fitted by bench/calibrate_cohort.py on NC runs of the calibrated cohort
+QUESTIONNAIRE = QuestionnaireModel(effort_ref=(0.0669, 0.0401))
 
 
 def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
@@ -140,7 +186,11 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
         sid = subj["id"]
         # marks the data as synthetic: the report and the export say so
         log_event(store=store, kind="virtual_subject", study_id=study.id, subject_id=sid,
-                  detail={"source": "lisc pilot", "seed": seed, "index": i})
+                  detail={"source": "lisc pilot", "seed": seed, "index": i,
+                          **{f"trait_{k}": v for k, v in dataclasses.asdict(traits).items()}})
+        leniency = float(rng.normal())
+        n_run = 0
+        effort = {}
         codes.append(subj["code"])
         proto.consent(sid)
         proto.instructions_done(sid)
@@ -151,17 +201,21 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
                 run, step = proto.start_run(sid)
                 cond = step.condition or "NC"
                 track = fam if step.kind == "familiarisation" else tracks[step.trajectory]
-                loop = simulate_run(cond, step.trajectory, cs, params, traits, track=track)
+                loop = simulate_run(cond, step.trajectory, cs, params, traits, track=track,
+                                    run_index=n_run)
+                n_run += 1
                 writer.submit(run["id"], loop.samples)
                 proto.complete_run(run["id"], rmse=loop.rmse(), n_samples=track.n_ticks)
                 if step.kind == "run":
                     rmse.setdefault(cond, []).append(loop.rmse())
+                    effort.setdefault(cond, []).append(run_effort(loop.samples))
                 done += 1
                 if progress:
                     progress(done, total)
             elif step.kind == "questionnaire":
-                ans = synthetic_answers({step.condition: float(np.mean(rmse[step.condition]))},
-                                        cfg.items, rng)[step.condition]
+                ans = QUESTIONNAIRE.answers(
+                    cfg.items, rmse=float(np.mean(rmse[step.condition])),
+                    effort=float(np.mean(effort[step.condition])), leniency=leniency, rng=rng)
                 proto.submit_questionnaire(sid, ans, notes="(virtual subject)")
             elif step.kind == "final":
                 proto.submit_final(sid, "(virtual subject)")

@@ -16,7 +16,9 @@ import scipy.linalg
 from controllers import ControllerSet, HumanModel, PAPER_HUMAN, VMParams, lqr, system_matrices
 from controllers.human_input import InputMap
 
-__all__ = ["SubjectTraits", "draw_cohort", "VirtualSubject", "best_response_gain"]
+__all__ = ["SubjectTraits", "CohortModel", "COHORT", "draw_cohort", "draw_lq_cohort",
+           "VirtualSubject",
+           "best_response_gain"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,10 +35,94 @@ class SubjectTraits:
     delay_s: float = 0.2
     noise_sd: float = 0.05
     seed: int = 0
+    noise_gain: float = 0.0      # signal-dependent motor noise: sd = noise_sd + gain·|axis|
+    threshold_m: float = 0.0     # perceptual deadband on the tip's error d_m (m)
+    bias: float = 0.0            # a constant offset of the in/out axis (axis units)
+    lapse_per_min: float = 0.0   # brief input drop-outs (lapses) per minute
+    lapse_s: float = 0.8         # their mean length (s)
+    prediction: float = 1.0      # how much of its own delay the subject predicts (0–1)
+    learning: float = 0.0        # the deadband shrinks by this fraction over the runs
+    fatigue: float = 0.0         # the motor noise grows by this fraction per run
 
 
-def draw_cohort(n: int, rng: np.random.Generator) -> list:
-    """n subjects: q_scale ~ logN(0, 0.3), delay ~ U(0.15, 0.3) s, noise ~ U(0.02, 0.1)."""
+@dataclasses.dataclass(frozen=True)
+class CohortModel:
+    """The trait distributions of a virtual cohort (docs/virtual-subjects.md).
+
+    People are not LQ-optimal: each subject has a *skill* k, log-normal with σ = ``skill_sigma``
+    around 1 (drawn by stratified sampling, so that even 16 subjects span the population's
+    spread), and k scales together what makes them worse: the perceptual threshold below
+    which an error of the tip goes unnoticed (``threshold_m``·k), the motor noise
+    (``noise_sd``·k), the rate of lapses (``lapse_per_min``·k) and, inversely, how hard they
+    steer (LQ weight ``q_scale``/k²). The rest varies independently. ``threshold_m`` and
+    ``skill_sigma`` are fitted on the paper's NC condition only (``bench/calibrate_cohort.py``);
+    FISC and LISC then follow from the controllers.
+    """
+
+    threshold_m: float = 0.8           # fitted: NC mean RMSE 0.502 m
+    skill_sigma: float = 0.8           # fitted: NC between-subject SD 0.264 m
+    threshold_max_m: float = 1.5       # an error of half the arm's reach is always seen
+    q_scale: float = 0.05
+    q_sigma: float = 0.1
+    delay_s: tuple = (0.2, 0.35)
+    noise_sd: float = 0.06
+    noise_gain: tuple = (0.05, 0.15)
+    bias_sd: float = 0.03
+    lapse_per_min: float = 1.5
+    lapse_s: float = 0.8
+    prediction: tuple = (0.5, 1.0)
+    learning: tuple = (0.0, 0.3)
+    fatigue: tuple = (0.0, 0.05)
+
+    def to_dict(self) -> dict:
+        return {
+            "skill k": f"lognormal(0, {self.skill_sigma}), stratified over the cohort",
+            "threshold_m": f"min({self.threshold_max_m}, {self.threshold_m}·k·U(0.95, 1.05)) m",
+            "q_scale": f"{self.q_scale}/k²·lognormal(0, {self.q_sigma})",
+            "delay_s": f"U{self.delay_s} s",
+            "noise_sd": f"{self.noise_sd}·k·U(0.9, 1.1) axis units (low-pass 0.15 s)",
+            "noise_gain": f"U{self.noise_gain} (signal-dependent noise per axis unit)",
+            "bias": f"N(0, {self.bias_sd}) axis units",
+            "lapse_per_min": f"{self.lapse_per_min}·k·U(0.5, 1.5), each ~Exp({self.lapse_s} s)",
+            "prediction": f"U{self.prediction} of the delay predicted",
+            "learning": f"U{self.learning}: the threshold shrinks by it over the runs",
+            "fatigue": f"U{self.fatigue}: the noise grows by it per run"}
+
+
+COHORT = CohortModel()
+
+
+def draw_cohort(n: int, rng: np.random.Generator, model: CohortModel = COHORT) -> list:
+    """n subjects from ``model`` (seeded by ``rng``)."""
+    import scipy.stats as ss
+    if n < 1:
+        raise ValueError(f"subjects: expected ≥ 1, got {n}")
+    u = (rng.permutation(n) + 0.5) / n    # the strata's centres, in a random order
+    skill = np.exp(model.skill_sigma * ss.norm.ppf(u))
+    out = []
+    for k in skill:
+        out.append(SubjectTraits(
+            q_scale=float(model.q_scale / k ** 2 * np.exp(rng.normal(0, model.q_sigma))),
+            delay_s=float(rng.uniform(*model.delay_s)),
+            noise_sd=float(model.noise_sd * k * rng.uniform(0.9, 1.1)),
+            seed=int(rng.integers(0, 2 ** 31 - 1)),
+            noise_gain=float(rng.uniform(*model.noise_gain)),
+            threshold_m=float(min(model.threshold_max_m,
+                                  model.threshold_m * k * rng.uniform(0.95, 1.05))),
+            bias=float(rng.normal(0, model.bias_sd)),
+            lapse_per_min=float(model.lapse_per_min * k * rng.uniform(0.5, 1.5)),
+            lapse_s=model.lapse_s,
+            prediction=float(rng.uniform(*model.prediction)),
+            learning=float(rng.uniform(*model.learning)),
+            fatigue=float(rng.uniform(*model.fatigue))))
+    return out
+
+
+def draw_lq_cohort(n: int, rng: np.random.Generator) -> list:
+    """The paper's ground-truth human instead (an LQ best response with delay and noise
+    only): q_scale ~ logN(0, 0.3), delay ~ U(0.15, 0.3) s, noise ~ U(0.02, 0.1). Nearly
+    optimal and nearly alike: between-subject SDs 30–70× the paper's smaller, so not for
+    planning; kept to check the controllers against the model they were designed for."""
     if n < 1:
         raise ValueError(f"subjects: expected ≥ 1, got {n}")
     return [SubjectTraits(q_scale=float(np.exp(rng.normal(0, 0.3))),
@@ -121,7 +207,7 @@ class VirtualSubject:
 
     def __init__(self, traits: SubjectTraits, condition: str, cs: ControllerSet,
                  params: VMParams, *, input_map: InputMap = InputMap(), dt: float = 0.04,
-                 human: HumanModel = PAPER_HUMAN):
+                 human: HumanModel = PAPER_HUMAN, run_index: int | None = None):
         self.traits = traits
         self.condition = condition
         self.input_map = input_map
@@ -132,9 +218,19 @@ class VirtualSubject:
         self._cmd = [np.zeros(2)] * max(self._delay, 1)
         self._M, self._N = _internal_model(condition, cs, params, dt)
         self._i = 0
-        self._rng = np.random.default_rng(traits.seed)
+        # Each run its own noise stream (run_index None: the subject's one stream).
+        self._rng = np.random.default_rng(traits.seed if run_index is None
+                                          else [traits.seed, int(run_index)])
         self._rho = math.exp(-dt / 0.15)
-        self._noise_scale = traits.noise_sd * math.sqrt(1 - self._rho ** 2)
+        r = 0 if run_index is None else int(run_index)
+        self._noise_scale = (traits.noise_sd * (1 + traits.fatigue * r)
+                             * math.sqrt(1 - self._rho ** 2))
+        self._noise_gain = traits.noise_gain * (1 + traits.fatigue * r) * math.sqrt(1 - self._rho ** 2)
+        self._threshold = traits.threshold_m * (1 - traits.learning * (1 - math.exp(-r / 2)))
+        self._predict = max(0, min(self._delay, int(round(traits.prediction * self._delay))))
+        self._lapse_p = traits.lapse_per_min / 60.0 * dt     # a lapse starts this tick
+        self._lapse_left = 0
+        self._lapse_mean = max(1.0, traits.lapse_s / dt)
         self._n = np.zeros(2)
 
     def act(self, x, u_a: float) -> tuple:
@@ -145,14 +241,29 @@ class VirtualSubject:
         n = len(self._buf)
         self._buf[self._i % n] = z
         seen = self._buf[(self._i + 1) % n] if self._i >= self._delay else np.zeros_like(z)
-        # Predict the present from the delayed picture and the commands given since.
+        # Predict the present from the delayed picture and the commands given since (as
+        # much of the delay as this subject predicts).
         d = self._delay
-        for j in range(d):
+        for j in range(d - self._predict, d):
             seen = self._M @ seen + self._N @ self._cmd[(self._i - d + j) % d]
+        if self._threshold > 0:   # errors below the threshold go unnoticed
+            e = seen[0]
+            seen = seen.copy()
+            seen[0] = math.copysign(max(abs(e) - self._threshold, 0.0), e)
         u_h = -self.K @ seen
         if d:
             self._cmd[self._i % d] = u_h
         self._i += 1
-        self._n = self._rho * self._n + self._noise_scale * self._rng.standard_normal(2)
         ax = self.input_map.to_axes(u_h)
+        ax = (ax[0] + self.traits.bias, ax[1])
+        w = self._rng.standard_normal(2)
+        scale = self._noise_scale + self._noise_gain * np.abs(np.asarray(ax))
+        self._n = self._rho * self._n + scale * w
+        if self._lapse_left <= 0 and self._lapse_p > 0 and self._rng.random() < self._lapse_p:
+            self._lapse_left = int(self._rng.exponential(self._lapse_mean)) + 1
+        if self._lapse_left > 0:     # a lapse: the hands rest
+            self._lapse_left -= 1
+            if d:
+                self._cmd[(self._i - 1) % d] = np.zeros(2)
+            return (0.0, 0.0)
         return (max(-1.0, min(1.0, ax[0] + self._n[0])), max(-1.0, min(1.0, ax[1] + self._n[1])))

@@ -73,9 +73,10 @@ def test_williams_design_balanced_first_order_carryover():
 
 
 def test_pilot_12_subjects_nc_worst():
-    # Issue 3: mean RMSE NC > FISC and NC > LISC. How close LISC is to FISC is reported,
-    # not tested.
-    res = run_pilot(12, published_controller_set(), PAPER_PARAMS, seed=0)
+    # Issue 3: mean RMSE NC > FISC and NC > LISC, for the paper's ground-truth (LQ) human.
+    # How close LISC is to FISC is reported, not tested; the calibrated cohort's figures
+    # are in docs/virtual-subjects.md.
+    res = run_pilot(12, published_controller_set(), PAPER_PARAMS, seed=0, cohort="lq")
     t = res.table()
     assert t["NC"]["rmse_mean"] > t["FISC"]["rmse_mean"]
     assert t["NC"]["rmse_mean"] > t["LISC"]["rmse_mean"]

@@ -1,0 +1,100 @@
+"""Fit the virtual cohort on the paper's NC condition (issue 15). Prints figures.
+
+Run: .venv/bin/python bench/calibrate_cohort.py [--grid]
+Targets, for 16-subject cohorts over seeds 0, 1, 2: NC mean RMSE within ±20 % of 0.502 m
+and between-subject SD within ±30 % of 0.264 m. Only ``threshold_m`` and ``skill_sigma`` of
+:class:`study.virtual_subject.CohortModel` are fitted (``--grid`` searches them); the NC
+effort reference of the questionnaire model is measured here too. FISC and LISC are then
+reported beside the paper's, not fitted.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from controllers import PUBLISHED, published_controller_set  # noqa: E402
+from controllers.model import PAPER_PARAMS  # noqa: E402
+from controllers.references import TrackConfig, make_track  # noqa: E402
+from study.pilot import QUESTIONNAIRE, run_effort, simulate_run  # noqa: E402
+from study.virtual_subject import COHORT, draw_cohort  # noqa: E402
+
+CS = published_controller_set(PAPER_PARAMS)
+TRACKS = {k: make_track(TrackConfig(kind=k, duration=100.0, v=PAPER_PARAMS.v))
+          for k in ("step", "v")}
+
+
+def cohort_stats(model, seed: int, conditions=("NC",), n: int = 16) -> dict:
+    """Per condition: the subjects' RMSE (mean of their two runs) and effort."""
+    rng = np.random.default_rng(seed)
+    traits = draw_cohort(n, rng, model)
+    out = {}
+    for c in conditions:
+        rm, ef = [], []
+        for t in traits:
+            loops = [simulate_run(c, k, CS, PAPER_PARAMS, t, track=TRACKS[k], run_index=i + 1)
+                     for i, k in enumerate(("step", "v"))]
+            rm.append(np.mean([lp.rmse() for lp in loops]))
+            ef.append(np.mean([run_effort(lp.samples) for lp in loops]))
+        out[c] = (np.array(rm), np.array(ef))
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--grid", action="store_true", help="search threshold_m × skill_sigma")
+    args = ap.parse_args()
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
+          f"{platform.python_version()}")
+    seeds = (0, 1, 2)
+    if args.grid:
+        print("threshold_m skill_sigma: NC mean (SD) per seed")
+        for th in (0.55, 0.6, 0.65, 0.7):
+            for sg in (0.55, 0.62, 0.7):
+                m = dataclasses.replace(COHORT, threshold_m=th, skill_sigma=sg)
+                st = [cohort_stats(m, s)["NC"][0] for s in seeds]
+                print(f"  {th:.2f} {sg:.2f}: " + ", ".join(f"{x.mean():.3f} ({x.std(ddof=1):.3f})"
+                                                        for x in st))
+    t0 = time.perf_counter()
+    print(f"\nthe fitted cohort: threshold_m = {COHORT.threshold_m}, skill_sigma = "
+          f"{COHORT.skill_sigma}")
+    paper = dict(zip(("NC", "FISC", "LISC"), PUBLISHED.rmse))
+    efforts = []
+    for s in seeds:
+        st = cohort_stats(COHORT, s, ("NC", "FISC", "LISC"))
+        efforts.append(st["NC"][1])
+        cells = []
+        for c in ("NC", "FISC", "LISC"):
+            r = st[c][0]
+            cells.append(f"{c} {r.mean():.3f} ({r.std(ddof=1):.3f})")
+        nc = st["NC"][0]
+        ok = abs(nc.mean() / 0.502 - 1) <= 0.2 and abs(nc.std(ddof=1) / 0.264 - 1) <= 0.3
+        print(f"  seed {s}: " + "; ".join(cells) + f"   NC targets {'met' if ok else 'MISSED'}")
+    print("  paper:  " + "; ".join(f"{c} {m:.3f} ({sd:.3f})" for c, (m, sd) in paper.items()))
+    e = np.concatenate(efforts)
+    print(f"NC effort (mean |ȧ| + mean |α̇|): mean {e.mean():.4f}, SD {e.std(ddof=1):.4f} "
+          f"(QuestionnaireModel.effort_ref = {QUESTIONNAIRE.effort_ref})")
+    # the questionnaire on NC: the simulated answers' mean and SD beside the paper's
+    from study.config import PAPER_ITEMS
+    paper_q = {"Q1": PUBLISHED.q1[0], "Q2": PUBLISHED.q2[0], "Q3": PUBLISHED.q3[0]}
+    for s in seeds:
+        st = cohort_stats(COHORT, s)
+        rng = np.random.default_rng(1000 + s)
+        ans = [QUESTIONNAIRE.answers(PAPER_ITEMS, rmse=r, effort=e, leniency=rng.normal(),
+                                     rng=rng) for r, e in zip(*st["NC"])]
+        print(f"  seed {s} NC answers: " + "; ".join(
+            f"{q} {np.mean([a[q] for a in ans]):.2f} ({np.std([a[q] for a in ans], ddof=1):.2f})"
+            f" vs {paper_q[q][0]:.2f} ({paper_q[q][1]:.2f})" for q in ("Q1", "Q2", "Q3")))
+    print(f"{time.perf_counter() - t0:.1f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,95 @@
+"""The virtual cohort (issue 15 §1): calibrated on the paper's NC condition only, each run
+its own noise stream, answers from a per-item model, traits recorded by the pilot."""
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from controllers import PUBLISHED, published_controller_set
+from controllers.model import PAPER_PARAMS
+from controllers.references import TrackConfig, make_track
+from study import store as st
+from study.config import PAPER_ITEMS
+from study.pilot import QUESTIONNAIRE, run_effort, simulate_run
+from study.virtual_subject import COHORT, draw_cohort
+
+CS = published_controller_set(PAPER_PARAMS)
+TRACKS = {k: make_track(TrackConfig(kind=k, duration=100.0, v=PAPER_PARAMS.v))
+          for k in ("step", "v")}
+
+
+def _nc(seed):
+    traits = draw_cohort(16, np.random.default_rng(seed))
+    rm, ef = [], []
+    for t in traits:
+        loops = [simulate_run("NC", k, CS, PAPER_PARAMS, t, track=TRACKS[k], run_index=i + 1)
+                 for i, k in enumerate(("step", "v"))]
+        rm.append(np.mean([lp.rmse() for lp in loops]))
+        ef.append(np.mean([run_effort(lp.samples) for lp in loops]))
+    return np.array(rm), np.array(ef)
+
+
+@pytest.fixture(scope="module")
+def nc_cohorts():
+    return {s: _nc(s) for s in (0, 1, 2)}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_nc_targets_hold_for_three_cohort_seeds(nc_cohorts, seed):
+    # the issue's targets: mean within ±20 % of 0.502 m, between-subject SD within ±30 %
+    rm, _ = nc_cohorts[seed]
+    assert rm.mean() == pytest.approx(0.502, rel=0.20)
+    assert rm.std(ddof=1) == pytest.approx(0.264, rel=0.30)
+
+
+def test_questionnaire_calibrated_on_nc(nc_cohorts):
+    # pooled over the three cohorts (48 virtual subjects): each item's NC mean within
+    # 0.8 points and SD within 25 % of the paper's
+    paper = {"Q1": PUBLISHED.q1[0], "Q2": PUBLISHED.q2[0], "Q3": PUBLISHED.q3[0]}
+    rng = np.random.default_rng(5)
+    ans = [QUESTIONNAIRE.answers(PAPER_ITEMS, rmse=r, effort=e, leniency=rng.normal(), rng=rng)
+           for rm, ef in nc_cohorts.values() for r, e in zip(rm, ef)]
+    for q, (m, sd) in paper.items():
+        v = np.array([a[q] for a in ans])
+        assert v.mean() == pytest.approx(m, abs=0.8), q
+        assert v.std(ddof=1) == pytest.approx(sd, rel=0.25), q
+
+
+def test_each_run_has_its_own_noise_stream():
+    t = draw_cohort(1, np.random.default_rng(3))[0]
+    a = simulate_run("NC", "step", CS, PAPER_PARAMS, t, duration=5.0, run_index=1)
+    b = simulate_run("NC", "step", CS, PAPER_PARAMS, t, duration=5.0, run_index=2)
+    c = simulate_run("NC", "step", CS, PAPER_PARAMS, t, duration=5.0, run_index=1)
+    assert not np.array_equal(a.samples, b.samples)
+    np.testing.assert_array_equal(a.samples, c.samples)
+
+
+def test_traits_span_the_documented_distributions():
+    ts = draw_cohort(16, np.random.default_rng(0))
+    th = np.array([t.threshold_m for t in ts])
+    assert th.max() <= COHORT.threshold_max_m and th.min() > 0.1
+    assert len({round(t.delay_s, 6) for t in ts}) == 16
+    assert all(0 <= t.learning <= 0.3 and 0 <= t.fatigue <= 0.05 for t in ts)
+    assert any(t.lapse_per_min > 1.5 for t in ts) and any(abs(t.bias) > 0.01 for t in ts)
+
+
+def test_pilot_records_the_cohort(tmp_path, capsys):
+    cfg = tmp_path / "study.toml"
+    assert main(["study", "init", str(cfg)]) == 0
+    capsys.readouterr()
+    cfg.write_text(cfg.read_text().replace("run_s = 100.0", "run_s = 5.0").replace(
+        "familiarisation_s = 250.0", "familiarisation_s = 2.0"))
+    db = tmp_path / "p.db"
+    assert main(["pilot", "--subjects", "3", "--seed", "9", "--db", str(db), "--study",
+                 str(cfg), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["cohort"]["seed"] == 9 and "skill k" in out["cohort"]["traits"]
+    assert set(out["conditions"]["NC"]) == {"rmse_mean", "rmse_sd"}
+    store = st.open_store(str(db))
+    ev = [json.loads(e["detail_json"]) for e in st.list_events(store=store)
+          if e["kind"] == "virtual_subject"]
+    store.close()
+    expect = draw_cohort(3, np.random.default_rng(9))
+    assert [e["trait_threshold_m"] for e in ev] == [t.threshold_m for t in expect]
+    assert all(e["seed"] == 9 for e in ev)
