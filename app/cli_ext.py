@@ -170,9 +170,15 @@ def _pilot_db(args) -> int:
             print(f"\r[{'#' * f}{'.' * (w - f)}] {done}/{total} runs", end="", file=sys.stderr,
                   flush=True)
 
+    from study.pilot import PilotFaults
+    try:
+        faults = PilotFaults(interrupt=args.interrupt_rate, pause=args.pause_rate,
+                             stale=args.stale_rate)
+    except ValueError as exc:
+        raise _cli_error(f"--{str(exc).split(':')[0]}-rate: {str(exc).split(': ', 1)[1]}") from None
     t0 = time.perf_counter()
-    run_pilot_db(store=store, study=study, n_subjects=args.subjects, seed=args.seed,
-                 progress=bar)
+    out = run_pilot_db(store=store, study=study, n_subjects=args.subjects, seed=args.seed,
+                       progress=bar, faults=faults)
     elapsed = time.perf_counter() - t0
     if not args.json:
         print(file=sys.stderr)
@@ -193,7 +199,8 @@ def _pilot_db(args) -> int:
         from study.virtual_subject import COHORT
         print(json.dumps({"n_subjects": args.subjects, "conditions": table,
                           "cohort": {"seed": args.seed, "traits": COHORT.to_dict()},
-                          "elapsed_s": elapsed, "db": args.db, "study_id": sid}))
+                          "elapsed_s": elapsed, "db": args.db, "study_id": sid,
+                          "faults": out["faults"]}))
         return 0
     _print_rmse_table(table, f"study #{sid} in {args.db}: {args.subjects} virtual subjects "
                              f"({study.controllers.source} controllers, v = {study.params.v} m/s)")
@@ -543,4 +550,8 @@ def register(sub) -> None:
     p.add_argument("--db", default=None, help="write into a study database (SQLite)")
     p.add_argument("--study", default=None, help="study config TOML (with --db)")
     p.add_argument("--json", action="store_true")
+    for k, what in (("interrupt", "cut and repeated"), ("pause", "paused 2-10 s"),
+                    ("stale", "with a stretch of stale input (invalid above the limit)")):
+        p.add_argument(f"--{k}-rate", type=float, default=0.0, metavar="P",
+                       help=f"with --db: the share of trial runs {what}")
     p.set_defaults(fn=cmd_pilot)

@@ -11,7 +11,7 @@ import numpy as np
 
 from controllers import ControllerSet, VMParams
 from controllers.human_input import InputMap
-from controllers.loop import ClosedLoop
+from controllers.loop import COLUMNS, ClosedLoop
 from controllers.plant import Plant
 from controllers.references import TRAJECTORY_TYPES, TrackConfig, make_track
 from controllers.runtime import CONDITIONS, make_controller
@@ -23,7 +23,8 @@ from .store import list_subjects, log_event
 from .virtual_subject import SubjectTraits, VirtualSubject, draw_cohort, draw_lq_cohort
 
 __all__ = ["PilotRun", "PilotResult", "run_pilot", "simulate_run",
-           "run_pilot_db", "QuestionnaireModel", "QUESTIONNAIRE", "run_effort"]
+           "run_pilot_db", "QuestionnaireModel", "QUESTIONNAIRE", "run_effort",
+           "PilotFaults"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,17 +63,20 @@ class PilotResult:
 def simulate_run(condition: str, trajectory: str, cs: ControllerSet, params: VMParams,
                  traits: SubjectTraits, *, duration: float = 100.0, dt: float = 0.04,
                  input_map: InputMap = InputMap(), track=None,
-                 run_index: int | None = None) -> ClosedLoop:
+                 run_index: int | None = None, stale: tuple | None = None) -> ClosedLoop:
     """One headless run driven by a virtual subject; returns the finished loop.
     ``run_index`` (the subject's how-many-th run) gives the run its own noise stream and
-    sets learning and fatigue."""
+    sets learning and fatigue; ``stale=(k0, k1)`` makes the input of ticks k0..k1−1 stale
+    (a frozen page: the loop records zero input and the stale flag)."""
     track = track if track is not None else make_track(
         TrackConfig(kind=trajectory, duration=duration, v=params.v, dt=dt))
     loop = ClosedLoop(track, make_controller(condition, cs), Plant.make(params, dt), input_map)
     vs = VirtualSubject(traits, condition, cs, params, input_map=input_map, dt=dt,
                         run_index=run_index)
+    k0, k1 = stale if stale is not None else (-1, -1)
     while not loop.done:
-        loop.tick(vs.act(loop.x, loop.u_a))
+        ax = vs.act(loop.x, loop.u_a)
+        loop.tick(ax, stale=k0 <= loop.k < k1)   # stale input: recorded as zero
     return loop
 
 
@@ -159,13 +163,39 @@ def run_effort(samples) -> float:
 QUESTIONNAIRE = QuestionnaireModel(effort_ref=(0.0669, 0.0401))
 
 
+STALE, PAUSED = COLUMNS.index("stale"), COLUMNS.index("paused")
+
+
+@dataclasses.dataclass(frozen=True)
+class PilotFaults:
+    """How often a pilot's trial runs go wrong, so the data-quality paths run end to end:
+    ``interrupt`` (cut at a random point, recorded 'interrupted' with its samples, then
+    repeated), ``pause`` (a pause of 2–10 s inside the run: the audit events, the flag on
+    the first sample after it, the run's paused time) and ``stale`` (a stretch of stale
+    input of 0.5–5 % of the run; above the study's max_stale_fraction the run is
+    'invalid' and repeated). Each a probability per trial attempt."""
+
+    interrupt: float = 0.0
+    pause: float = 0.0
+    stale: float = 0.0
+
+    def __post_init__(self):
+        for k in ("interrupt", "pause", "stale"):
+            v = getattr(self, k)
+            if not 0 <= v <= 1:
+                raise ValueError(f"{k}: expected a probability in [0, 1], got {v}")
+
+
 def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
-                 progress: Callable[[int, int], None] | None = None) -> dict:
+                 progress: Callable[[int, int], None] | None = None,
+                 faults: PilotFaults = PilotFaults()) -> dict:
     """Run ``n_subjects`` virtual subjects through the real protocol into the database.
 
     Every step goes through :class:`study.protocol.Protocol` and the samples through the
-    sample writer, exactly as for a person; returns ``{"subjects": [...], "elapsed_s"}``.
+    sample writer, exactly as for a person; ``faults`` make some runs fail as real ones do.
+    Returns ``{"subjects": [...], "elapsed_s", "faults": counts}``.
     """
+    from . import store as st
     from .service import enrol
     from .writer import SampleWriter
     if n_subjects < 1:
@@ -181,6 +211,7 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
     existing = len(list_subjects(store=store, study_id=study.id))
     total = n_subjects * (1 + len(cfg.conditions) * len(cfg.trajectories))
     done, codes = 0, []
+    counts = {"interrupted": 0, "paused": 0, "invalid": 0, "stale_complete": 0}
     for i, traits in enumerate(cohort):
         subj = enrol(store=store, study=study, code=f"V{existing + i + 1:03d}")
         sid = subj["id"]
@@ -201,11 +232,49 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
                 run, step = proto.start_run(sid)
                 cond = step.condition or "NC"
                 track = fam if step.kind == "familiarisation" else tracks[step.trajectory]
+                trial = step.kind == "run"
+                n = track.n_ticks
+                stale = None
+                if trial and rng.random() < faults.stale:
+                    k0 = int(rng.integers(0, n // 2))
+                    stale = (k0, k0 + max(1, int(n * rng.uniform(0.005, 0.05))))
                 loop = simulate_run(cond, step.trajectory, cs, params, traits, track=track,
-                                    run_index=n_run)
+                                    run_index=n_run, stale=stale)
                 n_run += 1
+                if trial and rng.random() < faults.interrupt:
+                    cut = int(rng.integers(n // 10, n - 1))
+                    writer.submit(run["id"], loop.samples[:cut])
+                    writer.flush()
+                    st.finish_run(store=store, run_id=run["id"], status="interrupted",
+                                  n_samples=cut, reason="(pilot) simulated crash",
+                                  quality={"stale_samples": int(loop.samples[:cut, STALE].sum()),
+                                           "paused_s": 0.0, "missed_ticks": 0,
+                                           "dropped_inputs": 0})
+                    counts["interrupted"] += 1
+                    continue                      # the subject repeats the run
+                paused_s = 0.0
+                if trial and rng.random() < faults.pause:
+                    kp = int(rng.integers(1, n - 1))
+                    paused_s = float(rng.uniform(2, 10))
+                    loop.samples[kp, PAUSED] = 1.0    # the first sample after the resume
+                    for kind, reason in (("run_paused", "input"), ("run_resumed", "input")):
+                        log_event(store=store, kind=kind, subject_id=sid, run_id=run["id"],
+                                  detail={"reason": reason, "k": kp, "pilot": True})
+                    counts["paused"] += 1
                 writer.submit(run["id"], loop.samples)
-                proto.complete_run(run["id"], rmse=loop.rmse(), n_samples=track.n_ticks)
+                n_stale = int(loop.samples[:, STALE].sum())
+                quality = {"stale_samples": n_stale, "paused_s": round(paused_s, 3),
+                           "missed_ticks": 0, "dropped_inputs": 0}
+                if trial and n_stale > cfg.max_stale_fraction * n:
+                    writer.flush()
+                    st.finish_run(store=store, run_id=run["id"], status="invalid",
+                                  rmse=loop.rmse(), n_samples=n, quality=quality,
+                                  reason=f"stale input in {n_stale} of {n} samples (pilot)")
+                    counts["invalid"] += 1
+                    continue                      # repeated, as the server does
+                if stale is not None:
+                    counts["stale_complete"] += 1
+                proto.complete_run(run["id"], rmse=loop.rmse(), n_samples=n, quality=quality)
                 if step.kind == "run":
                     rmse.setdefault(cond, []).append(loop.rmse())
                     effort.setdefault(cond, []).append(run_effort(loop.samples))
@@ -225,4 +294,4 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
         writer.close()
     else:
         writer.flush()
-    return {"subjects": codes, "elapsed_s": time.perf_counter() - t0}
+    return {"subjects": codes, "elapsed_s": time.perf_counter() - t0, "faults": counts}

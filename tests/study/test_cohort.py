@@ -93,3 +93,38 @@ def test_pilot_records_the_cohort(tmp_path, capsys):
     expect = draw_cohort(3, np.random.default_rng(9))
     assert [e["trait_threshold_m"] for e in ev] == [t.threshold_m for t in expect]
     assert all(e["seed"] == 9 for e in ev)
+
+
+def test_pilot_faults_exercise_the_data_quality_paths(tmp_path, capsys):
+    from study.analysis import analyze
+    cfg = tmp_path / "study.toml"
+    assert main(["study", "init", str(cfg)]) == 0
+    cfg.write_text(cfg.read_text().replace("run_s = 100.0", "run_s = 4.0").replace(
+        "familiarisation_s = 250.0", "familiarisation_s = 1.0"))
+    capsys.readouterr()
+    db = tmp_path / "f.db"
+    assert main(["pilot", "--subjects", "6", "--db", str(db), "--study", str(cfg),
+                 "--interrupt-rate", "0.2", "--pause-rate", "0.3", "--stale-rate", "0.4",
+                 "--json"]) == 0
+    f = json.loads(capsys.readouterr().out)["faults"]
+    assert f["interrupted"] > 0 and f["paused"] > 0 and f["invalid"] > 0
+    store = st.open_store(str(db))
+    runs = st.list_runs(store=store, study_id=1)
+    by = {}
+    for r in runs:
+        by[r["status"]] = by.get(r["status"], 0) + 1
+    assert by["interrupted"] == f["interrupted"] and by["invalid"] == f["invalid"]
+    assert by["complete"] == 6 * 7                   # every run was repeated until complete
+    for r in runs:
+        n = len(st.get_samples(store=store, run_id=r["id"]))
+        assert n == r["n_samples"], r                 # status, samples and record agree
+        if r["status"] == "invalid":
+            assert r["stale_samples"] > 0.02 * r["n_samples"]
+    res = analyze(store=store)
+    assert res.n == 6
+    dq = res.data_quality
+    assert dq["by_status"]["interrupted"] == f["interrupted"] and dq["paused_s"] > 0
+    assert {r["status"] for r in dq["not_counted"]} == {"interrupted", "invalid"}
+    paused_events = [e for e in st.list_events(store=store) if e["kind"] == "run_paused"]
+    assert len(paused_events) == f["paused"]
+    store.close()
