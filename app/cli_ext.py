@@ -98,6 +98,8 @@ def cmd_pilot(args) -> int:
     from study.pilot import run_pilot
     if args.subjects < 1:
         raise _cli_error("--subjects: expected at least 1")
+    if args.server:
+        return _pilot_server(args)
     if args.db:
         return _pilot_db(args)
     cs, params = _controllers(args)
@@ -142,6 +144,33 @@ def cmd_pilot(args) -> int:
                              "paper: n = 16 people")
     print(f"{res.elapsed_s:.1f} s" + (f"; wrote {args.out}" if args.out else ""))
     return 0
+
+
+def _pilot_server(args) -> int:
+    import os
+    from app.pilot_client import ServerPilotError, run_server_pilot
+    if args.db:
+        raise _cli_error("--server and --db go separately (the server writes its own database)")
+    token = os.environ.get("LISC_TOKEN")
+    if args.token_file:
+        try:
+            token = Path(args.token_file).read_text().strip()
+        except OSError as exc:
+            raise _cli_error(f"--token-file: cannot read {args.token_file}: {exc.strerror}") \
+                from None
+    if not token:
+        raise _cli_error("--server: the experimenter token is needed: set LISC_TOKEN or "
+                         "give --token-file")
+    try:
+        res = run_server_pilot(args.server, token=token, n_subjects=args.subjects,
+                               study_id=args.study_id, seed=args.seed, prefix=args.prefix)
+    except ServerPilotError as exc:
+        raise _cli_error(f"--server: {exc}") from None
+    print(json.dumps(res) if args.json else
+          f"{len(res['subjects'])} of {args.subjects} virtual subjects finished on "
+          f"{args.server} (study #{res['study_id']}) in {res['elapsed_s']:.1f} s"
+          + (f"; errors: {res['errors']}" if res["errors"] else ""))
+    return 0 if not res["errors"] else 1
 
 
 def _pilot_db(args) -> int:
@@ -550,6 +579,12 @@ def register(sub) -> None:
     p.add_argument("--db", default=None, help="write into a study database (SQLite)")
     p.add_argument("--study", default=None, help="study config TOML (with --db)")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--server", default=None, metavar="URL",
+                   help="drive a running lisc server (its HTTP API and subject websocket) "
+                        "with the virtual subjects, in real time; token from LISC_TOKEN")
+    p.add_argument("--token-file", default=None, help="with --server: the experimenter token")
+    p.add_argument("--study-id", type=int, default=None, help="with --server: default newest")
+    p.add_argument("--prefix", default="S", help="with --server: subject code prefix")
     for k, what in (("interrupt", "cut and repeated"), ("pause", "paused 2-10 s"),
                     ("stale", "with a stretch of stale input (invalid above the limit)")):
         p.add_argument(f"--{k}-rate", type=float, default=0.0, metavar="P",

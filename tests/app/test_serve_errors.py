@@ -94,3 +94,34 @@ def test_study_toml_must_match_the_database(tmp_path):
     store = st.open_store(str(db))
     assert len(st.list_studies(store=store)) == 1   # nothing was added
     store.close()
+
+
+def test_pilot_drives_a_real_server(tmp_path):
+    """`lisc pilot --server`: virtual subjects through the HTTP API and the websocket, every
+    step of the protocol, each run complete in the server's own database."""
+    from .conftest import Server
+    srv = Server(tmp_path, viewer=False, study_text='familiarisation_s = 2.0\nrun_s = 2.0\n'
+                 'trajectories = ["step"]\n')
+    try:
+        r = subprocess.run([sys.executable, "-m", "app.cli", "pilot", "--server", srv.url,
+                            "--subjects", "2", "--json"], cwd=ROOT, capture_output=True,
+                           text=True, timeout=300, env={**os.environ, "LISC_TOKEN": TOKEN})
+        assert r.returncode == 0, (r.stdout, r.stderr)
+        import json
+        out = json.loads(r.stdout)
+        assert out["errors"] == [] and len(out["subjects"]) == 2
+        assert all(s["step"] == "done" and s["runs"] == 4 for s in out["subjects"])
+    finally:
+        srv.stop()
+    store = st.open_store(str(srv.db))
+    runs = st.list_runs(store=store, study_id=1)
+    assert len([x for x in runs if x["status"] == "complete"]) == 8
+    assert all(x["n_samples"] == 50 for x in runs if x["kind"] == "trial")
+    assert len(st.list_questionnaires(store=store, study_id=1)) == 6
+    store.close()
+    # no token: one line
+    r = subprocess.run([sys.executable, "-m", "app.cli", "pilot", "--server",
+                        "http://127.0.0.1:9", "--subjects", "1"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60, env={k: v for k, v in os.environ.items()
+                                                   if k != "LISC_TOKEN"})
+    assert r.returncode == 2 and "LISC_TOKEN" in r.stderr
