@@ -1,1 +1,2 @@
-"""lisc.app: the command line, and (later) the web app, the 25 Hz scheduler and the scene."""
+"""lisc.app: the command line, the web app (FastAPI), the 25 Hz live runs, the viser scene
+and its relay, and the pilot client that drives a running server."""

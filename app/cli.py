@@ -14,7 +14,7 @@ from pathlib import Path
 __all__ = ["main"]
 
 
-from app.errors import CLIError  # noqa: E402
+from app.errors import CLIError
 
 #: BLAS threads for every command (see :func:`main`).
 BLAS_THREADS = 1

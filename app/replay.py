@@ -1,7 +1,6 @@
 """Replays of recorded runs in the experimenter's viser view, moved by a time slider."""
 from __future__ import annotations
 
-import json
 import threading
 
 from controllers.plant import poses

@@ -20,12 +20,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controllers.loop import COLUMNS  # noqa: E402
-from study import store as st  # noqa: E402
-from study.config import StudyConfig  # noqa: E402
-from study.protocol import steps  # noqa: E402
-from study.service import create_study, enrol, load_study  # noqa: E402
-from study.writer import SampleWriter  # noqa: E402
+from controllers.loop import COLUMNS
+from study import store as st
+from study.config import StudyConfig
+from study.protocol import steps
+from study.service import create_study, enrol, load_study
+from study.writer import SampleWriter
 
 
 def cli(*args):

@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.app.conftest import CHROMIUM_ARGS, TOKEN, Server  # noqa: E402
+from tests.app.conftest import CHROMIUM_ARGS, TOKEN, Server
 
 # Runs in every frame: time stamps of keydowns, of viser batches that move /tip, and of
 # animation frames in which WebGL drew something.

@@ -21,11 +21,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controllers import PUBLISHED, published_controller_set  # noqa: E402
-from controllers.model import PAPER_PARAMS  # noqa: E402
-from controllers.references import TrackConfig, make_track  # noqa: E402
-from study.pilot import QUESTIONNAIRE, run_effort, simulate_run  # noqa: E402
-from study.virtual_subject import COHORT, draw_cohort  # noqa: E402
+from controllers import PUBLISHED, published_controller_set
+from controllers.model import PAPER_PARAMS
+from controllers.references import TrackConfig, make_track
+from study.pilot import QUESTIONNAIRE, run_effort, simulate_run
+from study.virtual_subject import COHORT, draw_cohort
 
 CS = published_controller_set(PAPER_PARAMS)
 TRACKS = {k: make_track(TrackConfig(kind=k, duration=100.0, v=PAPER_PARAMS.v))

@@ -18,10 +18,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controllers import (PUBLISHED, design_fisc, design_lisc, identify_npdg,  # noqa: E402
+from controllers import (PUBLISHED, design_fisc, design_lisc, identify_npdg,
                          run_design, system_matrices, vm_game_nash)
-from controllers.pipeline import IDENT_X0S  # noqa: E402
-from controllers.npdg import closed_loop_trajectory  # noqa: E402
+from controllers.pipeline import IDENT_X0S
+from controllers.npdg import closed_loop_trajectory
 
 
 def median_time(fn, repeat):

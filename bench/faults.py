@@ -25,8 +25,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.app.faults import kill_cycle  # noqa: E402
-from tests.app.integrity import (lost_database_case, sigterm_case,  # noqa: E402
+from tests.app.faults import kill_cycle
+from tests.app.integrity import (lost_database_case, sigterm_case,
                                  sigterm_locked_case, stall_case, two_servers_case)
 
 

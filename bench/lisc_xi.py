@@ -21,10 +21,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from threadpoolctl import threadpool_limits  # noqa: E402
+from threadpoolctl import threadpool_limits
 
-from controllers import XI_METHODS, published_controller_set, run_design  # noqa: E402
-from study.pilot import run_pilot  # noqa: E402
+from controllers import XI_METHODS, published_controller_set, run_design
+from study.pilot import run_pilot
 
 
 def main() -> None:

@@ -17,9 +17,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fastapi import FastAPI, WebSocket, WebSocketDisconnect  # noqa: E402
+from fastapi import FastAPI, WebSocket, WebSocketDisconnect
 
-from app.scheduler import FixedRateScheduler, TickStats  # noqa: E402
+from app.scheduler import FixedRateScheduler, TickStats
 
 
 def make_app(codec: str) -> FastAPI:

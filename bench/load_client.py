@@ -23,11 +23,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
-import websockets  # noqa: E402
+import numpy as np
+import websockets
 
-from controllers import PAPER_PARAMS, published_controller_set  # noqa: E402
-from study.virtual_subject import SubjectTraits, VirtualSubject  # noqa: E402
+from controllers import PAPER_PARAMS, published_controller_set
+from study.virtual_subject import SubjectTraits, VirtualSubject
 
 
 def viewer_hello() -> bytes:

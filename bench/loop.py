@@ -19,13 +19,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.scheduler import FixedRateScheduler, MonotonicClock  # noqa: E402
-from controllers import PAPER_PARAMS, published_controller_set  # noqa: E402
-from controllers.loop import ClosedLoop  # noqa: E402
-from controllers.plant import Plant  # noqa: E402
-from controllers.references import TrackConfig, make_track  # noqa: E402
-from controllers.runtime import make_controller  # noqa: E402
-from study.virtual_subject import SubjectTraits, VirtualSubject  # noqa: E402
+from app.scheduler import FixedRateScheduler, MonotonicClock
+from controllers import PAPER_PARAMS, published_controller_set
+from controllers.loop import ClosedLoop
+from controllers.plant import Plant
+from controllers.references import TrackConfig, make_track
+from controllers.runtime import make_controller
+from study.virtual_subject import SubjectTraits, VirtualSubject
 
 
 def headless(cond, with_subject):

@@ -1,6 +1,6 @@
 """lisc.controllers: the plant, the design steps of the paper and the runtime controllers.
 
-Pure numerics (numpy, scipy, python-control, cvxpy); nothing here does I/O or knows about a
+Pure numerics (numpy, scipy, cvxpy with Clarabel); nothing here does I/O or knows about a
 web server.
 """
 from ._validation import DesignError

@@ -13,9 +13,8 @@ import numpy as np
 import scipy.linalg
 
 __all__ = ["VMParams", "PAPER_PARAMS", "system_matrices", "SystemMatrices", "discretize",
-           "DiscreteSystem", "STATE_NAMES", "N_STATES"]
+           "DiscreteSystem", "N_STATES"]
 
-STATE_NAMES = ("d_m", "d_alpha", "d_v", "d_theta")
 N_STATES = 4
 
 

@@ -115,9 +115,9 @@ def noise_study(sys: SystemMatrices, K_players: Sequence, P_players: Sequence,
             Un = add_noise(U, snr, rng)
             K_hat = estimate_gains(Xn, Un)
             xm = max(x_max, float(np.linalg.norm(Xn, axis=1).max()))
-            found = _bisect_grid(lambda d: identify_npdg(sys.A, B, K_hat, P_players, R_own,
-                                                         x_max=xm, exact=False,
-                                                         delta_grid=[d]), grid)
+            found = _bisect_grid(lambda d, K_hat=K_hat, xm=xm: identify_npdg(
+                sys.A, B, K_hat, P_players, R_own, x_max=xm, exact=False, delta_grid=[d]),
+                grid)
             if found is None:
                 failed += 1
                 continue

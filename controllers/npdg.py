@@ -19,7 +19,7 @@ from ._validation import DesignError, as_matrix
 from .riccati import lqr
 
 __all__ = ["NPDGResult", "estimate_gains", "identify_npdg", "differential_distance",
-           "lemma_bound", "csme", "epsilon_bound", "closed_loop_trajectory", "split_gain"]
+           "lemma_bound", "csme", "epsilon_bound", "closed_loop_trajectory"]
 
 
 def closed_loop_trajectory(A_cl, x0, t) -> np.ndarray:
@@ -43,11 +43,6 @@ def closed_loop_trajectory(A_cl, x0, t) -> np.ndarray:
         for k in range(1, len(t)):
             X[k] = scipy.linalg.expm(A_cl * t[k]) @ x0
     return X
-
-
-def split_gain(K, sizes: Sequence[int]) -> list:
-    """Split a stacked gain (Σm_i, n) into the players' blocks."""
-    return np.split(np.asarray(K), np.cumsum(sizes)[:-1], axis=0)
 
 
 def estimate_gains(X, U) -> np.ndarray:

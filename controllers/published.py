@@ -33,7 +33,6 @@ class Published:
     Q_a_FI: np.ndarray = dataclasses.field(default_factory=lambda: _ro(
         np.diag([4.21, 3.37, 1.32, 0.35])))
     R_a_FI: np.ndarray = dataclasses.field(default_factory=lambda: _ro(np.diag([1.0, 0.0, 0.0])))
-    theta0: tuple = (5.0, 0.1, 1.0, 0.9, 0.1, 0.0, 0.0)
     # "Controller Setup"
     K_NC: np.ndarray = dataclasses.field(default_factory=lambda: _ro([[1.1, 3.2]]))
     K_FI: np.ndarray = dataclasses.field(default_factory=lambda: _ro([[1.02, -0.06, 0.65, 1.31]]))

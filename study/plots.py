@@ -5,11 +5,11 @@ from __future__ import annotations
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from controllers.loop import COLUMNS  # noqa: E402
-from controllers.plant import poses  # noqa: E402
+from controllers.loop import COLUMNS
+from controllers.plant import poses
 
 __all__ = ["plot_run", "run_figure", "paired_figure", "svg"]
 

@@ -1,7 +1,6 @@
 """Allocation (issue 15 §2): permuted blocks of the 6 Williams sequences, a drop-out's
 sequence reused, the course order counterbalanced, the balanced flag from actual counts,
 the familiarisation's own course, one allocation path for serve and pilot."""
-import itertools
 
 import numpy as np
 import pytest
@@ -11,7 +10,6 @@ from controllers.model import PAPER_PARAMS
 from study import store as st
 from study.allocation import allocate, balance, block_order
 from study.config import StudyConfig
-from study.latin_square import williams_design
 from study.pilot import run_pilot
 from study.protocol import ProtocolError, course, steps
 from study.service import create_study, enrol, load_study

@@ -1,5 +1,4 @@
 """Config, store, protocol: transitions persisted, nothing overwritten, resume after a crash."""
-import json
 import sqlite3
 import tomllib
 
@@ -7,7 +6,7 @@ import pytest
 
 from study import store as st
 from study.config import DEFAULT_TOML, ConfigError, StudyConfig, load_config, parse_config
-from study.protocol import ProtocolError, plan_for_subject, steps
+from study.protocol import ProtocolError, plan_for_subject
 from study.service import create_study, enrol, load_study
 
 

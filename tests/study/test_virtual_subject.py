@@ -2,7 +2,6 @@ import numpy as np
 import pytest
 
 from controllers import PAPER_PARAMS, published_controller_set, system_matrices
-from controllers.lisc import lisc_closed_loop
 from study.latin_square import carryover_counts, williams_design
 from study.pilot import run_pilot, simulate_run
 from study.virtual_subject import SubjectTraits, best_response_gain, draw_cohort
