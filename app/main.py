@@ -24,6 +24,7 @@ from study.writer import SampleWriter
 from .config import Settings, experimenter_token
 from .deps import AuthLimiter, ExperimenterDep
 from .limits import BodyLimit
+from .pages import STATIC
 from .replay import Replays
 from .security import SecurityHeaders
 from .routes import experimenter, subject, viewer
@@ -31,7 +32,6 @@ from .sessions import SessionManager
 
 __all__ = ["create_app", "AppState"]
 
-STATIC = Path(__file__).resolve().parents[1] / "static"
 
 
 @dataclasses.dataclass

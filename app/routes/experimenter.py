@@ -21,11 +21,11 @@ from study.protocol import ProtocolError, steps
 from study.report import build_report
 from study.service import create_study, enrol
 
+from ..pages import STATIC
 from ..deps import ExperimenterDep, RowId, StoreDep, check_token, get_state
 from ..schemas import LoginIn, ReasonIn, SeekIn, StudyCreate, SubjectCreate
 
 router = APIRouter()
-STATIC = Path(__file__).resolve().parents[2] / "static"
 
 
 @router.get("/", include_in_schema=False)

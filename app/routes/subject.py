@@ -8,7 +8,6 @@ import asyncio
 import json
 import sqlite3
 import time
-from pathlib import Path
 
 from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse
@@ -18,13 +17,13 @@ from study import store as st
 from study.config import subject_texts
 from study.protocol import ProtocolError, steps
 
+from ..pages import STATIC
 from ..deps import StoreDep, get_state
 from ..schemas import ClientMessage, FinalIn, QuestionnaireIn
 from ..sessions import SubjectChannel
 
 router = APIRouter()
 _msg = TypeAdapter(ClientMessage)
-STATIC = Path(__file__).resolve().parents[2] / "static"
 
 
 def _subject(store, token: str) -> dict:
