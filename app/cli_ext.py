@@ -104,18 +104,11 @@ def cmd_pilot(args) -> int:
         return _pilot_db(args)
     cs, params = _controllers(args)
 
-    def bar(done, total):
-        if args.json:
-            return
-        w = 30
-        f = int(w * done / total)
-        print(f"\r[{'#' * f}{'.' * (w - f)}] {done}/{total} runs", end="", file=sys.stderr,
-              flush=True)
+    bar = _progress(args)
 
     res = run_pilot(args.subjects, cs, params, seed=args.seed, duration=args.duration,
                     progress=bar)
-    if not args.json:
-        print(file=sys.stderr)
+    bar.close()
     table = res.table()
     if args.out:
         out = Path(args.out)
@@ -144,6 +137,27 @@ def cmd_pilot(args) -> int:
                              "paper: n = 16 people")
     print(f"{res.elapsed_s:.1f} s" + (f"; wrote {args.out}" if args.out else ""))
     return 0
+
+
+def _progress(args):
+    """A ``(done, total)`` callback drawing a tqdm bar of runs on stderr (none with --json);
+    ``.close()`` ends it."""
+    from tqdm import tqdm
+    state = {"bar": None}
+
+    def cb(done, total):
+        if args.json:
+            return
+        if state["bar"] is None:
+            state["bar"] = tqdm(total=total, unit="run", file=sys.stderr, leave=False,
+                                dynamic_ncols=True)
+        state["bar"].update(done - state["bar"].n)
+
+    def close():
+        if state["bar"] is not None:
+            state["bar"].close()
+    cb.close = close
+    return cb
 
 
 def _pilot_server(args) -> int:
@@ -192,12 +206,7 @@ def _pilot_db(args) -> int:
         raise _cli_error(f"controllers: {exc}") from None
     study = load_study(store=store, study_id=sid)
 
-    def bar(done, total):
-        if not args.json:
-            w = 30
-            f = int(w * done / total)
-            print(f"\r[{'#' * f}{'.' * (w - f)}] {done}/{total} runs", end="", file=sys.stderr,
-                  flush=True)
+    bar = _progress(args)
 
     from study.pilot import PilotFaults
     try:
@@ -209,8 +218,7 @@ def _pilot_db(args) -> int:
     out = run_pilot_db(store=store, study=study, n_subjects=args.subjects, seed=args.seed,
                        progress=bar, faults=faults)
     elapsed = time.perf_counter() - t0
-    if not args.json:
-        print(file=sys.stderr)
+    bar.close()
     subs = collect(store=store, study_id=sid)["subjects"]
     table = {}
     for c in study.config.conditions:
