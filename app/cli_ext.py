@@ -292,12 +292,15 @@ def _print_analysis(res) -> None:
 
 
 def cmd_analyze(args) -> int:
+    from study.store import StoreError
     from study.analysis import AnalysisError, analyze
     store = _existing_store(args.db)
     try:
         res = analyze(store=store, study_id=args.study_id)
     except (AnalysisError, ValueError) as exc:
         raise _cli_error(str(exc)) from None
+    except StoreError as exc:
+        raise _cli_error(f"--study-id: {exc}") from None
     if args.json:
         print(json.dumps(res.to_dict(), indent=1))
     else:
@@ -306,6 +309,7 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_report(args) -> int:
+    from study.store import StoreError
     from study.analysis import AnalysisError
     from study.report import build_report
     store = _existing_store(args.db)
@@ -313,6 +317,8 @@ def cmd_report(args) -> int:
         text = build_report(store=store, study_id=args.study_id)
     except (AnalysisError, ValueError) as exc:
         raise _cli_error(str(exc)) from None
+    except StoreError as exc:
+        raise _cli_error(f"--study-id: {exc}") from None
     try:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(text)
@@ -323,10 +329,13 @@ def cmd_report(args) -> int:
 
 
 def cmd_export(args) -> int:
+    from study.store import StoreError
     from study.export import export_csv
     store = _existing_store(args.db)
     try:
         paths = export_csv(store=store, out_dir=args.out, study_id=args.study_id)
+    except StoreError as exc:
+        raise _cli_error(f"--study-id: {exc}") from None
     except OSError as exc:
         raise _cli_error(f"--out: cannot write {args.out}: {exc}") from None
     except ValueError as exc:

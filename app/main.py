@@ -18,6 +18,7 @@ from fastapi.staticfiles import StaticFiles
 
 from study import store as st
 from study.config import StudyConfig, load_config
+from study.protocol import ProtocolError
 from study.service import create_study, load_study
 from study.writer import SampleWriter
 
@@ -119,8 +120,18 @@ def create_app(settings: Settings = Settings()) -> FastAPI:
         return JSONResponse({"detail": f"the database cannot be used right now ({exc}); "
                                        "try again in a moment"}, status_code=503)
 
+    # Errors are mapped here, one way for every route: an unknown id is 404, a request the
+    # data or the protocol does not allow is 409 (the message says which).
+    @app.exception_handler(st.NotFound)
+    async def _not_found(request: Request, exc: st.NotFound):
+        return JSONResponse({"detail": str(exc)}, status_code=404)
+
     @app.exception_handler(st.StoreError)
     async def _store_error(request: Request, exc: st.StoreError):
+        return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.exception_handler(ProtocolError)
+    async def _protocol_error(request: Request, exc: ProtocolError):
         return JSONResponse({"detail": str(exc)}, status_code=409)
 
     @app.get("/api/x/health")

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from controllers.loop import COLUMNS
 
-__all__ = ["Store", "open_store", "StoreError", "SCHEMA_VERSION", "SAMPLE_COLUMNS",
+__all__ = ["Store", "open_store", "StoreError", "NotFound", "SCHEMA_VERSION", "SAMPLE_COLUMNS",
            "create_study", "get_study", "list_studies", "add_subject", "get_subject",
            "get_subject_by_token", "list_subjects", "withdraw_subject", "set_subject_step", "create_run",
            "finish_run", "get_run", "list_runs", "interrupt_running_runs", "save_questionnaire",
@@ -36,6 +36,10 @@ RUN_QUALITY = ("stale_samples", "paused_s", "missed_ticks", "dropped_inputs")
 
 class StoreError(RuntimeError):
     """A request the data does not allow (unknown id, a step out of order, …)."""
+
+
+class NotFound(StoreError):
+    """No row with that id (the web app answers 404)."""
 
 
 #: Columns a later schema version added to the samples table (not in v1's CREATE TABLE).
@@ -356,7 +360,7 @@ def get_study(*, store: Store, study_id: int) -> dict:
     with store.lock:
         r = store.conn.execute("SELECT * FROM studies WHERE id = ?", (study_id,)).fetchone()
     if r is None:
-        raise StoreError(f"no study {study_id}")
+        raise NotFound(f"no study {study_id}")
     return dict(r)
 
 
@@ -379,7 +383,7 @@ def add_subject(*, store: Store, study_id: int, code: str, plan_for, age: int | 
     from .allocation import next_slot
     with store.tx() as c:
         if c.execute("SELECT 1 FROM studies WHERE id = ?", (study_id,)).fetchone() is None:
-            raise StoreError(f"no study {study_id}")
+            raise NotFound(f"no study {study_id}")
         if c.execute("SELECT 1 FROM subjects WHERE study_id = ? AND code = ?",
                      (study_id, code)).fetchone():
             raise StoreError(f"subject {code!r} already exists in this study")
@@ -411,7 +415,7 @@ def withdraw_subject(*, store: Store, subject_id: int, reason: str) -> dict:
     with store.tx() as c:
         r = c.execute("SELECT * FROM subjects WHERE id = ?", (subject_id,)).fetchone()
         if r is None:
-            raise StoreError(f"no subject {subject_id}")
+            raise NotFound(f"no subject {subject_id}")
         if r["withdrawn_at"] is not None:
             raise StoreError(f"subject {r['code']!r} is already withdrawn")
         c.execute("UPDATE subjects SET withdrawn_at = ?, withdrawn_reason = ? WHERE id = ?",
@@ -425,7 +429,7 @@ def get_subject(*, store: Store, subject_id: int) -> dict:
     with store.lock:
         r = store.conn.execute("SELECT * FROM subjects WHERE id = ?", (subject_id,)).fetchone()
     if r is None:
-        raise StoreError(f"no subject {subject_id}")
+        raise NotFound(f"no subject {subject_id}")
     return dict(r)
 
 
@@ -494,7 +498,7 @@ def _finish_run(c, *, run_id: int, status: str, rmse=None, n_samples=None, reaso
                 quality=None) -> dict:
     r = c.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone()
     if r is None:
-        raise StoreError(f"no run {run_id}")
+        raise NotFound(f"no run {run_id}")
     if r["status"] != "running" and not (status == "restarted" and r["status"] == "complete"):
         raise StoreError(f"run {run_id} is {r['status']}, not running")
     q = {k: (quality or {}).get(k) for k in RUN_QUALITY}
@@ -531,7 +535,7 @@ def get_run(*, store: Store, run_id: int) -> dict:
     with store.lock:
         r = store.conn.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone()
     if r is None:
-        raise StoreError(f"no run {run_id}")
+        raise NotFound(f"no run {run_id}")
     return dict(r)
 
 

@@ -103,3 +103,17 @@ def test_design_runs_on_one_blas_thread_and_records_it(tmp_path):
     errs = d["cooperation"]["reconstruction_error"]
     assert errs["least-squares"] < errs["costate"] < errs["paper"]
     assert "reconstruction error" in r.stdout and "least-squares" in r.stdout
+
+
+@pytest.mark.parametrize("cmd", ["analyze", "report", "export"])
+def test_unknown_study_id_is_one_line(tmp_path, capsys, cmd):
+    from study import store as st
+    from study.config import StudyConfig
+    from study.service import create_study
+    db = tmp_path / "a.db"
+    store = st.open_store(str(db))
+    create_study(store=store, config=StudyConfig())
+    store.close()
+    extra = [] if cmd == "analyze" else ["--out", str(tmp_path / "out")]
+    assert main([cmd, "--db", str(db), "--study-id", "99", *extra]) == 2
+    assert capsys.readouterr().err.strip() == "lisc: error: --study-id: no study 99"

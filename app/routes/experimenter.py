@@ -17,7 +17,7 @@ from study.analysis import AnalysisError, analyze
 from study.config import ConfigError, parse_config
 from study.designs import DesignFileError
 from study.export import export_csv
-from study.protocol import ProtocolError, steps
+from study.protocol import steps
 from study.report import build_report
 from study.service import create_study, enrol
 
@@ -132,16 +132,9 @@ def _subject_row(request, s, study, sessions):
 @router.get("/api/x/studies/{study_id}/subjects")
 def subjects(study_id: RowId, request: Request, _: ExperimenterDep, store: StoreDep):
     state = get_state(request)
-    study = _study_or_404(state, study_id)
+    study = state.study(study_id)
     return [_subject_row(request, s, study, state.sessions)
             for s in st.list_subjects(store=store, study_id=study_id)]
-
-
-def _study_or_404(state, study_id):
-    try:
-        return state.study(study_id)
-    except st.StoreError:
-        raise HTTPException(404, f"no study {study_id}") from None
 
 
 @router.post("/api/x/studies/{study_id}/subjects")
@@ -150,11 +143,8 @@ def add_subject(study_id: RowId, body: SubjectCreate, request: Request, _: Exper
     state = get_state(request)
     if state.sessions.db_lost:
         raise HTTPException(503, f"no new subjects: {state.sessions.db_lost}")
-    study = _study_or_404(state, study_id)
-    try:
-        s = enrol(store=store, study=study, code=body.code, age=body.age, gender=body.gender)
-    except st.StoreError as exc:
-        raise HTTPException(409, str(exc)) from None
+    study = state.study(study_id)
+    s = enrol(store=store, study=study, code=body.code, age=body.age, gender=body.gender)
     return _subject_row(request, s, study, state.sessions)
 
 
@@ -172,13 +162,6 @@ def live(subject_id: RowId, request: Request, _: ExperimenterDep):
             if c in ("t", "d_m", "u_a", "uh_a", "uh_alpha", "axis_0", "axis_1")}
     lr = state.sessions.runs.get(subject_id)
     return {"active": lr is not None, "phase": lr.phase if lr else None, **cols}
-
-
-def _subject_or_404(store, subject_id):
-    try:
-        return st.get_subject(store=store, subject_id=subject_id)
-    except st.StoreError:
-        raise HTTPException(404, f"no subject {subject_id}") from None
 
 
 # Pause and resume run on the event loop (async def): they change a live run's state, which
@@ -217,15 +200,12 @@ async def restart(subject_id: RowId, body: ReasonIn, request: Request, _: Experi
                   store: StoreDep):
     state = get_state(request)
     # The database calls run in threads: this route runs on the loop every run ticks on.
-    s = await asyncio.to_thread(_subject_or_404, store, subject_id)
+    s = await asyncio.to_thread(st.get_subject, store=store, subject_id=subject_id)
     await state.sessions.stop_run(subject_id, "restarted", body.reason)
 
     def protocol_restart():
         return state.study(s["study_id"]).protocol.restart_run(subject_id, reason=body.reason)
-    try:
-        step = await asyncio.to_thread(protocol_restart)
-    except ProtocolError as exc:
-        raise HTTPException(409, str(exc)) from None
+    step = await asyncio.to_thread(protocol_restart)
     state.sessions.push(subject_id, {"type": "step_changed"})
     return {"ok": True, "step": step.kind}
 
@@ -236,13 +216,10 @@ async def withdraw(subject_id: RowId, body: ReasonIn, request: Request, _: Exper
     """The subject drops out: a live run is aborted, their data stay but enter no test, and
     their slot (sequence) goes to the next subject enrolled."""
     state = get_state(request)
-    await asyncio.to_thread(_subject_or_404, store, subject_id)
+    await asyncio.to_thread(st.get_subject, store=store, subject_id=subject_id)
     await state.sessions.stop_run(subject_id, "aborted", f"withdrawn: {body.reason}")
-    try:
-        await asyncio.to_thread(st.withdraw_subject, store=store, subject_id=subject_id,
-                                reason=body.reason)
-    except st.StoreError as exc:
-        raise HTTPException(409, str(exc)) from None
+    await asyncio.to_thread(st.withdraw_subject, store=store, subject_id=subject_id,
+                            reason=body.reason)
     state.sessions.push(subject_id, {"type": "step_changed"})
     return {"ok": True}
 
@@ -251,7 +228,7 @@ async def withdraw(subject_id: RowId, body: ReasonIn, request: Request, _: Exper
 def analysis(study_id: RowId, _: ExperimenterDep, store: StoreDep):
     try:
         return analyze(store=store, study_id=study_id).to_dict()
-    except (AnalysisError, st.StoreError) as exc:
+    except AnalysisError as exc:
         raise HTTPException(409, str(exc)) from None
 
 
@@ -259,7 +236,7 @@ def analysis(study_id: RowId, _: ExperimenterDep, store: StoreDep):
 def report(study_id: RowId, _: ExperimenterDep, store: StoreDep):
     try:
         text = build_report(store=store, study_id=study_id)
-    except (AnalysisError, st.StoreError) as exc:
+    except AnalysisError as exc:
         raise HTTPException(409, str(exc)) from None
     return HTMLResponse(text, headers={"Content-Disposition":
                                        f'attachment; filename="lisc-report-{study_id}.html"'})
@@ -267,10 +244,7 @@ def report(study_id: RowId, _: ExperimenterDep, store: StoreDep):
 
 @router.get("/api/x/studies/{study_id}/export")
 def export(study_id: RowId, _: ExperimenterDep, store: StoreDep):
-    try:
-        st.get_study(store=store, study_id=study_id)
-    except st.StoreError:
-        raise HTTPException(404, f"no study {study_id}") from None
+    st.get_study(store=store, study_id=study_id)
     buf = io.BytesIO()
     with tempfile.TemporaryDirectory() as d:
         paths = export_csv(store=store, out_dir=d, study_id=study_id)
@@ -284,10 +258,7 @@ def export(study_id: RowId, _: ExperimenterDep, store: StoreDep):
 
 @router.get("/api/x/runs/{run_id}/samples")
 def samples(run_id: RowId, _: ExperimenterDep, store: StoreDep):
-    try:
-        run = st.get_run(store=store, run_id=run_id)
-    except st.StoreError:
-        raise HTTPException(404, f"no run {run_id}") from None
+    run = st.get_run(store=store, run_id=run_id)
     arr = st.get_samples(store=store, run_id=run_id)
     return {"run": run, "columns": list(st.SAMPLE_COLUMNS), "rows": arr.tolist()}
 
@@ -298,10 +269,7 @@ def replay(run_id: RowId, request: Request, _: ExperimenterDep, store: StoreDep)
     state = get_state(request)
     if state.viewer is None:
         raise HTTPException(409, "the viewer is disabled on this server")
-    try:
-        run = st.get_run(store=store, run_id=run_id)
-    except st.StoreError:
-        raise HTTPException(404, f"no run {run_id}") from None
+    run = st.get_run(store=store, run_id=run_id)
     key = state.replays.open(state, run)
     return {"key": key, "n": run["n_samples"] or 0}
 

@@ -70,39 +70,32 @@ def subject_state(token: str, request: Request, store: StoreDep):
     return out
 
 
-def _act(fn):
-    try:
-        return fn()
-    except ProtocolError as exc:
-        raise HTTPException(409, str(exc)) from None
-
-
 @router.post("/api/s/{token}/consent")
 def consent(token: str, request: Request, store: StoreDep):
     s = _subject(store, token)
-    _act(lambda: _study(request, s).protocol.consent(s["id"]))
+    _study(request, s).protocol.consent(s["id"])
     return {"ok": True}
 
 
 @router.post("/api/s/{token}/instructions")
 def instructions(token: str, request: Request, store: StoreDep):
     s = _subject(store, token)
-    _act(lambda: _study(request, s).protocol.instructions_done(s["id"]))
+    _study(request, s).protocol.instructions_done(s["id"])
     return {"ok": True}
 
 
 @router.post("/api/s/{token}/questionnaire")
 def questionnaire(token: str, body: QuestionnaireIn, request: Request, store: StoreDep):
     s = _subject(store, token)
-    row, created = _act(lambda: _study(request, s).protocol.submit_questionnaire(
-        s["id"], body.answers, body.notes))
+    row, created = _study(request, s).protocol.submit_questionnaire(s["id"], body.answers,
+                                                                     body.notes)
     return {"ok": True, "created": created}
 
 
 @router.post("/api/s/{token}/final")
 def final(token: str, body: FinalIn, request: Request, store: StoreDep):
     s = _subject(store, token)
-    _act(lambda: _study(request, s).protocol.submit_final(s["id"], body.notes))
+    _study(request, s).protocol.submit_final(s["id"], body.notes)
     return {"ok": True}
 
 
