@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.app.conftest import CHROMIUM_ARGS, TOKEN, Server
+from tests.app.conftest import CHROMIUM, CHROMIUM_ARGS, TOKEN, Server
 
 # Runs in every frame: time stamps of keydowns, of viser batches that move /tip, and of
 # animation frames in which WebGL drew something.
@@ -142,7 +142,7 @@ def main():
     out = {}
     try:
         with sync_playwright() as p:
-            b = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+            b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
             for name, vp, q in (("1280 × 900, the browser's resolution", (1280, 900), ""),
                                 ("480 × 320, ?dpr=0.5", (480, 320), "?dpr=0.5")):
                 out[name] = measure(b, srv, args.trials, vp, q)

@@ -11,6 +11,9 @@ from pathlib import Path
 
 import pytest
 
+
+pytestmark = pytest.mark.e2e   # a real server process or a real browser
+
 ROOT = Path(__file__).resolve().parents[1]
 TOKEN = "wheel-test-token-0123456789"
 

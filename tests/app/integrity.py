@@ -226,9 +226,9 @@ def sigterm_case(tmp: Path, *, viewer: bool) -> dict:
         if viewer:
             from playwright.sync_api import sync_playwright
 
-            from .conftest import CHROMIUM_ARGS
+            from .conftest import launch
             with sync_playwright() as p:
-                b = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+                b = launch(p)
                 page = b.new_page(viewport={"width": 320, "height": 240})
                 t_end = time.monotonic() + 20
                 while "key" not in seen and time.monotonic() < t_end:

@@ -4,6 +4,10 @@ import sys
 
 from app.cli import main
 
+import pytest
+
+pytestmark = pytest.mark.e2e   # a real server process or a real browser
+
 
 def test_simulate_writes_csv_and_plot(tmp_path, capsys):
     out, png = tmp_path / "run.csv", tmp_path / "run.png"

@@ -13,6 +13,9 @@ from study import store as st
 from .conftest import SubjectSocket, Server, api, new_subject
 
 
+pytestmark = pytest.mark.e2e   # a real server process or a real browser
+
+
 @pytest.fixture(scope="module")
 def srv(tmp_path_factory):
     s = Server(tmp_path_factory.mktemp("ctl"), viewer=False,

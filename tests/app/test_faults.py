@@ -14,6 +14,9 @@ from .conftest import SubjectSocket, TOKEN, Server, api, new_subject
 from .faults import kill_cycle
 
 
+pytestmark = pytest.mark.e2e   # a real server process or a real browser
+
+
 @pytest.mark.parametrize("kill_at_s", [0.9, 3.3])
 def test_kill_9_mid_run_then_restart_resumes(tmp_path, kill_at_s):
     r = kill_cycle(tmp_path, kill_at_s)

@@ -18,6 +18,9 @@ from study import store as st
 
 from .conftest import TOKEN, Server, api, http, new_subject
 
+
+pytestmark = pytest.mark.e2e   # a real server process or a real browser
+
 CASES: dict = {}
 FUZZ = settings(max_examples=300, deadline=None, derandomize=True,
                 suppress_health_check=list(HealthCheck))

@@ -16,7 +16,7 @@ from .conftest import Server, SubjectSocket, api, http, new_subject
 from .integrity import (lost_database_case, running, sigterm_case, sigterm_locked_case,
                         stall_case, two_servers_case, until)
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.e2e]   # real server processes
 
 
 def _busy_processes(n=2):

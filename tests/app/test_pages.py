@@ -12,6 +12,9 @@ from . import pixels
 from .conftest import TOKEN, Server, api, http
 from .test_web import wait_js
 
+
+pytestmark = pytest.mark.e2e   # a real server process or a real browser
+
 STUDY = """
 name = "pages test"
 seed = 5

@@ -17,6 +17,9 @@ from study.export import safe_cell
 
 from .conftest import TOKEN, Server, SubjectSocket, api, http, new_subject
 
+
+pytestmark = pytest.mark.e2e   # a real server process or a real browser
+
 COUNTS: dict = {}
 
 

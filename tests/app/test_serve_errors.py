@@ -14,6 +14,9 @@ from study.service import create_study
 from .conftest import ROOT, TOKEN, free_port
 
 
+pytestmark = pytest.mark.e2e   # a real server process or a real browser
+
+
 def serve(*args, timeout=60):
     env = {**os.environ, "LISC_TOKEN": TOKEN}
     return subprocess.run([sys.executable, "-m", "app.cli", "serve", *args], cwd=ROOT, env=env,

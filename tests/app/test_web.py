@@ -13,6 +13,9 @@ from study import store as st
 
 from .conftest import TOKEN, http
 
+
+pytestmark = pytest.mark.e2e   # a real server process or a real browser
+
 FORBIDDEN_CODES = re.compile(r"(?<![A-Za-z0-9_])(NC|FISC|LISC|FI|LI)(?![A-Za-z0-9_])")
 FORBIDDEN_PHRASES = re.compile(r"non-cooperative|full information|limited information", re.I)
 
@@ -280,9 +283,22 @@ def test_second_tab_is_refused(server, browser):
     ctx.close()
 
 
-# Last in this module: its wrong tokens slow later wrong attempts from 127.0.0.1.
-def test_zz_experimenter_routes_refuse_without_token(server, session):
+def test_experimenter_routes_refuse_without_token(tmp_path):
+    # Its own server: the wrong tokens below slow later wrong attempts from 127.0.0.1 (the
+    # login backoff), which must not depend on the order the tests run in.
     from app.main import create_app
+
+    from .conftest import Server
+    server = Server(tmp_path, viewer=False)
+    try:
+        _refuse_without_token(server, create_app)
+    finally:
+        server.stop()
+
+
+def _refuse_without_token(server, create_app):
+    code, body = _get(server.url + "/api/x/studies/1/subjects", TOKEN, "POST", {"code": "T1"})
+    subject_token = json.loads(body)["link"].split("/")[-1]
     paths = []
     for path, ops in create_app().openapi()["paths"].items():
         if path.startswith("/api/x/"):
@@ -295,7 +311,7 @@ def test_zz_experimenter_routes_refuse_without_token(server, session):
     assert code == 200
     for method, path in paths:
         body = {"reason": "x", "k": 0, "code": "Z9"} if method == "POST" else None
-        for tok in (None, "wrong-token-wrong-token", session["link"].split("/")[-1]):
+        for tok in (None, "wrong-token-wrong-token", subject_token):
             code, _ = _get(server.url + path, tok, method, body)
             assert code == 401, (method, path, tok, code)
     # Brute force is slowed (issue 11 §5), never turned into a lockout of the right token.

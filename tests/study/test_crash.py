@@ -12,6 +12,9 @@ from study import store as st
 from study.service import load_study
 
 
+pytestmark = pytest.mark.e2e   # a real server process or a real browser
+
+
 @pytest.mark.parametrize("run_for", [1.7, 2.9])
 def test_kill_loses_at_most_one_second(tmp_path, run_for):
     db = str(tmp_path / "crash.db")

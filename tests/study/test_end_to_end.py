@@ -6,8 +6,12 @@ import numpy as np
 import pytest
 
 from app.cli import main
+from tests.chromium import launch
 from study import store as st
 from study.analysis import AnalysisError, analyze
+
+
+pytestmark = pytest.mark.e2e   # a real server process or a real browser
 
 
 @pytest.fixture(scope="module")
@@ -125,9 +129,7 @@ def test_report_opens_in_chromium(pilot_db, tmp_path):
         assert needle not in html
     png = tmp_path / "report.png"
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path="/usr/bin/chromium",
-                              args=["--no-sandbox", "--disable-gpu",
-                                    "--disable-background-networking"])
+        b = launch(p)
         page = b.new_page(viewport={"width": 1200, "height": 1600})
         page.goto(out.as_uri())
         assert "H1 (RMSE)" in page.inner_text("body")
@@ -171,8 +173,7 @@ def test_report_sections(pilot_db, tmp_path):
     # per-run data quality: one row per trial attempt, lateness p99 in ms
     assert html.count(">Controller ") >= 36 and "lateness p99 (ms)" in html
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path="/usr/bin/chromium",
-                              args=["--no-sandbox", "--disable-gpu"])
+        b = launch(p)
         page = b.new_page(viewport={"width": 1100, "height": 900})
         page.goto(out.as_uri())
         banner = page.locator("#synthetic")
