@@ -114,7 +114,7 @@ function drawPlot(d) {
   const dpr = window.devicePixelRatio || 1;
   c.width = Math.round(c.clientWidth * dpr); c.height = Math.round(c.clientHeight * dpr);
   g.setTransform(dpr, 0, 0, dpr, 0, 0);
-  const W = c.clientWidth, H = c.clientHeight, left = 64, right = 10, bottom = 22;
+  const W = c.clientWidth, H = c.clientHeight, left = 64, right = 24, bottom = 22;
   g.clearRect(0, 0, W, H);
   g.font = "11px system-ui, sans-serif";
   const t = d.t || [];
