@@ -7,7 +7,8 @@ from typing import Annotated, Literal, Union
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 __all__ = ["InputMessage", "StartMessage", "PingMessage", "ClientMessage", "QuestionnaireIn",
-           "FinalIn", "SubjectCreate", "StudyCreate", "ReasonIn", "LoginIn", "SeekIn"]
+           "FinalIn", "SubjectCreate", "StudyCreate", "ReasonIn", "LoginIn", "SeekIn",
+           "SubjectStateOut", "OkOut", "QuestionnaireOut", "NEUTRAL_LABEL"]
 
 
 class _Strict(BaseModel):
@@ -78,3 +79,53 @@ class LoginIn(_Strict):
 
 class SeekIn(_Strict):
     k: int = Field(ge=0)
+
+
+# -- what the subject's browser receives -----------------------------------------------
+# The blinding holds by type: no subject response has a field that could carry a condition
+# (no condition, order, mapping or trajectory), and the one label is a neutral one.
+
+#: the only label a subject sees ("Controller A" …; study.blinding draws them)
+NEUTRAL_LABEL = r"^Controller [A-Z]$"
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ItemOut(_Out):
+    id: str
+    text: str
+    low: str
+    high: str
+    min: int
+    max: int
+
+
+class SubjectTextsOut(_Out):
+    consent: str
+    instructions: str
+    questionnaire: str
+    done: str
+
+
+class SubjectStateOut(_Out):
+    step: Literal["consent", "instructions", "familiarisation", "run", "questionnaire",
+                  "final", "done"]
+    run: int
+    n_runs: int
+    label: str | None = Field(default=None, pattern=NEUTRAL_LABEL)
+    duration_s: float
+    viewer_key: str | None
+    active: bool
+    texts: SubjectTextsOut
+    view_choice: bool
+    items: list[ItemOut] | None = None
+
+
+class OkOut(_Out):
+    ok: bool
+
+
+class QuestionnaireOut(OkOut):
+    created: bool

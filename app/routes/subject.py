@@ -19,7 +19,8 @@ from study.protocol import ProtocolError, steps
 
 from ..pages import STATIC
 from ..deps import StoreDep, get_state
-from ..schemas import ClientMessage, FinalIn, QuestionnaireIn
+from ..schemas import (ClientMessage, FinalIn, OkOut, QuestionnaireIn, QuestionnaireOut,
+                       SubjectStateOut)
 from ..sessions import SubjectChannel
 
 router = APIRouter()
@@ -46,7 +47,7 @@ def subject_page(token: str, store: StoreDep):
     return FileResponse(STATIC / "subject.html", media_type="text/html")
 
 
-@router.get("/api/s/{token}/state")
+@router.get("/api/s/{token}/state", response_model=SubjectStateOut)
 def subject_state(token: str, request: Request, store: StoreDep):
     s = _subject(store, token)
     study = _study(request, s)
@@ -70,21 +71,21 @@ def subject_state(token: str, request: Request, store: StoreDep):
     return out
 
 
-@router.post("/api/s/{token}/consent")
+@router.post("/api/s/{token}/consent", response_model=OkOut)
 def consent(token: str, request: Request, store: StoreDep):
     s = _subject(store, token)
     _study(request, s).protocol.consent(s["id"])
     return {"ok": True}
 
 
-@router.post("/api/s/{token}/instructions")
+@router.post("/api/s/{token}/instructions", response_model=OkOut)
 def instructions(token: str, request: Request, store: StoreDep):
     s = _subject(store, token)
     _study(request, s).protocol.instructions_done(s["id"])
     return {"ok": True}
 
 
-@router.post("/api/s/{token}/questionnaire")
+@router.post("/api/s/{token}/questionnaire", response_model=QuestionnaireOut)
 def questionnaire(token: str, body: QuestionnaireIn, request: Request, store: StoreDep):
     s = _subject(store, token)
     row, created = _study(request, s).protocol.submit_questionnaire(s["id"], body.answers,
@@ -92,7 +93,7 @@ def questionnaire(token: str, body: QuestionnaireIn, request: Request, store: St
     return {"ok": True, "created": created}
 
 
-@router.post("/api/s/{token}/final")
+@router.post("/api/s/{token}/final", response_model=OkOut)
 def final(token: str, body: FinalIn, request: Request, store: StoreDep):
     s = _subject(store, token)
     _study(request, s).protocol.submit_final(s["id"], body.notes)

@@ -395,3 +395,37 @@ def test_slow_or_idle_connections_are_closed(srv):
         s.close()
         assert closed is not None and 9 <= closed <= 12, (mode, closed)
         count("slow connections closed after 10 s")
+
+
+def test_subject_responses_are_blinded_by_type():
+    """Every subject-facing HTTP route declares a response model, and no field of those
+    models could carry a condition: no condition, order, mapping or trajectory field, and the
+    label's type admits only a neutral label (issue 16 §3)."""
+    from pydantic import BaseModel, ValidationError
+
+    from app.routes.subject import router
+    from app.schemas import SubjectStateOut
+    forbidden = ("condition", "order", "labels", "trajector", "sequence", "controller")
+    routes = [r for r in router.routes
+              if getattr(r, "path", "").startswith("/api/s/") and hasattr(r, "response_model")]
+    assert len(routes) == 5
+
+    def fields(model):
+        for name, f in model.model_fields.items():
+            yield name
+            for t in getattr(f.annotation, "__args__", (f.annotation,)):
+                inner = getattr(t, "__args__", (t,))
+                for u in inner:
+                    if isinstance(u, type) and issubclass(u, BaseModel):
+                        yield from fields(u)
+    for r in routes:
+        assert r.response_model is not None, r.path
+        for name in fields(r.response_model):
+            assert not any(w in name.lower() for w in forbidden), (r.path, name)
+    base = dict(step="run", run=1, n_runs=6, duration_s=100.0, viewer_key=None, active=False,
+                texts=dict(consent="c", instructions="i", questionnaire="q", done="d"),
+                view_choice=False)
+    assert SubjectStateOut(**base, label="Controller B").label == "Controller B"
+    for bad in ("LISC", "NC", "Controller A (FISC)", "full information"):
+        with pytest.raises(ValidationError):
+            SubjectStateOut(**base, label=bad)
