@@ -12,6 +12,7 @@ from . import store as st
 from .config import StudyConfig, TestFamily, families_of
 from .protocol import steps
 from .service import load_study
+from .tables import counted_runs
 
 __all__ = ["collect", "analyze", "Analysis", "OutcomeResult", "FamilyResult", "AnalysisError",
            "data_quality"]
@@ -30,15 +31,11 @@ def collect(*, store: st.Store, study_id: int) -> dict:
     runs = st.list_runs(store=store, study_id=study_id)
     qs = st.list_questionnaires(store=store, study_id=study_id)
     by_subject = {}
+    counted = counted_runs(runs)     # one rule for the analysis, the export and the report
     for s in subjects:
         sp = steps(s)
-        latest = {}
-        for r in runs:
-            if r["subject_id"] != s["id"] or r["kind"] != "trial" or r["status"] != "complete":
-                continue
-            key = (r["condition"], r["trajectory"])
-            if key not in latest or r["attempt"] > latest[key]["attempt"]:
-                latest[key] = r
+        latest = {(r["condition"], r["trajectory"]): r for r in runs
+                  if r["subject_id"] == s["id"] and r["id"] in counted}
         rmse, missing = {}, []
         for c in cfg.conditions:
             vals = [latest[(c, t)]["rmse"] for t in cfg.trajectories if (c, t) in latest]
