@@ -476,7 +476,6 @@ def _exit_on_sigterm(*_) -> None:
 def _check_same_study(db: str, path: str, cfg) -> None:
     """``--study`` names the study to create in a new database. On a database that already
     holds studies it must be one of them (the server would otherwise ignore it)."""
-    import json
 
     from study import store as st
     from study.config import StudyConfig
@@ -490,8 +489,8 @@ def _check_same_study(db: str, path: str, cfg) -> None:
     if not rows:
         return
     for r in rows:
-        if StudyConfig.from_dict(json.loads(r["config_json"])) == cfg:
-            print(f"lisc: --study {path} is study #{r['id']} {r['name']!r} in {db}", flush=True)
+        if StudyConfig.from_dict(r.config) == cfg:
+            print(f"lisc: --study {path} is study #{r.id} {r.name!r} in {db}", flush=True)
             return
     last = rows[-1]
     raise _cli_error(f"--study: {path} differs from the study already in {db} "

@@ -18,10 +18,10 @@ class Replays:
         self._open: dict = {}   # key -> dict(samples, track, client, scene)
 
     def open(self, state, run: dict) -> str:
-        samples = st.get_samples(store=state.store, run_id=run["id"])
-        subject = st.get_subject(store=state.store, subject_id=run["subject_id"])
-        study = state.study(subject["study_id"])
-        track = course(run["kind"], run["trajectory"], study.config, study.params.v)
+        samples = st.get_samples(store=state.store, run_id=run.id)
+        subject = st.get_subject(store=state.store, subject_id=run.subject_id)
+        study = state.study(subject.study_id)
+        track = course(run.kind, run.trajectory, study.config, study.params.v)
         entry = {"samples": samples, "track": track, "client": None, "scene": None}
 
         def connected(client):

@@ -22,7 +22,6 @@ stale samples, time paused, missed ticks and dropped (out-of-order) input messag
 from __future__ import annotations
 
 import asyncio
-import json
 import math
 import sqlite3
 import threading
@@ -84,7 +83,7 @@ class SubjectChannel:
 class LiveRun:
     def __init__(self, manager: "SessionManager", subject: dict, run: dict, step, study):
         self.m = manager
-        self.subject_id = subject["id"]
+        self.subject_id = subject.id
         self.subject = subject
         self.run = run
         self.step = step
@@ -124,7 +123,7 @@ class LiveRun:
         self.view_choice = cfg.view == "subject-choice"
         self.view = "chase" if cfg.view == "chase" else "top"
         self.ended = None              # 'complete', 'aborted', 'restarted', 'interrupted'
-        self.label = json.loads(subject["labels_json"]).get(step.condition, "Practice") \
+        self.label = subject.labels.get(step.condition, "Practice") \
             if step.condition else "Practice"
         sp = steps(subject)
         self.run_number = step.index
@@ -162,7 +161,7 @@ class LiveRun:
             self._resume.clear()
             if self._paused_at is None:
                 self._paused_at = time.perf_counter()
-            self.m.writer.event("run_paused", subject_id=self.subject_id, run_id=self.run["id"],
+            self.m.writer.event("run_paused", subject_id=self.subject_id, run_id=self.run.id,
                                 detail={"reason": reason, "k": self.loop.k})
         self.pause_reasons.add(reason)
         self.m.ticker.remove(self)    # no tick between now and the resume
@@ -175,7 +174,7 @@ class LiveRun:
             return
         self.pause_reasons.discard(reason)
         if not self.pause_reasons:
-            self.m.writer.event("run_resumed", subject_id=self.subject_id, run_id=self.run["id"],
+            self.m.writer.event("run_resumed", subject_id=self.subject_id, run_id=self.run.id,
                                 detail={"reason": reason, "k": self.loop.k})
             self._resume.set()
 
@@ -211,7 +210,7 @@ class LiveRun:
         if not self.view_choice or mode not in VIEW_CODES or mode == self.view:
             return False
         self.view = mode
-        self.m.writer.event("view_changed", subject_id=self.subject_id, run_id=self.run["id"],
+        self.m.writer.event("view_changed", subject_id=self.subject_id, run_id=self.run.id,
                             detail={"view": mode, "k": self.loop.k})
         if self.phase != "running":
             self.draw()
@@ -236,7 +235,7 @@ class LiveRun:
             self.draw()
         except Exception as exc:  # a broken view must not stop the run's states
             self.m.writer.event("viewer_error", subject_id=self.subject_id,
-                                run_id=self.run["id"], detail={"error": repr(exc)})
+                                run_id=self.run.id, detail={"error": repr(exc)})
         steps_ = max(0, int(round(n)))
         for i in range(steps_, 0, -1):
             self.phase, self.countdown = "countdown", i
@@ -303,7 +302,7 @@ class LiveRun:
         self.loop.tick(axes, stale=stale, paused=self._flag_pause, lateness=info.lateness,
                        view=VIEW_CODES[self.view])
         self._flag_pause = False
-        self.m.writer.submit(self.run["id"], samples[k: k + 1], copy=False)
+        self.m.writer.submit(self.run.id, samples[k: k + 1], copy=False)
         self.m.stats.record(info)
         if self.loop.done:
             # This tick filled the last sample: the run leaves its group now, so no catch-up
@@ -447,14 +446,14 @@ class SessionManager:
         return lr.loop.samples[max(0, k - n): k]
 
     def start(self, subject: dict, run: dict, step, study) -> LiveRun:
-        old = self.runs.get(subject["id"])
+        old = self.runs.get(subject.id)
         if old is not None and old.task is not None and not old.task.done():
             old.task.cancel()
             self._release(old)
         lr = LiveRun(self, subject, run, step, study)
-        self.runs[subject["id"]] = lr
-        self.last[subject["id"]] = lr
-        if subject["id"] not in self.channels:
+        self.runs[subject.id] = lr
+        self.last[subject.id] = lr
+        if subject.id not in self.channels:
             lr.set_pause("socket")
         if self.db_lost:
             lr.set_pause("database")
@@ -475,7 +474,7 @@ class SessionManager:
         traceback.print_exception(exc)
         if lr is None or lr.ended:
             return
-        self.writer.event("run_crashed", subject_id=lr.subject_id, run_id=lr.run["id"],
+        self.writer.event("run_crashed", subject_id=lr.subject_id, run_id=lr.run.id,
                           detail={"error": repr(exc)})
         if lr.task is not None and not lr.task.done():
             lr.task.cancel()
@@ -546,13 +545,13 @@ class SessionManager:
             flushed = False
         if status == "complete":
             def record():
-                lr.study.protocol.complete_run(lr.run["id"], rmse=lr.loop.rmse(),
+                lr.study.protocol.complete_run(lr.run.id, rmse=lr.loop.rmse(),
                                                n_samples=n, quality=quality)
         elif status in ("aborted", "interrupted", "invalid"):
             rmse = lr.loop.rmse() if status == "invalid" else None
 
             def record():
-                st.finish_run(store=self.store, run_id=lr.run["id"], status=status, rmse=rmse,
+                st.finish_run(store=self.store, run_id=lr.run.id, status=status, rmse=rmse,
                               n_samples=n, reason=reason, quality=quality)
         else:
             record = None
@@ -563,7 +562,7 @@ class SessionManager:
                 try:
                     await self._in_thread(record, left())
                 except (asyncio.TimeoutError, sqlite3.Error) as exc:
-                    print(f"lisc: run {lr.run['id']} left 'running' for the next start to "
+                    print(f"lisc: run {lr.run.id} left 'running' for the next start to "
                           f"mark interrupted ({exc!r})", flush=True)
             return
         # The database may be locked, read-only or full: keep the run (and the subject's

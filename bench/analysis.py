@@ -50,15 +50,15 @@ def synthetic_db(path, n, rng):
                     c.execute("INSERT INTO runs (subject_id, step, kind, condition, trajectory, "
                               "attempt, status, started_at, ended_at, n_samples, rmse) VALUES "
                               "(?,?,?,?,?,1,'complete',0,0,2500,?)",
-                              (s["id"], k, "trial", step.condition, step.trajectory, rmse))
+                              (s.id, k, "trial", step.condition, step.trajectory, rmse))
                 elif step.kind == "questionnaire":
                     base = {"NC": 4.5, "FISC": 7.5, "LISC": 7.0}[step.condition]
                     ans = {q: int(np.clip(round(base + rng.normal(0, 1.5)), 0, 10))
                            for q in ("Q1", "Q2", "Q3")}
                     c.execute("INSERT INTO questionnaires (subject_id, condition, answers_json, "
                               "notes, submitted_at) VALUES (?,?,?,'',0)",
-                              (s["id"], step.condition, json.dumps(ans)))
-            c.execute("UPDATE subjects SET step = ? WHERE id = ?", (len(steps(s)) - 1, s["id"]))
+                              (s.id, step.condition, json.dumps(ans)))
+            c.execute("UPDATE subjects SET step = ? WHERE id = ?", (len(steps(s)) - 1, s.id))
     store.close()
 
 
@@ -69,9 +69,9 @@ def writer_rate(path, seconds=5.0):
     runs = []
     for i in range(100):
         s = enrol(store=store, study=study, code=f"W{i}")
-        study.protocol.consent(s["id"])
-        study.protocol.instructions_done(s["id"])
-        runs.append(study.protocol.start_run(s["id"])[0]["id"])
+        study.protocol.consent(s.id)
+        study.protocol.instructions_done(s.id)
+        runs.append(study.protocol.start_run(s.id)[0].id)
     w = SampleWriter(path)
     row = np.zeros((1, len(COLUMNS)))
     t0 = time.perf_counter()

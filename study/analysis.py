@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 
 import numpy as np
@@ -34,32 +33,32 @@ def collect(*, store: st.Store, study_id: int) -> dict:
     counted = counted_runs(runs)     # one rule for the analysis, the export and the report
     for s in subjects:
         sp = steps(s)
-        latest = {(r["condition"], r["trajectory"]): r for r in runs
-                  if r["subject_id"] == s["id"] and r["id"] in counted}
+        latest = {(r.condition, r.trajectory): r for r in runs
+                  if r.subject_id == s.id and r.id in counted}
         rmse, missing = {}, []
         for c in cfg.conditions:
-            vals = [latest[(c, t)]["rmse"] for t in cfg.trajectories if (c, t) in latest]
+            vals = [latest[(c, t)].rmse for t in cfg.trajectories if (c, t) in latest]
             if len(vals) == len(cfg.trajectories) and all(v is not None for v in vals):
                 rmse[c] = float(np.mean(vals))
             else:
                 missing.append(f"{c} runs")
         answers = {}
         for q in qs:
-            if q["subject_id"] == s["id"]:
-                answers[q["condition"]] = json.loads(q["answers_json"])
+            if q.subject_id == s.id:
+                answers[q.condition] = q.answers
         missing_q = [c for c in cfg.conditions if c not in answers]
-        if s.get("withdrawn_at") is not None:   # a drop-out: their data enter no test
-            missing = [f"withdrawn ({s['withdrawn_reason']})"]
+        if s.withdrawn:   # a drop-out: their data enter no test
+            missing = [f"withdrawn ({s.withdrawn_reason})"]
             missing_q = []
-        by_subject[s["code"]] = {
-            "idx": s["idx"], "sequence_index": s["sequence_index"],
-            "order": json.loads(s["order_json"]), "labels": json.loads(s["labels_json"]),
-            "trajectories": json.loads(s["trajectories_json"]), "rmse": rmse,
+        by_subject[s.code] = {
+            "idx": s.idx, "sequence_index": s.sequence_index,
+            "order": s.order, "labels": s.labels,
+            "trajectories": s.trajectories, "rmse": rmse,
             "answers": answers, "rmse_complete": not missing,
-            "questionnaire_complete": not missing_q and s.get("withdrawn_at") is None,
-            "withdrawn": s.get("withdrawn_at") is not None,
+            "questionnaire_complete": not missing_q and not s.withdrawn,
+            "withdrawn": s.withdrawn,
             "missing": missing + [f"{c} questionnaire" for c in missing_q],
-            "at_step": sp[s["step"]].kind, "runs": {f"{k[0]}/{k[1]}": v["rmse"]
+            "at_step": sp[s.step].kind, "runs": {f"{k[0]}/{k[1]}": v.rmse
                                                     for k, v in latest.items()},
         }
     return {"study": study, "subjects": by_subject}
@@ -207,7 +206,7 @@ def analyze(*, store: st.Store, study_id: int | None = None) -> Analysis:
     if not studies:
         raise AnalysisError("the database holds no study")
     if study_id is None:
-        study_id = studies[-1]["id"]
+        study_id = studies[-1].id
     data = collect(store=store, study_id=study_id)
     study, subs = data["study"], data["subjects"]
     cfg = study.config
@@ -276,20 +275,20 @@ def _counterbalancing(cfg, analysed) -> dict:
 def data_quality(*, store: st.Store, study_id: int, max_stale_fraction: float) -> dict:
     """Trial attempts by status (only 'complete' ones enter the analysis), the attempts that
     do not count with their reasons, and the stale, paused and missed figures of all."""
-    runs = [r for r in st.list_runs(store=store, study_id=study_id) if r["kind"] == "trial"]
+    runs = [r for r in st.list_runs(store=store, study_id=study_id) if r.kind == "trial"]
     by = {}
     for r in runs:
-        by[r["status"]] = by.get(r["status"], 0) + 1
+        by[r.status] = by.get(r.status, 0) + 1
 
     def total(key):
-        return sum(r[key] or 0 for r in runs)
+        return sum(getattr(r, key) or 0 for r in runs)
     return {
         "attempts": len(runs), "by_status": by,
-        "not_counted": [{"subject": r["subject_code"], "condition": r["condition"],
-                         "trajectory": r["trajectory"], "attempt": r["attempt"],
-                         "status": r["status"], "reason": r["reason"],
-                         "samples": r["n_samples"], "stale_samples": r["stale_samples"]}
-                        for r in runs if r["status"] not in ("complete", "running")],
+        "not_counted": [{"subject": r.subject_code, "condition": r.condition,
+                         "trajectory": r.trajectory, "attempt": r.attempt,
+                         "status": r.status, "reason": r.reason,
+                         "samples": r.n_samples, "stale_samples": r.stale_samples}
+                        for r in runs if r.status not in ("complete", "running")],
         "stale_samples": total("stale_samples"), "samples": total("n_samples"),
         "paused_s": round(total("paused_s"), 3), "missed_ticks": total("missed_ticks"),
         "dropped_inputs": total("dropped_inputs"), "max_stale_fraction": max_stale_fraction,

@@ -221,32 +221,32 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
     studies = st.list_studies(store=store)
     if not studies:
         raise ValueError("the database holds no study")
-    sid = study_id if study_id is not None else studies[-1]["id"]
+    sid = study_id if study_id is not None else studies[-1].id
     study = st.get_study(store=store, study_id=sid)
-    cfg = json.loads(study["config_json"])
+    cfg = study.config
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     subjects = st.list_subjects(store=store, study_id=sid)
-    by_id = {s["id"]: s for s in subjects}
+    by_id = {s.id: s for s in subjects}
     runs = st.list_runs(store=store, study_id=sid)
     events = [e for e in st.list_events(store=store)
-              if e["study_id"] == sid or e["subject_id"] in by_id]
-    virtual = {e["subject_id"] for e in events if e["kind"] == "virtual_subject"}
+              if e.study_id == sid or e.subject_id in by_id]
+    virtual = {e.subject_id for e in events if e.kind == "virtual_subject"}
     tables = {}
 
     rows = []
     for s in subjects:
-        order = json.loads(s["order_json"])
-        labels = json.loads(s["labels_json"])
-        trajs = json.loads(s["trajectories_json"])
-        row = {"subject": s["code"], "idx": s["idx"], "sequence_index": s["sequence_index"]}
+        order = s.order
+        labels = s.labels
+        trajs = s.trajectories
+        row = {"subject": s.code, "idx": s.idx, "sequence_index": s.sequence_index}
         row.update({f"order_{i + 1}": c for i, c in enumerate(order)})
         row.update({f"label_{c}": labels.get(c) for c in cfg["conditions"]})
         for c in cfg["conditions"]:
             row.update({f"trajectory_{c}_{i + 1}": t for i, t in enumerate(trajs.get(c, []))})
-        row.update({"age": s["age"], "gender": s["gender"], "step": s["step"],
-                    "at_step": steps(s)[s["step"]].kind, "virtual": s["id"] in virtual,
-                    "final_notes": s["final_notes"], "created_at": iso_utc(s["created_at"])})
+        row.update({"age": s.age, "gender": s.gender, "step": s.step,
+                    "at_step": steps(s)[s.step].kind, "virtual": s.id in virtual,
+                    "final_notes": s.final_notes, "created_at": iso_utc(s.created_at)})
         rows.append(row)
     tables["subjects.csv"] = pd.DataFrame(rows, columns=list(rows[0]) if rows else
                                           list(CODEBOOK["subjects.csv"]))
@@ -255,19 +255,19 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
 
     rows = []
     for q in st.list_questionnaires(store=store, study_id=sid):
-        labels = json.loads(by_id[q["subject_id"]]["labels_json"])
-        for item, ans in json.loads(q["answers_json"]).items():
-            rows.append({"subject": q["subject_code"], "condition": q["condition"],
-                         "label": labels.get(q["condition"]), "item": item, "answer": ans,
-                         "notes": q["notes"], "submitted_at": iso_utc(q["submitted_at"])})
+        labels = by_id[q.subject_id].labels
+        for item, ans in q.answers.items():
+            rows.append({"subject": q.subject_code, "condition": q.condition,
+                         "label": labels.get(q.condition), "item": item, "answer": ans,
+                         "notes": q.notes, "submitted_at": iso_utc(q.submitted_at)})
     tables["questionnaires.csv"] = pd.DataFrame(rows, columns=list(CODEBOOK["questionnaires.csv"]))
 
     rows = []
     for e in events:
-        row = {"event_id": e["id"], "at": iso_utc(e["at"]), "kind": e["kind"],
-               "subject": by_id[e["subject_id"]]["code"] if e["subject_id"] in by_id else None,
-               "run_id": e["run_id"]}
-        for k, v in sorted(json.loads(e["detail_json"] or "{}").items()):
+        row = {"event_id": e.id, "at": iso_utc(e.at), "kind": e.kind,
+               "subject": by_id[e.subject_id].code if e.subject_id in by_id else None,
+               "run_id": e.run_id}
+        for k, v in sorted(e.detail.items()):
             row[f"detail_{k}"] = v if isinstance(v, (int, float, str, bool)) or v is None \
                 else "; ".join(map(str, v)) if isinstance(v, list) else str(v)
         rows.append(row)
@@ -287,14 +287,14 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
     head = ["run_id", "subject", "condition", "trajectory", "attempt", "status", *cols]
     pd.DataFrame(columns=head).to_csv(p, index=False)
     for r in runs:
-        x = st.get_samples(store=store, run_id=r["id"])
+        x = st.get_samples(store=store, run_id=r.id)
         if not len(x):
             continue
         df = pd.DataFrame(x, columns=cols)
         df["k"] = df["k"].astype(int)
-        for c, v in (("status", r["status"]), ("attempt", r["attempt"]),
-                     ("trajectory", r["trajectory"]), ("condition", r["condition"] or "NC"),
-                     ("subject", safe_cell(r["subject_code"])), ("run_id", r["id"])):
+        for c, v in (("status", r.status), ("attempt", r.attempt),
+                     ("trajectory", r.trajectory), ("condition", r.condition or "NC"),
+                     ("subject", safe_cell(r.subject_code)), ("run_id", r.id)):
             df.insert(0, c, v)
         df[head].to_csv(p, mode="a", header=False, index=False, float_format="%.9g")
     tables["samples.csv"] = pd.DataFrame(columns=head)
@@ -312,20 +312,20 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
     p = out / "study.json"
     p.write_text(json.dumps(cfg, indent=1, ensure_ascii=False))
     paths.append(p)
-    if study["config_toml"]:
+    if study.config_toml:
         p = out / "study.toml"
-        p.write_text(study["config_toml"])
+        p.write_text(study.config_toml)
         paths.append(p)
     p = out / "design.json"
-    p.write_text(json.dumps({"controllers": json.loads(study["controllers_json"]),
-                             "params": json.loads(study["params_json"])}, indent=1))
+    p.write_text(json.dumps({"controllers": study.controllers,
+                             "params": study.params}, indent=1))
     paths.append(p)
     try:
         ver = version("lisc")
     except PackageNotFoundError:
         ver = "not installed"
     p = out / "README.md"
-    p.write_text(README.format(sid=sid, name=study["name"], version=ver, db=store.path,
+    p.write_text(README.format(sid=sid, name=study.name, version=ver, db=store.path,
                                when=iso_utc(datetime.datetime.now().timestamp())))
     paths.append(p)
     p = out / "manifest.sha256"

@@ -214,7 +214,7 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
     counts = {"interrupted": 0, "paused": 0, "invalid": 0, "stale_complete": 0}
     for i, traits in enumerate(cohort):
         subj = enrol(store=store, study=study, code=f"V{existing + i + 1:03d}")
-        sid = subj["id"]
+        sid = subj.id
         # marks the data as synthetic: the report and the export say so
         log_event(store=store, kind="virtual_subject", study_id=study.id, subject_id=sid,
                   detail={"source": "lisc pilot", "seed": seed, "index": i,
@@ -222,7 +222,7 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
         leniency = float(rng.normal())
         n_run = 0
         effort = {}
-        codes.append(subj["code"])
+        codes.append(subj.code)
         proto.consent(sid)
         proto.instructions_done(sid)
         rmse = {}
@@ -243,9 +243,9 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
                 n_run += 1
                 if trial and rng.random() < faults.interrupt:
                     cut = int(rng.integers(n // 10, n - 1))
-                    writer.submit(run["id"], loop.samples[:cut])
+                    writer.submit(run.id, loop.samples[:cut])
                     writer.flush()
-                    st.finish_run(store=store, run_id=run["id"], status="interrupted",
+                    st.finish_run(store=store, run_id=run.id, status="interrupted",
                                   n_samples=cut, reason="(pilot) simulated crash",
                                   quality={"stale_samples": int(loop.samples[:cut, STALE].sum()),
                                            "paused_s": 0.0, "missed_ticks": 0,
@@ -258,23 +258,23 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
                     paused_s = float(rng.uniform(2, 10))
                     loop.samples[kp, PAUSED] = 1.0    # the first sample after the resume
                     for kind, reason in (("run_paused", "input"), ("run_resumed", "input")):
-                        log_event(store=store, kind=kind, subject_id=sid, run_id=run["id"],
+                        log_event(store=store, kind=kind, subject_id=sid, run_id=run.id,
                                   detail={"reason": reason, "k": kp, "pilot": True})
                     counts["paused"] += 1
-                writer.submit(run["id"], loop.samples)
+                writer.submit(run.id, loop.samples)
                 n_stale = int(loop.samples[:, STALE].sum())
                 quality = {"stale_samples": n_stale, "paused_s": round(paused_s, 3),
                            "missed_ticks": 0, "dropped_inputs": 0}
                 if trial and n_stale > cfg.max_stale_fraction * n:
                     writer.flush()
-                    st.finish_run(store=store, run_id=run["id"], status="invalid",
+                    st.finish_run(store=store, run_id=run.id, status="invalid",
                                   rmse=loop.rmse(), n_samples=n, quality=quality,
                                   reason=f"stale input in {n_stale} of {n} samples (pilot)")
                     counts["invalid"] += 1
                     continue                      # repeated, as the server does
                 if stale is not None:
                     counts["stale_complete"] += 1
-                proto.complete_run(run["id"], rmse=loop.rmse(), n_samples=n, quality=quality)
+                proto.complete_run(run.id, rmse=loop.rmse(), n_samples=n, quality=quality)
                 if step.kind == "run":
                     rmse.setdefault(cond, []).append(loop.rmse())
                     effort.setdefault(cond, []).append(run_effort(loop.samples))

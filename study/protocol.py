@@ -11,7 +11,6 @@ The experimenter can restart a run (the reason is recorded); nothing is overwrit
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 
 from . import store as st
@@ -50,8 +49,8 @@ def course(kind: str, trajectory: str | None, config: StudyConfig, v: float):
 
 
 def steps(subject: dict) -> list:
-    order = json.loads(subject["order_json"])
-    trajs = json.loads(subject["trajectories_json"])
+    order = subject.order
+    trajs = subject.trajectories
     out = [Step("consent"), Step("instructions"), Step("familiarisation", trajectory="step")]
     n = 0
     for c in order:
@@ -76,23 +75,23 @@ class Protocol:
 
     def current(self, subject_id: int) -> Step:
         s = self.subject(subject_id)
-        return steps(s)[s["step"]]
+        return steps(s)[s.step]
 
     # -- transitions ------------------------------------------------------------------
     @staticmethod
     def _active(subject: dict) -> None:
-        if subject.get("withdrawn_at") is not None:
+        if subject.withdrawn:
             raise ProtocolError("this subject has withdrawn from the study")
 
     def _advance(self, subject: dict, expect_kind: str, event: str, detail=None) -> Step:
         self._active(subject)
         sp = steps(subject)
-        cur = sp[subject["step"]]
+        cur = sp[subject.step]
         if cur.kind != expect_kind:
             raise ProtocolError(f"expected step '{cur.kind}', not '{expect_kind}'")
-        st.set_subject_step(store=self.store, subject_id=subject["id"], expected=subject["step"],
-                            step=subject["step"] + 1, event=event, detail=detail)
-        return sp[subject["step"] + 1]
+        st.set_subject_step(store=self.store, subject_id=subject.id, expected=subject.step,
+                            step=subject.step + 1, event=event, detail=detail)
+        return sp[subject.step + 1]
 
     def consent(self, subject_id: int) -> Step:
         return self._advance(self.subject(subject_id), "consent", "consented")
@@ -104,10 +103,10 @@ class Protocol:
         """Open a new attempt of the current run (or familiarisation); ``(run, step)``."""
         s = self.subject(subject_id)
         self._active(s)
-        cur = steps(s)[s["step"]]
+        cur = steps(s)[s.step]
         if cur.kind not in ("run", "familiarisation"):
             raise ProtocolError(f"no run to start: the subject is at '{cur.kind}'")
-        run = st.create_run(store=self.store, subject_id=subject_id, step=s["step"],
+        run = st.create_run(store=self.store, subject_id=subject_id, step=s.step,
                             kind="trial" if cur.kind == "run" else "familiarisation",
                             condition=cur.condition, trajectory=cur.trajectory or "step")
         return run, cur
@@ -116,13 +115,13 @@ class Protocol:
                      quality: dict | None = None) -> Step:
         """The run is complete: record it and advance the subject, in one transaction."""
         run = st.get_run(store=self.store, run_id=run_id)
-        s = self.subject(run["subject_id"])
-        if run["step"] != s["step"]:
+        s = self.subject(run.subject_id)
+        if run.step != s.step:
             raise ProtocolError("this run is not the subject's current step")
-        st.complete_run(store=self.store, run_id=run_id, subject_id=s["id"], step=s["step"],
+        st.complete_run(store=self.store, run_id=run_id, subject_id=s.id, step=s.step,
                         rmse=None if not math.isfinite(rmse) else float(rmse),
                         n_samples=n_samples, quality=quality)
-        return steps(s)[s["step"] + 1]
+        return steps(s)[s.step + 1]
 
     def restart_run(self, subject_id: int, *, reason: str) -> Step:
         """Repeat the current run, or the one just completed (if nothing came after it).
@@ -135,25 +134,25 @@ class Protocol:
             raise ProtocolError("restart: a reason is required")
         s = self.subject(subject_id)
         sp = steps(s)
-        cur = sp[s["step"]]
+        cur = sp[s.step]
         runs = st.list_runs(store=self.store, subject_id=subject_id)
-        started_here = any(r["step"] == s["step"] for r in runs)
-        prev_is_run = s["step"] > 0 and sp[s["step"] - 1].kind in ("run", "familiarisation")
+        started_here = any(r.step == s.step for r in runs)
+        prev_is_run = s.step > 0 and sp[s.step - 1].kind in ("run", "familiarisation")
         if cur.kind in ("run", "familiarisation") and (started_here or not prev_is_run):
             for r in runs:
-                if r["step"] == s["step"] and r["status"] == "running":
-                    st.finish_run(store=self.store, run_id=r["id"], status="restarted",
+                if r.step == s.step and r.status == "running":
+                    st.finish_run(store=self.store, run_id=r.id, status="restarted",
                                   reason=reason)
-            st.log_event(store=self.store, kind="run_restart", study_id=s["study_id"],
-                         subject_id=subject_id, detail={"step": s["step"], "reason": reason})
+            st.log_event(store=self.store, kind="run_restart", study_id=s.study_id,
+                         subject_id=subject_id, detail={"step": s.step, "reason": reason})
             return cur
-        prev = s["step"] - 1
+        prev = s.step - 1
         if prev >= 0 and sp[prev].kind in ("run", "familiarisation"):
-            done = [r for r in runs if r["step"] == prev and r["status"] == "complete"]
+            done = [r for r in runs if r.step == prev and r.status == "complete"]
             for r in done:
-                st.finish_run(store=self.store, run_id=r["id"], status="restarted",
+                st.finish_run(store=self.store, run_id=r.id, status="restarted",
                               reason=reason)
-            st.set_subject_step(store=self.store, subject_id=subject_id, expected=s["step"],
+            st.set_subject_step(store=self.store, subject_id=subject_id, expected=s.step,
                                 step=prev, event="run_restart",
                                 detail={"reason": reason, "step": prev})
             return sp[prev]
@@ -187,12 +186,12 @@ class Protocol:
         s = self.subject(subject_id)
         self._active(s)
         sp = steps(s)
-        cur = sp[s["step"]]
+        cur = sp[s.step]
         if cur.kind != "questionnaire":
-            prev = sp[s["step"] - 1] if s["step"] > 0 else None
+            prev = sp[s.step - 1] if s.step > 0 else None
             if prev is not None and prev.kind == "questionnaire":
-                rows = [q for q in st.list_questionnaires(store=self.store, study_id=s["study_id"])
-                        if q["subject_id"] == subject_id and q["condition"] == prev.condition]
+                rows = [q for q in st.list_questionnaires(store=self.store, study_id=s.study_id)
+                        if q.subject_id == subject_id and q.condition == prev.condition]
                 if rows:
                     return rows[0], False
             raise ProtocolError(f"no questionnaire due: the subject is at '{cur.kind}'")

@@ -317,9 +317,9 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
     quality_rows, quality_note = _quality_rows(runs, p99)
     counted = runs[runs.counted]
     mm = fit_mixed_model(counted, trajectories=cfg.trajectories) if len(counted) else None
-    virtual = {e["subject_id"] for e in st.list_events(store=store)
-               if e["kind"] == "virtual_subject" and e["study_id"] == sid}
-    n_virtual = sum(1 for s in st.list_subjects(store=store, study_id=sid) if s["id"] in virtual)
+    virtual = {e.subject_id for e in st.list_events(store=store)
+               if e.kind == "virtual_subject" and e.study_id == sid}
+    n_virtual = sum(1 for s in st.list_subjects(store=store, study_id=sid) if s.id in virtual)
     ctx = {
         "css": Markup(_CSS), "name": cfg.name, "sid": sid, "n": res.n,
         "n_enrolled": res.n_enrolled,
@@ -405,23 +405,23 @@ def _examples(store, sid, study, subs, conds):
                   if s["rmse_complete"]), None)
     if first is None:
         return None, []
-    sub_id = next(s["id"] for s in st.list_subjects(store=store, study_id=sid)
-                  if s["code"] == first)
+    sub_id = next(s.id for s in st.list_subjects(store=store, study_id=sid)
+                  if s.code == first)
     runs = [r for r in st.list_runs(store=store, subject_id=sub_id)
-            if r["kind"] == "trial" and r["status"] == "complete"
-            and r["trajectory"] == cfg.trajectories[0]]
+            if r.kind == "trial" and r.status == "complete"
+            and r.trajectory == cfg.trajectories[0]]
     track = make_track(TrackConfig(kind=cfg.trajectories[0], duration=cfg.run_s,
                                    v=study.params.v))
     figs = []
     for c in conds:
-        rr = [r for r in runs if r["condition"] == c]
+        rr = [r for r in runs if r.condition == c]
         if not rr:
             continue
-        r = max(rr, key=lambda r: r["attempt"])
-        samples = st.get_samples(store=store, run_id=r["id"])
+        r = max(rr, key=lambda r: r.attempt)
+        samples = st.get_samples(store=store, run_id=r.id)
         if len(samples) == 0:
             continue
         figs.append(Markup(svg(run_figure(track, samples,
-                                          title=f"{first}, {c}, {r['trajectory']} track, "
-                                                f"RMSE {r['rmse']:.3f} m"))))
+                                          title=f"{first}, {c}, {r.trajectory} track, "
+                                                f"RMSE {r.rmse:.3f} m"))))
     return (f"Subject {first}, the {cfg.trajectories[0]} track, one run per condition.", figs)

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 
 from controllers import ControllerSet, VMParams
 
@@ -11,11 +10,7 @@ from .config import StudyConfig
 from .designs import load_controller_set
 from .protocol import Protocol, plan_for_subject
 
-__all__ = ["create_study", "load_study", "enrol", "LoadedStudy", "config_from_dict"]
-
-
-def config_from_dict(d: dict) -> StudyConfig:
-    return StudyConfig.from_dict(d)
+__all__ = ["create_study", "load_study", "enrol", "LoadedStudy"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,22 +25,22 @@ class LoadedStudy:
 def create_study(*, store: st.Store, config: StudyConfig, config_toml: str | None = None) -> int:
     """Create a study; its controller set is resolved now and frozen into the database."""
     cs, params = load_controller_set(config.controllers, v=config.v)
-    return st.create_study(store=store, name=config.name, seed=config.seed,
+    return st.insert_study(store=store, name=config.name, seed=config.seed,
                            config=config.to_dict(), config_toml=config_toml,
                            controllers=cs.to_dict(), params=params.to_dict())
 
 
 def load_study(*, store: st.Store, study_id: int) -> LoadedStudy:
     row = st.get_study(store=store, study_id=study_id)
-    config = config_from_dict(json.loads(row["config_json"]))
+    config = StudyConfig.from_dict(row.config)
     return LoadedStudy(id=study_id, config=config,
-                       controllers=ControllerSet.from_dict(json.loads(row["controllers_json"])),
-                       params=VMParams.from_dict(json.loads(row["params_json"])),
+                       controllers=ControllerSet.from_dict(row.controllers),
+                       params=VMParams.from_dict(row.params),
                        protocol=Protocol(store, config))
 
 
 def enrol(*, store: st.Store, study: LoadedStudy, code: str, age: int | None = None,
-          gender: str | None = None) -> dict:
+          gender: str | None = None) -> st.SubjectRow:
     if not isinstance(code, str) or not code.strip() or len(code) > 64:
         raise ValueError("code: expected a subject ID of 1..64 characters")
     if age is not None and (isinstance(age, bool) or not isinstance(age, int) or not 0 < age < 130):

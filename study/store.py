@@ -18,20 +18,19 @@ from pathlib import Path
 
 from controllers.loop import COLUMNS
 
+from .rows import RUN_QUALITY, EventRow, QuestionnaireRow, RunRow, StudyRow, SubjectRow
+
 __all__ = ["Store", "open_store", "StoreError", "NotFound", "SCHEMA_VERSION", "SAMPLE_COLUMNS",
-           "create_study", "get_study", "list_studies", "add_subject", "get_subject",
+           "insert_study", "get_study", "list_studies", "add_subject", "get_subject",
            "get_subject_by_token", "list_subjects", "withdraw_subject", "set_subject_step", "create_run",
            "finish_run", "get_run", "list_runs", "interrupt_running_runs", "save_questionnaire",
-           "list_questionnaires", "log_event", "list_events", "insert_samples", "get_samples",
+           "list_questionnaires", "log_event", "append_event", "list_events", "insert_samples", "get_samples",
            "set_final_notes", "DEFAULT_DB", "complete_run", "RUN_QUALITY", "DatabaseInUse", "lock_database",
-           "file_identity"]
+           "file_identity", "StudyRow", "SubjectRow", "RunRow", "QuestionnaireRow", "EventRow"]
 
 DEFAULT_DB = "data/lisc.db"
 SAMPLE_COLUMNS = tuple(c for c in COLUMNS)
 SCHEMA_VERSION = 4
-
-#: What each finished run records about its own quality (schema v2).
-RUN_QUALITY = ("stale_samples", "paused_s", "missed_ticks", "dropped_inputs")
 
 
 class StoreError(RuntimeError):
@@ -326,11 +325,7 @@ def open_store(path: str = DEFAULT_DB) -> Store:
         raise StoreError(f"cannot open database {path}: {exc}") from None
 
 
-def _row(r):
-    return None if r is None else dict(r)
-
-
-def _event(c, kind: str, *, study_id=None, subject_id=None, run_id=None, detail=None,
+def append_event(c, kind: str, *, study_id=None, subject_id=None, run_id=None, detail=None,
            at=None) -> None:
     """Append an audit event inside the caller's transaction; the study comes from the
     subject when not given."""
@@ -344,7 +339,7 @@ def _event(c, kind: str, *, study_id=None, subject_id=None, run_id=None, detail=
 
 # -- studies ---------------------------------------------------------------------------
 
-def create_study(*, store: Store, name: str, seed: int, config: dict, config_toml: str | None,
+def insert_study(*, store: Store, name: str, seed: int, config: dict, config_toml: str | None,
                  controllers: dict, params: dict) -> int:
     with store.tx() as c:
         cur = c.execute("INSERT INTO studies (name, seed, config_json, config_toml, "
@@ -352,27 +347,27 @@ def create_study(*, store: Store, name: str, seed: int, config: dict, config_tom
                         (name, seed, json.dumps(config), config_toml, json.dumps(controllers),
                          json.dumps(params), time.time()))
         sid = cur.lastrowid
-        _event(c, "study_created", study_id=sid, detail={"name": name})
+        append_event(c, "study_created", study_id=sid, detail={"name": name})
     return sid
 
 
-def get_study(*, store: Store, study_id: int) -> dict:
+def get_study(*, store: Store, study_id: int) -> StudyRow:
     with store.lock:
         r = store.conn.execute("SELECT * FROM studies WHERE id = ?", (study_id,)).fetchone()
     if r is None:
         raise NotFound(f"no study {study_id}")
-    return dict(r)
+    return StudyRow.from_sql(r)
 
 
-def list_studies(*, store: Store) -> list:
+def list_studies(*, store: Store) -> list[StudyRow]:
     with store.lock:
-        return [dict(r) for r in store.conn.execute("SELECT * FROM studies ORDER BY id")]
+        return [StudyRow.from_sql(r) for r in store.conn.execute("SELECT * FROM studies ORDER BY id")]
 
 
 # -- subjects --------------------------------------------------------------------------
 
 def add_subject(*, store: Store, study_id: int, code: str, plan_for, age: int | None = None,
-                gender: str | None = None) -> dict:
+                gender: str | None = None) -> SubjectRow:
     """Enrol a subject; ``plan_for(idx, slot)`` gives ``(sequence_index, order, labels,
     trajectories)``.
 
@@ -401,13 +396,13 @@ def add_subject(*, store: Store, study_id: int, code: str, plan_for, age: int | 
             (study_id, code, idx, slot, seq, json.dumps(order), json.dumps(labels),
              json.dumps(trajs), token, age, gender, time.time()))
         sid = cur.lastrowid
-        _event(c, "subject_added", study_id=study_id, subject_id=sid,
+        append_event(c, "subject_added", study_id=study_id, subject_id=sid,
                detail={"code": code, "idx": idx, "slot": slot, "sequence": seq,
                        "order": order})
-        return dict(c.execute("SELECT * FROM subjects WHERE id = ?", (sid,)).fetchone())
+        return SubjectRow.from_sql(c.execute("SELECT * FROM subjects WHERE id = ?", (sid,)).fetchone())
 
 
-def withdraw_subject(*, store: Store, subject_id: int, reason: str) -> dict:
+def withdraw_subject(*, store: Store, subject_id: int, reason: str) -> SubjectRow:
     """The subject drops out: their data stay but enter no analysis, they start no run, and
     their slot (their sequence) goes to the next subject enrolled."""
     if not isinstance(reason, str) or not reason.strip():
@@ -420,28 +415,29 @@ def withdraw_subject(*, store: Store, subject_id: int, reason: str) -> dict:
             raise StoreError(f"subject {r['code']!r} is already withdrawn")
         c.execute("UPDATE subjects SET withdrawn_at = ?, withdrawn_reason = ? WHERE id = ?",
                   (time.time(), reason.strip(), subject_id))
-        _event(c, "subject_withdrawn", study_id=r["study_id"], subject_id=subject_id,
+        append_event(c, "subject_withdrawn", study_id=r["study_id"], subject_id=subject_id,
                detail={"reason": reason.strip(), "slot": r["slot"]})
-        return dict(c.execute("SELECT * FROM subjects WHERE id = ?", (subject_id,)).fetchone())
+        return SubjectRow.from_sql(c.execute("SELECT * FROM subjects WHERE id = ?",
+                                             (subject_id,)).fetchone())
 
 
-def get_subject(*, store: Store, subject_id: int) -> dict:
+def get_subject(*, store: Store, subject_id: int) -> SubjectRow:
     with store.lock:
         r = store.conn.execute("SELECT * FROM subjects WHERE id = ?", (subject_id,)).fetchone()
     if r is None:
         raise NotFound(f"no subject {subject_id}")
-    return dict(r)
+    return SubjectRow.from_sql(r)
 
 
-def get_subject_by_token(*, store: Store, token: str) -> dict | None:
+def get_subject_by_token(*, store: Store, token: str) -> SubjectRow | None:
     with store.lock:
-        return _row(store.conn.execute("SELECT * FROM subjects WHERE token = ?",
-                                       (token,)).fetchone())
+        r = store.conn.execute("SELECT * FROM subjects WHERE token = ?", (token,)).fetchone()
+    return None if r is None else SubjectRow.from_sql(r)
 
 
-def list_subjects(*, store: Store, study_id: int) -> list:
+def list_subjects(*, store: Store, study_id: int) -> list[SubjectRow]:
     with store.lock:
-        return [dict(r) for r in store.conn.execute(
+        return [SubjectRow.from_sql(r) for r in store.conn.execute(
             "SELECT * FROM subjects WHERE study_id = ? ORDER BY idx", (study_id,))]
 
 
@@ -453,7 +449,7 @@ def set_subject_step(*, store: Store, subject_id: int, expected: int, step: int,
                         (step, subject_id, expected))
         if cur.rowcount != 1:
             raise StoreError(f"subject {subject_id} is not at step {expected}")
-        _event(c, event, subject_id=subject_id,
+        append_event(c, event, subject_id=subject_id,
                detail={"from": expected, "to": step, **(detail or {})})
 
 
@@ -466,7 +462,7 @@ def set_final_notes(*, store: Store, subject_id: int, notes: str) -> None:
 # -- runs ------------------------------------------------------------------------------
 
 def create_run(*, store: Store, subject_id: int, step: int, kind: str, condition: str | None,
-               trajectory: str) -> dict:
+               trajectory: str) -> RunRow:
     """A new attempt of the run at ``step``; a still-running attempt is marked interrupted."""
     with store.tx() as c:
         now = time.time()
@@ -480,9 +476,9 @@ def create_run(*, store: Store, subject_id: int, step: int, kind: str, condition
                         " status, started_at) VALUES (?,?,?,?,?,?, 'running', ?)",
                         (subject_id, step, kind, condition, trajectory, attempt, now))
         rid = cur.lastrowid
-        _event(c, "run_started", subject_id=subject_id, run_id=rid,
+        append_event(c, "run_started", subject_id=subject_id, run_id=rid,
                detail={"step": step, "attempt": attempt}, at=now)
-        return dict(c.execute("SELECT * FROM runs WHERE id = ?", (rid,)).fetchone())
+        return RunRow.from_sql(c.execute("SELECT * FROM runs WHERE id = ?", (rid,)).fetchone())
 
 
 def finish_run(*, store: Store, run_id: int, status: str, rmse: float | None = None,
@@ -508,7 +504,7 @@ def _finish_run(c, *, run_id: int, status: str, rmse=None, n_samples=None, reaso
               "missed_ticks = COALESCE(?, missed_ticks), "
               "dropped_inputs = COALESCE(?, dropped_inputs) WHERE id = ?",
               (status, time.time(), rmse, n_samples, reason, *q.values(), run_id))
-    _event(c, f"run_{status}", subject_id=r["subject_id"], run_id=run_id,
+    append_event(c, f"run_{status}", subject_id=r["subject_id"], run_id=run_id,
            detail={"reason": reason, "rmse": rmse,
                    **{k: v for k, v in q.items() if v is not None}})
     return dict(r)
@@ -527,19 +523,20 @@ def complete_run(*, store: Store, run_id: int, subject_id: int, step: int,
                         (step + 1, subject_id, step))
         if cur.rowcount != 1:
             raise StoreError(f"subject {subject_id} is not at step {step}")
-        _event(c, "run_done", subject_id=subject_id,
+        append_event(c, "run_done", subject_id=subject_id,
                detail={"from": step, "to": step + 1, "run_id": run_id})
 
 
-def get_run(*, store: Store, run_id: int) -> dict:
+def get_run(*, store: Store, run_id: int) -> RunRow:
     with store.lock:
         r = store.conn.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone()
     if r is None:
         raise NotFound(f"no run {run_id}")
-    return dict(r)
+    return RunRow.from_sql(r)
 
 
-def list_runs(*, store: Store, study_id: int | None = None, subject_id: int | None = None) -> list:
+def list_runs(*, store: Store, study_id: int | None = None,
+              subject_id: int | None = None) -> list[RunRow]:
     q = ("SELECT runs.*, subjects.code AS subject_code, subjects.idx AS subject_idx "
          "FROM runs JOIN subjects ON subjects.id = runs.subject_id")
     if subject_id is not None:
@@ -551,7 +548,7 @@ def list_runs(*, store: Store, study_id: int | None = None, subject_id: int | No
     else:
         arg = ()
     with store.lock:
-        return [dict(r) for r in store.conn.execute(q + " ORDER BY runs.id", arg)]
+        return [RunRow.from_sql(r) for r in store.conn.execute(q + " ORDER BY runs.id", arg)]
 
 
 def interrupt_running_runs(*, store: Store) -> list:
@@ -566,7 +563,7 @@ def interrupt_running_runs(*, store: Store) -> list:
                       "stale_samples = ?, reason = 'server stopped during the run' "
                       "WHERE id = ?", (now, n, int(stale), rid))
             sub = c.execute("SELECT subject_id FROM runs WHERE id = ?", (rid,)).fetchone()[0]
-            _event(c, "run_interrupted", subject_id=sub, run_id=rid,
+            append_event(c, "run_interrupted", subject_id=sub, run_id=rid,
                    detail={"samples_kept": n}, at=now)
     return ids
 
@@ -581,14 +578,15 @@ def save_questionnaire(*, store: Store, subject_id: int, condition: str, answers
                         "answers_json, notes, submitted_at) VALUES (?,?,?,?,?)",
                         (subject_id, condition, json.dumps(answers), notes, time.time()))
         created = cur.rowcount == 1
-        row = dict(c.execute("SELECT * FROM questionnaires WHERE subject_id = ? AND condition = ?",
-                             (subject_id, condition)).fetchone())
+        row = QuestionnaireRow.from_sql(c.execute(
+            "SELECT * FROM questionnaires WHERE subject_id = ? AND condition = ?",
+            (subject_id, condition)).fetchone())
     return row, created
 
 
-def list_questionnaires(*, store: Store, study_id: int) -> list:
+def list_questionnaires(*, store: Store, study_id: int) -> list[QuestionnaireRow]:
     with store.lock:
-        return [dict(r) for r in store.conn.execute(
+        return [QuestionnaireRow.from_sql(r) for r in store.conn.execute(
             "SELECT q.*, s.code AS subject_code, s.idx AS subject_idx FROM questionnaires q "
             "JOIN subjects s ON s.id = q.subject_id WHERE s.study_id = ? ORDER BY q.id",
             (study_id,))]
@@ -598,17 +596,18 @@ def log_event(*, store: Store, kind: str, study_id: int | None = None,
               subject_id: int | None = None, run_id: int | None = None,
               detail: dict | None = None) -> None:
     with store.tx() as c:
-        _event(c, kind, study_id=study_id, subject_id=subject_id, run_id=run_id, detail=detail)
+        append_event(c, kind, study_id=study_id, subject_id=subject_id, run_id=run_id, detail=detail)
 
 
-def list_events(*, store: Store, subject_id: int | None = None, run_id: int | None = None) -> list:
+def list_events(*, store: Store, subject_id: int | None = None,
+                run_id: int | None = None) -> list[EventRow]:
     q, arg = "SELECT * FROM events", ()
     if subject_id is not None:
         q, arg = q + " WHERE subject_id = ?", (subject_id,)
     elif run_id is not None:
         q, arg = q + " WHERE run_id = ?", (run_id,)
     with store.lock:
-        return [dict(r) for r in store.conn.execute(q + " ORDER BY id", arg)]
+        return [EventRow.from_sql(r) for r in store.conn.execute(q + " ORDER BY id", arg)]
 
 
 # -- samples ---------------------------------------------------------------------------

@@ -3,7 +3,6 @@ report's data quality and mixed model read."""
 from __future__ import annotations
 
 import datetime
-import json
 
 import numpy as np
 
@@ -29,12 +28,12 @@ def counted_runs(runs) -> set:
     subject, condition and trajectory."""
     latest = {}
     for r in runs:
-        if r["kind"] != "trial" or r["status"] != "complete":
+        if r.kind != "trial" or r.status != "complete":
             continue
-        key = (r["subject_id"], r["condition"], r["trajectory"])
-        if key not in latest or r["attempt"] > latest[key]["attempt"]:
+        key = (r.subject_id, r.condition, r.trajectory)
+        if key not in latest or r.attempt > latest[key].attempt:
             latest[key] = r
-    return {r["id"] for r in latest.values()}
+    return {r.id for r in latest.values()}
 
 
 def runs_frame(*, store: st.Store, study_id: int):
@@ -42,26 +41,26 @@ def runs_frame(*, store: st.Store, study_id: int):
     controller it ran (NC, free practice), the label "Practice" and period 0; ``period`` is
     the condition's position in the subject's order, ``position`` the run's within it."""
     import pandas as pd
-    subjects = {s["id"]: s for s in st.list_subjects(store=store, study_id=study_id)}
+    subjects = {s.id: s for s in st.list_subjects(store=store, study_id=study_id)}
     runs = st.list_runs(store=store, study_id=study_id)
     counted = counted_runs(runs)
     rows = []
     for r in runs:
-        s = subjects[r["subject_id"]]
-        order = json.loads(s["order_json"])
-        labels = json.loads(s["labels_json"])
-        trajs = json.loads(s["trajectories_json"])
-        fam = r["kind"] == "familiarisation"
-        cond = r["condition"] or "NC"
-        n = r["n_samples"] or 0
+        s = subjects[r.subject_id]
+        order = s.order
+        labels = s.labels
+        trajs = s.trajectories
+        fam = r.kind == "familiarisation"
+        cond = r.condition or "NC"
+        n = r.n_samples or 0
         rows.append({
-            "run_id": r["id"], "subject": r["subject_code"], "kind": r["kind"],
+            "run_id": r.id, "subject": r.subject_code, "kind": r.kind,
             "condition": cond, "label": "Practice" if fam else labels.get(cond),
             "period": 0 if fam else order.index(cond) + 1,
-            "position": 1 if fam else trajs.get(cond, []).index(r["trajectory"]) + 1,
-            "trajectory": r["trajectory"], "step": r["step"], "attempt": r["attempt"],
-            "status": r["status"], "counted": r["id"] in counted, "reason": r["reason"],
-            "n_samples": n, "stale_fraction": (r["stale_samples"] or 0) / n if n else None,
-            "rmse": r["rmse"], "started_at": iso_utc(r["started_at"]),
-            "ended_at": iso_utc(r["ended_at"]), **{k: r[k] for k in st.RUN_QUALITY}})
+            "position": 1 if fam else trajs.get(cond, []).index(r.trajectory) + 1,
+            "trajectory": r.trajectory, "step": r.step, "attempt": r.attempt,
+            "status": r.status, "counted": r.id in counted, "reason": r.reason,
+            "n_samples": n, "stale_fraction": (r.stale_samples or 0) / n if n else None,
+            "rmse": r.rmse, "started_at": iso_utc(r.started_at),
+            "ended_at": iso_utc(r.ended_at), **r.quality()})
     return pd.DataFrame(rows, columns=list(RUN_COLUMNS))

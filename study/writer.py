@@ -142,14 +142,14 @@ class SampleWriter:
             for run_id, rows in self._pending:
                 insert_samples(conn, run_id, rows)
             for kind, study_id, subject_id, run_id, detail, at in self._events:
-                _store._event(conn, kind, study_id=study_id, subject_id=subject_id,
-                              run_id=run_id, detail=detail, at=at)
+                _store.append_event(conn, kind, study_id=study_id, subject_id=subject_id,
+                                    run_id=run_id, detail=detail, at=at)
             for run_id, n in self._dropped_by_run.items():
                 row = conn.execute("SELECT subject_id FROM runs WHERE id = ?", (run_id,)).fetchone()
-                _store._event(conn, "samples_dropped", run_id=run_id,
-                              subject_id=row[0] if row else None,
-                              detail={"rows": n, "bound_rows": self.max_buffer_rows,
-                                      "error": self.error})
+                _store.append_event(conn, "samples_dropped", run_id=run_id,
+                                    subject_id=row[0] if row else None,
+                                    detail={"rows": n, "bound_rows": self.max_buffer_rows,
+                                            "error": self.error})
             conn.execute("COMMIT")
         except sqlite3.Error as exc:
             try:

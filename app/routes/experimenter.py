@@ -80,8 +80,8 @@ def dashboard(request: Request):
 
 @router.get("/api/x/studies")
 def studies(_: ExperimenterDep, store: StoreDep):
-    return [{"id": s["id"], "name": s["name"], "created_at": s["created_at"],
-             "controllers": json.loads(s["controllers_json"])["source"]}
+    return [{"id": s.id, "name": s.name, "created_at": s.created_at,
+             "controllers": s.controllers["source"]}
             for s in st.list_studies(store=store)]
 
 
@@ -99,9 +99,9 @@ def new_study(body: StudyCreate, _: ExperimenterDep, store: StoreDep):
 
 def _subject_row(request, s, study, sessions):
     sp = steps(s)
-    cur = sp[s["step"]]
-    live = sessions.runs.get(s["id"])
-    prev = sp[s["step"] - 1] if s["step"] > 0 else None
+    cur = sp[s.step]
+    live = sessions.runs.get(s.id)
+    prev = sp[s.step - 1] if s.step > 0 else None
     paused_for = sorted(live.pause_reasons) if live is not None else []
     # What each run control can do now (the dashboard enables only those).
     can = {"pause": live is not None and live.phase in ("countdown", "running", "paused")
@@ -110,23 +110,23 @@ def _subject_row(request, s, study, sessions):
            "abort": live is not None,
            "restart": live is not None or cur.kind in ("run", "familiarisation")
            or (prev is not None and prev.kind in ("run", "familiarisation"))}
-    withdrawn = s.get("withdrawn_at") is not None
+    withdrawn = s.withdrawn
     if withdrawn:
         can = {k: False for k in can}
     can["withdraw"] = not withdrawn
-    return {"id": s["id"], "code": s["code"], "idx": s["idx"], "age": s["age"],
-            "gender": s["gender"], "link": f"/s/{s['token']}",
-            "order": json.loads(s["order_json"]), "labels": json.loads(s["labels_json"]),
-            "trajectories": json.loads(s["trajectories_json"]),
-            "step": cur.kind, "step_index": s["step"], "n_steps": len(sp),
+    return {"id": s.id, "code": s.code, "idx": s.idx, "age": s.age,
+            "gender": s.gender, "link": f"/s/{s.token}",
+            "order": s.order, "labels": s.labels,
+            "trajectories": s.trajectories,
+            "step": cur.kind, "step_index": s.step, "n_steps": len(sp),
             "condition": cur.condition, "trajectory": cur.trajectory,
             "live": None if live is None else {"phase": live.phase, "t": live.loop.k * 0.04,
                                                "duration": live.track.n_ticks * 0.04,
                                                "paused_for": paused_for,
-                                               "run_id": live.run["id"]},
-            "can": can, "connected": s["id"] in sessions.channels,
-            "slot": s.get("slot"), "withdrawn": withdrawn,
-            "withdrawn_reason": s.get("withdrawn_reason")}
+                                               "run_id": live.run.id},
+            "can": can, "connected": s.id in sessions.channels,
+            "slot": s.slot, "withdrawn": withdrawn,
+            "withdrawn_reason": s.withdrawn_reason}
 
 
 @router.get("/api/x/studies/{study_id}/subjects")
@@ -173,7 +173,7 @@ async def pause(subject_id: RowId, body: ReasonIn, request: Request, _: Experime
     if lr is None:
         raise HTTPException(409, "no active run")
     lr.set_pause("experimenter")
-    state.writer.event("experimenter_pause", subject_id=subject_id, run_id=lr.run["id"],
+    state.writer.event("experimenter_pause", subject_id=subject_id, run_id=lr.run.id,
                        detail={"reason": body.reason})
     return {"ok": True}
 
@@ -204,7 +204,7 @@ async def restart(subject_id: RowId, body: ReasonIn, request: Request, _: Experi
     await state.sessions.stop_run(subject_id, "restarted", body.reason)
 
     def protocol_restart():
-        return state.study(s["study_id"]).protocol.restart_run(subject_id, reason=body.reason)
+        return state.study(s.study_id).protocol.restart_run(subject_id, reason=body.reason)
     step = await asyncio.to_thread(protocol_restart)
     state.sessions.push(subject_id, {"type": "step_changed"})
     return {"ok": True, "step": step.kind}
@@ -271,7 +271,7 @@ def replay(run_id: RowId, request: Request, _: ExperimenterDep, store: StoreDep)
         raise HTTPException(409, "the viewer is disabled on this server")
     run = st.get_run(store=store, run_id=run_id)
     key = state.replays.open(state, run)
-    return {"key": key, "n": run["n_samples"] or 0}
+    return {"key": key, "n": run.n_samples or 0}
 
 
 @router.post("/api/x/replay/{key}/seek")

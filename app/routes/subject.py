@@ -35,7 +35,7 @@ def _subject(store, token: str) -> dict:
 
 
 def _study(request, subject):
-    return get_state(request).study(subject["study_id"])
+    return get_state(request).study(subject.study_id)
 
 
 @router.get("/s/{token}", include_in_schema=False)
@@ -52,11 +52,11 @@ def subject_state(token: str, request: Request, store: StoreDep):
     s = _subject(store, token)
     study = _study(request, s)
     sp = steps(s)
-    cur = sp[s["step"]]
-    labels = json.loads(s["labels_json"])
+    cur = sp[s.step]
+    labels = s.labels
     state = get_state(request)
-    live = state.sessions.runs.get(s["id"])
-    out = {"step": "done" if s.get("withdrawn_at") is not None else cur.kind,
+    live = state.sessions.runs.get(s.id)
+    out = {"step": "done" if s.withdrawn else cur.kind,
            "run": cur.index, "n_runs": sum(1 for x in sp if x.kind == "run"),
            "label": labels.get(cur.condition) if cur.condition else None,
            "duration_s": (study.config.familiarisation_s if cur.kind == "familiarisation"
@@ -74,21 +74,21 @@ def subject_state(token: str, request: Request, store: StoreDep):
 @router.post("/api/s/{token}/consent", response_model=OkOut)
 def consent(token: str, request: Request, store: StoreDep):
     s = _subject(store, token)
-    _study(request, s).protocol.consent(s["id"])
+    _study(request, s).protocol.consent(s.id)
     return {"ok": True}
 
 
 @router.post("/api/s/{token}/instructions", response_model=OkOut)
 def instructions(token: str, request: Request, store: StoreDep):
     s = _subject(store, token)
-    _study(request, s).protocol.instructions_done(s["id"])
+    _study(request, s).protocol.instructions_done(s.id)
     return {"ok": True}
 
 
 @router.post("/api/s/{token}/questionnaire", response_model=QuestionnaireOut)
 def questionnaire(token: str, body: QuestionnaireIn, request: Request, store: StoreDep):
     s = _subject(store, token)
-    row, created = _study(request, s).protocol.submit_questionnaire(s["id"], body.answers,
+    row, created = _study(request, s).protocol.submit_questionnaire(s.id, body.answers,
                                                                      body.notes)
     return {"ok": True, "created": created}
 
@@ -96,7 +96,7 @@ def questionnaire(token: str, body: QuestionnaireIn, request: Request, store: St
 @router.post("/api/s/{token}/final", response_model=OkOut)
 def final(token: str, body: FinalIn, request: Request, store: StoreDep):
     s = _subject(store, token)
-    _study(request, s).protocol.submit_final(s["id"], body.notes)
+    _study(request, s).protocol.submit_final(s.id, body.notes)
     return {"ok": True}
 
 
@@ -113,7 +113,7 @@ async def subject_socket(websocket: WebSocket, token: str):
         return
     await websocket.accept()
     ch = SubjectChannel(websocket)
-    if not state.sessions.attach(s["id"], ch):
+    if not state.sessions.attach(s.id, ch):
         await websocket.send_text(json.dumps({
             "type": "refused", "message": "This session is already open in another tab or "
                                           "window. Close this one and continue there."}))
@@ -122,8 +122,8 @@ async def subject_socket(websocket: WebSocket, token: str):
     ch.task = asyncio.create_task(ch.pump())
     # Audit events from the socket go through the writer's queue: never a wait on SQLite here.
     writer = state.writer
-    writer.event("socket_connected", study_id=s["study_id"], subject_id=s["id"])
-    live = state.sessions.runs.get(s["id"])
+    writer.event("socket_connected", study_id=s.study_id, subject_id=s.id)
+    live = state.sessions.runs.get(s.id)
     if live is not None:
         ch.send(live.public_state())
     bad = 0
@@ -144,7 +144,7 @@ async def subject_socket(websocket: WebSocket, token: str):
                 win_t, win_n = now, 0
             win_n += 1
             if win_n > rate_limit:  # a flood: protect the other subjects' loops
-                writer.event("socket_flood", study_id=s["study_id"], subject_id=s["id"],
+                writer.event("socket_flood", study_id=s.study_id, subject_id=s.id,
                              detail={"limit_per_s": rate_limit})
                 await websocket.close(code=1008, reason=f"too many messages (over "
                                                         f"{rate_limit} a second)")
@@ -165,14 +165,14 @@ async def subject_socket(websocket: WebSocket, token: str):
             if msg is None:
                 state.rejected += 1
                 if bad <= 5 or bad % 100 == 0:
-                    writer.event("message_rejected", study_id=s["study_id"], subject_id=s["id"],
+                    writer.event("message_rejected", study_id=s.study_id, subject_id=s.id,
                                  detail={"reason": reason, "count": bad})
                 ch.send({"type": "error", "message": f"rejected: {reason}"})
                 if bad >= 200:
                     await websocket.close(code=1008, reason="too many invalid messages")
                     break
                 continue
-            live = state.sessions.runs.get(s["id"])
+            live = state.sessions.runs.get(s.id)
             if msg.type == "input":
                 if live is not None:
                     live.feed(msg.axes, msg.seq)
@@ -180,7 +180,7 @@ async def subject_socket(websocket: WebSocket, token: str):
                 if live is None and not starting:
                     # The start runs as its own task: the socket keeps reading (input, pings)
                     # while the protocol waits on the database.
-                    starting = asyncio.create_task(_start_run(state, s["id"], ch))
+                    starting = asyncio.create_task(_start_run(state, s.id, ch))
                     starting.add_done_callback(lambda _t: _clear_starting())
                 else:
                     ch.send(live.public_state())
@@ -192,10 +192,10 @@ async def subject_socket(websocket: WebSocket, token: str):
     except WebSocketDisconnect:
         pass
     finally:
-        state.sessions.detach(s["id"], ch)
+        state.sessions.detach(s.id, ch)
         if ch.task is not None:
             ch.task.cancel()
-        writer.event("socket_disconnected", study_id=s["study_id"], subject_id=s["id"])
+        writer.event("socket_disconnected", study_id=s.study_id, subject_id=s.id)
 
 
 async def _start_run(state, subject_id: int, ch: SubjectChannel) -> None:
@@ -206,7 +206,7 @@ async def _start_run(state, subject_id: int, ch: SubjectChannel) -> None:
 
     def begin():  # in a thread: the loop never waits on SQLite (which may be locked)
         subject = st.get_subject(store=state.store, subject_id=subject_id)
-        study = state.study(subject["study_id"])
+        study = state.study(subject.study_id)
         run, step = study.protocol.start_run(subject_id)
         return st.get_subject(store=state.store, subject_id=subject_id), study, run, step
     try:

@@ -108,7 +108,7 @@ async def subject_viewer_socket(websocket: WebSocket, token: str):
         await websocket.close(code=1008)
         return
     s = await asyncio.to_thread(st.get_subject_by_token, store=state.store, token=token)
-    live = state.sessions.runs.get(s["id"]) if s is not None else None
+    live = state.sessions.runs.get(s.id) if s is not None else None
     if live is None or live.viewer_key is None:
         await websocket.close(code=1008, reason="no run to show")
         return

@@ -3,6 +3,7 @@ bench/faults.py): kill -9 mid-run and restart."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import os
 import signal
@@ -61,8 +62,8 @@ def kill_cycle(tmp: Path, kill_at_s: float, code: str = "K1") -> dict:
         raise
     # The database as the kill left it (before any recovery).
     store = st.open_store(str(srv.db))
-    run = [r for r in st.list_runs(store=store, subject_id=sid) if r["kind"] == "trial"][0]
-    ks = st.get_samples(store=store, run_id=run["id"])[:, 0].astype(int)
+    run = [r for r in st.list_runs(store=store, subject_id=sid) if r.kind == "trial"][0]
+    ks = st.get_samples(store=store, run_id=run.id)[:, 0].astype(int)
     store.close()
     k_seen = int(round(seen["state"]["t"] / DT))  # ticks done when the last state was sent
     must_have = max(0, k_seen - 25)                # every tick more than 1 s before the kill
@@ -83,27 +84,24 @@ def kill_cycle(tmp: Path, kill_at_s: float, code: str = "K1") -> dict:
                         return m
         resumed_state = asyncio.run(resume())
         store = st.open_store(str(srv2.db))
-        runs = [r for r in st.list_runs(store=store, subject_id=sid) if r["kind"] == "trial"]
+        runs = [r for r in st.list_runs(store=store, subject_id=sid) if r.kind == "trial"]
         subj1 = st.get_subject(store=store, subject_id=sid)
-        events = [e["kind"] for e in st.list_events(store=store, subject_id=sid)]
+        events = [e.kind for e in st.list_events(store=store, subject_id=sid)]
         store.close()
     finally:
         srv2.stop()
     first, again = runs[0], runs[-1]
     checks = {
         "contiguous": contiguous,
-        "interrupted": first["status"] == "interrupted" and "run_interrupted" in events,
+        "interrupted": first.status == "interrupted" and "run_interrupted" in events,
         "same_step": [after[k] for k in ("step", "run", "label")] ==
                      [seen["during"][k] for k in ("step", "run", "label")] ==
                      [after["step"], 1, resumed_state["label"]],
-        "same_plan": subj0["labels_json"] == subj1["labels_json"] and
-                     subj0["step"] <= subj1["step"] and
-                     {k: subj0[k] for k in subj0.keys() if k not in ("step",)} ==
-                     {k: subj1[k] for k in subj1.keys() if k not in ("step",)},
-        "resumed_run": len(runs) == 2 and again["attempt"] == 2 and
-                       again["step"] == first["step"] and
-                       again["condition"] == first["condition"] and
-                       again["trajectory"] == first["trajectory"],
+        "same_plan": subj0.labels == subj1.labels and subj0.step <= subj1.step and
+                     dataclasses.replace(subj0, step=0) == dataclasses.replace(subj1, step=0),
+        "resumed_run": len(runs) == 2 and again.attempt == 2 and
+                       again.step == first.step and again.condition == first.condition and
+                       again.trajectory == first.trajectory,
     }
     return {"kill_at_s": kill_at_s, "k_seen": k_seen, "in_db": len(ks), "must_have": must_have,
             "lost_beyond_last_second": lost, "checks": checks,

@@ -67,9 +67,9 @@ def stall_case(tmp: Path, stall_s: float = 2.0) -> dict:
     finally:
         srv.stop()
     store = st.open_store(str(srv.db))
-    out["run"] = [r for r in st.list_runs(store=store, subject_id=sid) if r["kind"] == "trial"][0]
-    out["events"] = st.list_events(store=store, run_id=out["run"]["id"])
-    out["samples"] = st.get_samples(store=store, run_id=out["run"]["id"])
+    out["run"] = [r for r in st.list_runs(store=store, subject_id=sid) if r.kind == "trial"][0]
+    out["events"] = st.list_events(store=store, run_id=out["run"].id)
+    out["samples"] = st.get_samples(store=store, run_id=out["run"].id)
     store.close()
     return out
 
@@ -185,9 +185,9 @@ def lost_database_case(tmp: Path, how: str) -> dict:
         store = st.open_store(str(rescued[0]))
         runs = st.list_runs(store=store, subject_id=sid)
         out["runs"] = runs
-        trial = [r for r in runs if r["kind"] == "familiarisation"][0]
-        out["ks"] = st.get_samples(store=store, run_id=trial["id"])[:, 0].astype(int).tolist()
-        out["events"] = [e["kind"] for e in st.list_events(store=store, subject_id=sid)]
+        trial = [r for r in runs if r.kind == "familiarisation"][0]
+        out["ks"] = st.get_samples(store=store, run_id=trial.id)[:, 0].astype(int).tolist()
+        out["events"] = [e.kind for e in st.list_events(store=store, subject_id=sid)]
         store.close()
     return out
 
@@ -250,7 +250,7 @@ def sigterm_case(tmp: Path, *, viewer: bool) -> dict:
     last = seen["last"]
     store = st.open_store(str(srv.db))
     run = st.list_runs(store=store, subject_id=sid)[0]
-    ks = st.get_samples(store=store, run_id=run["id"])[:, 0].astype(int).tolist()
+    ks = st.get_samples(store=store, run_id=run.id)[:, 0].astype(int).tolist()
     store.close()
     out["run"] = run
     out["k_seen"] = int(round(last["t"] / DT))
@@ -300,16 +300,16 @@ def sigterm_locked_case(tmp: Path) -> dict:
         raise
     store = st.open_store(str(srv.db))
     run = st.list_runs(store=store, subject_id=sid)[0]
-    ks = st.get_samples(store=store, run_id=run["id"])[:, 0].astype(int).tolist()
+    ks = st.get_samples(store=store, run_id=run.id)[:, 0].astype(int).tolist()
     store.close()
     unsaved = sorted(tmp.glob("lisc.db.unsaved-*.db"))
     more = []
     if unsaved:
         s2 = st.open_store(str(unsaved[0]))
-        more = st.get_samples(store=s2, run_id=run["id"])[:, 0].astype(int).tolist()
+        more = st.get_samples(store=s2, run_id=run.id)[:, 0].astype(int).tolist()
         s2.close()
     out.update(in_db=len(ks), in_unsaved=len(more), unsaved=[str(p) for p in unsaved],
                all_ticks=sorted(ks + more) == list(range(len(ks) + len(more))),
-               lost=max(0, out["k_seen"] - len(ks) - len(more)), status=run["status"],
+               lost=max(0, out["k_seen"] - len(ks) - len(more)), status=run.status,
                log=(tmp / "server.log").read_text())
     return out

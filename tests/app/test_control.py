@@ -63,12 +63,12 @@ def test_pause_resume_abort_restart(srv):
     asyncio.run(go())
     store = st.open_store(str(srv.db))
     runs = st.list_runs(store=store, subject_id=sid)
-    assert [r["status"] for r in runs] == ["aborted", "restarted"]
-    assert [r["attempt"] for r in runs] == [1, 2]
-    assert runs[0]["reason"] == "wrong device" and runs[1]["reason"] == "sneezed"
-    kinds = [e["kind"] for e in st.list_events(store=store, subject_id=sid)]
+    assert [r.status for r in runs] == ["aborted", "restarted"]
+    assert [r.attempt for r in runs] == [1, 2]
+    assert runs[0].reason == "wrong device" and runs[1].reason == "sneezed"
+    kinds = [e.kind for e in st.list_events(store=store, subject_id=sid)]
     assert {"run_paused", "run_resumed", "experimenter_pause", "run_restart"} <= set(kinds)
-    samples = st.get_samples(store=store, run_id=runs[0]["id"])
+    samples = st.get_samples(store=store, run_id=runs[0].id)
     assert samples[:, 15].sum() >= 1  # the first tick after the resume carries the pause flag
     store.close()
 
@@ -96,9 +96,9 @@ def test_socket_drop_pauses_and_resumes(srv):
     asyncio.run(go())
     store = st.open_store(str(srv.db))
     ev = [e for e in st.list_events(store=store, subject_id=sid)]
-    paused = [json.loads(e["detail_json"]) for e in ev if e["kind"] == "run_paused"]
+    paused = [e.detail for e in ev if e.kind == "run_paused"]
     assert any(p["reason"] == "socket" for p in paused)
-    assert any(e["kind"] == "run_resumed" for e in ev)
+    assert any(e.kind == "run_resumed" for e in ev)
     store.close()
 
 
@@ -130,9 +130,9 @@ def test_invalid_messages_are_rejected_and_the_loop_keeps_ticking(srv):
     assert health["rejected_messages"] >= len(bad) + 1
     store = st.open_store(str(srv.db))
     run = st.list_runs(store=store, subject_id=sid)[0]
-    s = st.get_samples(store=store, run_id=run["id"])
+    s = st.get_samples(store=store, run_id=run.id)
     assert abs(s[:, 12]).max() <= 1.0 and abs(s[:, 13]).max() <= 1.0  # nothing invalid recorded
-    assert sum(e["kind"] == "message_rejected" for e in
+    assert sum(e.kind == "message_rejected" for e in
                st.list_events(store=store, subject_id=sid)) >= 5
     store.close()
 

@@ -80,9 +80,9 @@ def test_locked_database_is_reported_buffered_and_flushed(tmp_path):
         api(srv.url, f"/api/x/subjects/{sid}/abort", {"reason": "end of test"})
         store = st.open_store(str(srv.db))
         run = st.list_runs(store=store, subject_id=sid)[0]
-        ks = st.get_samples(store=store, run_id=run["id"])[:, 0].astype(int)
+        ks = st.get_samples(store=store, run_id=run.id)[:, 0].astype(int)
         store.close()
-        assert list(ks) == list(range(len(ks))) and len(ks) == run["n_samples"] >= 25 * 14
+        assert list(ks) == list(range(len(ks))) and len(ks) == run.n_samples >= 25 * 14
     finally:
         srv.stop()
 
@@ -128,11 +128,11 @@ def test_tab_closed_and_reopened_and_network_cut(tmp_path):
         time.sleep(1.0)
         store = st.open_store(str(srv.db))
         run = st.list_runs(store=store, subject_id=sid)[0]
-        samples = st.get_samples(store=store, run_id=run["id"])
+        samples = st.get_samples(store=store, run_id=run.id)
         ev = st.list_events(store=store, subject_id=sid)
         store.close()
-        paused = [json.loads(e["detail_json"]) for e in ev if e["kind"] == "run_paused"]
-        resumed = [e for e in ev if e["kind"] == "run_resumed"]
+        paused = [e.detail for e in ev if e.kind == "run_paused"]
+        resumed = [e for e in ev if e.kind == "run_resumed"]
         assert [p["reason"] for p in paused] == ["socket", "socket"]
         assert len(resumed) == 2
         # the pause is in the samples: the flag on the first tick after each resume, at the

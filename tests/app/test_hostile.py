@@ -403,7 +403,7 @@ def test_y_bystander_kept_its_rate_and_nothing_invalid_was_stored(env):
     store.close()
     assert bad == 0
     assert n > 25 * 5
-    assert sum(1 for e in ev if e["kind"] == "message_rejected") > 0  # audited
+    assert sum(1 for e in ev if e.kind == "message_rejected") > 0  # audited
     from study.config import StudyConfig
     items = {i.id: i for i in StudyConfig().items}
     for (a,) in qs:  # a generated body that was a complete, in-range questionnaire is fine

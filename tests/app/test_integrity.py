@@ -2,7 +2,6 @@
 to a race under load, silent input paused, one server per database, a vanished database
 noticed and saved, the event loop never waiting on SQLite, a bounded shutdown."""
 import asyncio
-import json
 import re
 import subprocess
 import sys
@@ -69,17 +68,17 @@ def test_many_short_runs_under_load_are_all_complete(tmp_path):
     events = st.list_events(store=store)
     store.close()
     assert counts == [7] * 8
-    full = [r for r in runs if r["n_samples"] == 50]
+    full = [r for r in runs if r.n_samples == 50]
     assert len(runs) >= 56 and len(full) >= 56
-    assert all(r["status"] == "complete" for r in full), [
-        (r["id"], r["status"], r["reason"]) for r in full if r["status"] != "complete"]
-    assert not [r for r in runs if r["status"] == "interrupted"]
-    assert not [e for e in events if e["kind"] == "run_crashed"]
-    done = [json.loads(e["detail_json"]) for e in events if e["kind"] == "run_done"]
-    assert sorted(d["run_id"] for d in done) == sorted(r["id"] for r in full)
+    assert all(r.status == "complete" for r in full), [
+        (r.id, r.status, r.reason) for r in full if r.status != "complete"]
+    assert not [r for r in runs if r.status == "interrupted"]
+    assert not [e for e in events if e.kind == "run_crashed"]
+    done = [e.detail for e in events if e.kind == "run_done"]
+    assert sorted(d["run_id"] for d in done) == sorted(r.id for r in full)
     for sid, _ in subjects:
         steps = [(d["from"], d["to"]) for e, d in zip(
-            [e for e in events if e["kind"] == "run_done"], done) if e["subject_id"] == sid]
+            [e for e in events if e.kind == "run_done"], done) if e.subject_id == sid]
         assert len(steps) == 7 and len(set(steps)) == 7 and all(b == a + 1 for a, b in steps)
 
 
@@ -89,15 +88,15 @@ def test_silent_input_stall_pauses_the_run(tmp_path):
     assert r["t_pause_s"] < 1.0, r["t_pause_s"]
     assert r["paused"]["paused_for"] == ["input"]
     assert r["dashboard"]["paused_for"] == ["input"]      # the dashboard shows the reason
-    paused = [json.loads(e["detail_json"]) for e in r["events"] if e["kind"] == "run_paused"]
+    paused = [e.detail for e in r["events"] if e.kind == "run_paused"]
     assert [p["reason"] for p in paused] == ["input"]
     run = r["run"]
     # ≈ 7 ticks had stale input (0.2 s → 0.5 s) out of 150: over 2 %, so the run is invalid
-    assert 3 <= run["stale_samples"] <= 12, run
-    assert run["status"] == "invalid" and "stale input" in run["reason"]
-    assert 1.0 <= run["paused_s"] <= 3.0
-    assert run["n_samples"] == 150 and len(r["samples"]) == 150
-    assert int(r["samples"][:, 14].sum()) == run["stale_samples"]
+    assert 3 <= run.stale_samples <= 12, run
+    assert run.status == "invalid" and "stale input" in run.reason
+    assert 1.0 <= run.paused_s <= 3.0
+    assert run.n_samples == 150 and len(r["samples"]) == 150
+    assert int(r["samples"][:, 14].sum()) == run.stale_samples
 
 
 def test_two_servers_on_one_database(tmp_path):
@@ -110,10 +109,10 @@ def test_two_servers_on_one_database(tmp_path):
     assert "dashboard" not in r["second_out"]          # no address that belongs to nothing
     assert r["second_s"] < 10
     assert r["first_alive"] and r["still_ticking"]
-    assert [x["status"] for x in r["runs_after_second"]] == ["running"]  # untouched
+    assert [x.status for x in r["runs_after_second"]] == ["running"]  # untouched
     # after kill -9 the lock is gone with the process: the restart works and recovers
     assert r["restart_health"]["ok"]
-    assert [x["status"] for x in r["runs_after_restart"]] == ["interrupted"]
+    assert [x.status for x in r["runs_after_restart"]] == ["interrupted"]
 
 
 @pytest.mark.parametrize("how", ["removed", "replaced"])
@@ -132,8 +131,8 @@ def test_database_file_removed_or_replaced(tmp_path, how):
     # end (interrupted by the shutdown) with its audit trail
     ks = r["ks"]
     assert ks == list(range(len(ks))) and len(ks) >= int(round(r["last_t"] / 0.04))
-    fam = [x for x in r["runs"] if x["kind"] == "familiarisation"][0]
-    assert fam["status"] == "interrupted" and fam["n_samples"] == len(ks)
+    fam = [x for x in r["runs"] if x.kind == "familiarisation"][0]
+    assert fam.status == "interrupted" and fam.n_samples == len(ks)
     assert "run_paused" in r["events"] and "run_interrupted" in r["events"]
 
 
@@ -205,9 +204,9 @@ def test_sigterm_is_quick_and_loses_nothing(tmp_path, viewer):
     r = sigterm_case(tmp_path, viewer=viewer)
     assert r["rc"] == 0, r
     assert r["sigterm_s"] <= 1.0, r["sigterm_s"]
-    assert r["run"]["status"] == "interrupted", r["run"]
+    assert r["run"].status == "interrupted", r["run"]
     assert r["contiguous"] and r["lost"] == 0, r
-    assert r["run"]["n_samples"] == r["in_db"]
+    assert r["run"].n_samples == r["in_db"]
 
 
 def test_sigterm_with_the_database_locked_is_bounded_and_keeps_the_rows(tmp_path):

@@ -32,8 +32,8 @@ def env(tmp_path):
         sid = create_study(store=store, config=StudyConfig(**cfg))
         study = load_study(store=store, study_id=sid)
         subj = enrol(store=store, study=study, code=f"S{sid}")
-        study.protocol.consent(subj["id"])
-        study.protocol.instructions_done(subj["id"])
+        study.protocol.consent(subj.id)
+        study.protocol.instructions_done(subj.id)
         return study, subj
     writer = SampleWriter(db, flush_interval=0.05, store=store)
     yield store, writer, make
@@ -46,10 +46,10 @@ async def _start(store, writer, study, subj, *, settings=Settings(viewer=False, 
     m.bind(asyncio.get_running_loop())
     ws = FakeSocket()
     ch = sess.SubjectChannel(ws)
-    m.attach(subj["id"], ch)
+    m.attach(subj.id, ch)
     ch.task = asyncio.get_running_loop().create_task(ch.pump())
-    run, step = study.protocol.start_run(subj["id"])
-    lr = m.start(st.get_subject(store=store, subject_id=subj["id"]), run, step, study)
+    run, step = study.protocol.start_run(subj.id)
+    lr = m.start(st.get_subject(store=store, subject_id=subj.id), run, step, study)
     return m, lr, ws
 
 
@@ -73,12 +73,12 @@ def test_catch_up_ticks_never_tick_a_finished_run(env, monkeypatch):
         return m, lr
     m, lr = asyncio.run(go())
     assert failures == []
-    run = st.list_runs(store=store, subject_id=subj["id"])[0]
-    assert (run["status"], run["n_samples"]) == ("complete", 10)
-    assert st.get_subject(store=store, subject_id=subj["id"])["step"] == 3  # advanced once
-    done = [e for e in st.list_events(store=store, subject_id=subj["id"])
-            if e["kind"] == "run_done"]
-    assert len(done) == 1 and json.loads(done[0]["detail_json"])["run_id"] == run["id"]
+    run = st.list_runs(store=store, subject_id=subj.id)[0]
+    assert (run.status, run.n_samples) == ("complete", 10)
+    assert st.get_subject(store=store, subject_id=subj.id).step == 3  # advanced once
+    done = [e for e in st.list_events(store=store, subject_id=subj.id)
+            if e.kind == "run_done"]
+    assert len(done) == 1 and done[0].detail["run_id"] == run.id
 
 
 @pytest.mark.parametrize("status", ["interrupted", "aborted"])
@@ -98,9 +98,9 @@ def test_a_run_with_all_its_samples_is_complete_whatever_ends_it(env, status):
         await asyncio.sleep(0.1)
         return lr
     asyncio.run(go())
-    run = st.list_runs(store=store, subject_id=subj["id"])[0]
-    assert run["status"] == "complete" and run["n_samples"] == 10
-    assert st.get_subject(store=store, subject_id=subj["id"])["step"] == 3
+    run = st.list_runs(store=store, subject_id=subj.id)[0]
+    assert run.status == "complete" and run.n_samples == 10
+    assert st.get_subject(store=store, subject_id=subj.id).step == 3
 
 
 def test_silent_input_pauses_the_run_and_input_resumes_it(env):
@@ -125,14 +125,14 @@ def test_silent_input_pauses_the_run_and_input_resumes_it(env):
     # the run stopped ticking within the timeout: ≤ 0.3 s of silence + one tick
     assert paused[2] - k_stall <= int(0.3 / 0.04) + 2
     assert any(m.get("paused_for") == ["input"] for m in ws.sent if m["type"] == "state")
-    run = st.list_runs(store=store, subject_id=subj["id"])[0]
-    ev = [e for e in st.list_events(store=store, subject_id=subj["id"])]
-    reasons = [json.loads(e["detail_json"])["reason"] for e in ev if e["kind"] == "run_paused"]
-    assert reasons == ["input"] and any(e["kind"] == "run_resumed" for e in ev)
+    run = st.list_runs(store=store, subject_id=subj.id)[0]
+    ev = [e for e in st.list_events(store=store, subject_id=subj.id)]
+    reasons = [e.detail["reason"] for e in ev if e.kind == "run_paused"]
+    assert reasons == ["input"] and any(e.kind == "run_resumed" for e in ev)
     # stale ticks: between 0.2 s (stale) and 0.3 s (pause) of silence
-    assert 1 <= run["stale_samples"] <= 4
-    assert 0.35 <= run["paused_s"] <= 1.0     # 0.8 s of silence less the 0.3 s timeout
-    assert run["missed_ticks"] is not None and run["dropped_inputs"] == 0
+    assert 1 <= run.stale_samples <= 4
+    assert 0.35 <= run.paused_s <= 1.0     # 0.8 s of silence less the 0.3 s timeout
+    assert run.missed_ticks is not None and run.dropped_inputs == 0
 
 
 def test_older_or_repeated_seq_is_dropped_and_counted(env):
@@ -157,9 +157,9 @@ def test_older_or_repeated_seq_is_dropped_and_counted(env):
         return held, after
     held, after = asyncio.run(go())
     assert held == (0.5, 0.0) and after == (0.1, 0.0)
-    run = [r for r in st.list_runs(store=store, subject_id=subj["id"])][0]
-    assert run["dropped_inputs"] == 2
-    axes = st.get_samples(store=store, run_id=run["id"])[:, 12]
+    run = [r for r in st.list_runs(store=store, subject_id=subj.id)][0]
+    assert run.dropped_inputs == 2
+    axes = st.get_samples(store=store, run_id=run.id)[:, 12]
     assert not (axes == -0.9).any()
 
 
@@ -173,8 +173,8 @@ def test_too_much_stale_input_makes_a_trial_run_invalid_and_repeated(env):
         while not lr.task.done():
             lr.feed((0.0, 0.0))
             await asyncio.sleep(0.02)
-        run, step = study.protocol.start_run(subj["id"])       # the first trial run
-        lr = m.start(st.get_subject(store=store, subject_id=subj["id"]), run, step, study)
+        run, step = study.protocol.start_run(subj.id)       # the first trial run
+        lr = m.start(st.get_subject(store=store, subject_id=subj.id), run, step, study)
         n = 0
         while not lr.task.done():
             n += 1
@@ -185,12 +185,12 @@ def test_too_much_stale_input_makes_a_trial_run_invalid_and_repeated(env):
             await asyncio.sleep(0.02)
         return lr
     asyncio.run(go())
-    trial = [r for r in st.list_runs(store=store, subject_id=subj["id"]) if r["kind"] == "trial"]
-    assert len(trial) == 1 and trial[0]["status"] == "invalid"
-    assert trial[0]["stale_samples"] > 0.02 * trial[0]["n_samples"]
-    assert "stale input" in trial[0]["reason"]
+    trial = [r for r in st.list_runs(store=store, subject_id=subj.id) if r.kind == "trial"]
+    assert len(trial) == 1 and trial[0].status == "invalid"
+    assert trial[0].stale_samples > 0.02 * trial[0].n_samples
+    assert "stale input" in trial[0].reason
     # repeated like an interrupted run: the subject is still at that run
-    s = st.get_subject(store=store, subject_id=subj["id"])
-    assert s["step"] == trial[0]["step"]
-    run2, _ = study.protocol.start_run(subj["id"])
-    assert run2["attempt"] == 2 and run2["step"] == trial[0]["step"]
+    s = st.get_subject(store=store, subject_id=subj.id)
+    assert s.step == trial[0].step
+    run2, _ = study.protocol.start_run(subj.id)
+    assert run2.attempt == 2 and run2.step == trial[0].step

@@ -1,6 +1,5 @@
 """The subject's view and the dashboard as people use them (issue 12), in Debian's Chromium:
 what is drawn (pixels of screenshots) and what can be clicked, not only the routes."""
-import json
 import time
 
 import numpy as np
@@ -117,11 +116,11 @@ def test_both_views_show_the_scene_and_every_switch_is_recorded(server, browser,
     try:
         run = next(r for r in st.list_runs(store=store, subject_id=s["id"]))
         ev = [e for e in st.list_events(store=store, subject_id=s["id"])
-              if e["kind"] == "view_changed"]
-        assert [json.loads(e["detail_json"])["view"] for e in ev] == ["chase", "top"]
-        samples = st.get_samples(store=store, run_id=run["id"])
+              if e.kind == "view_changed"]
+        assert [e.detail["view"] for e in ev] == ["chase", "top"]
+        samples = st.get_samples(store=store, run_id=run.id)
         view_col = samples[:, st.SAMPLE_COLUMNS.index("view")]
-        k_chase, k_top = (json.loads(e["detail_json"])["k"] for e in ev)
+        k_chase, k_top = (e.detail["k"] for e in ev)
         assert (view_col[:k_chase] == 0).all() and (view_col[k_chase:k_top] == 1).all()
         assert (view_col[k_top:] == 0).all() and k_top > k_chase + 10
     finally:
@@ -199,7 +198,7 @@ def test_gamepad_stick_moves_the_tip_and_the_selector_switches(server, browser):
     store = _store(server)
     try:
         run = st.list_runs(store=store, subject_id=s["id"])[0]
-        x = st.get_samples(store=store, run_id=run["id"])
+        x = st.get_samples(store=store, run_id=run.id)
         a0 = x[:, st.SAMPLE_COLUMNS.index("axis_0")]
         d_m = x[:, st.SAMPLE_COLUMNS.index("d_m")]
         assert np.isclose(a0, 0.8).sum() > 25 and np.isclose(a0, -0.6).sum() > 10

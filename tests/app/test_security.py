@@ -149,8 +149,8 @@ def test_second_viewer_is_refused_and_share_url_is_dropped(srv):
     count("second viewer clients refused")
     time.sleep(1.0)
     store = st.open_store(str(srv.db))
-    dropped = [json.loads(e["detail_json"]) for e in st.list_events(store=store)
-               if e["kind"] == "viewer_message_dropped"]
+    dropped = [e.detail for e in st.list_events(store=store)
+               if e.kind == "viewer_message_dropped"]
     store.close()
     types = [d["type"] for d in dropped]
     assert "ShareUrlRequest" in types and "RunJavascriptMessage" in types and None in types

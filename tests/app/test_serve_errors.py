@@ -117,8 +117,8 @@ def test_pilot_drives_a_real_server(tmp_path):
         srv.stop()
     store = st.open_store(str(srv.db))
     runs = st.list_runs(store=store, study_id=1)
-    assert len([x for x in runs if x["status"] == "complete"]) == 8
-    assert all(x["n_samples"] == 50 for x in runs if x["kind"] == "trial")
+    assert len([x for x in runs if x.status == "complete"]) == 8
+    assert all(x.n_samples == 50 for x in runs if x.kind == "trial")
     assert len(st.list_questionnaires(store=store, study_id=1)) == 6
     store.close()
     # no token: one line

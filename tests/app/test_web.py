@@ -145,19 +145,19 @@ def session(server, browser):
 def test_database_holds_runs_samples_answers(server, session):
     store = st.open_store(str(server.db))
     subj = st.list_subjects(store=store, study_id=1)[0]
-    runs = st.list_runs(store=store, subject_id=subj["id"])
-    done = [r for r in runs if r["status"] == "complete"]
-    assert len([r for r in done if r["kind"] == "trial"]) == 6
-    assert len([r for r in done if r["kind"] == "familiarisation"]) == 1
-    assert {r["condition"] for r in done if r["kind"] == "trial"} == {"NC", "FISC", "LISC"}
+    runs = st.list_runs(store=store, subject_id=subj.id)
+    done = [r for r in runs if r.status == "complete"]
+    assert len([r for r in done if r.kind == "trial"]) == 6
+    assert len([r for r in done if r.kind == "familiarisation"]) == 1
+    assert {r.condition for r in done if r.kind == "trial"} == {"NC", "FISC", "LISC"}
     qs = st.list_questionnaires(store=store, study_id=1)
-    assert len(qs) == 3 and all(set(json.loads(q["answers_json"])) == {"Q1", "Q2", "Q3"} for q in qs)
-    assert st.get_subject(store=store, subject_id=subj["id"])["final_notes"] == "done"
+    assert len(qs) == 3 and all(set(q.answers) == {"Q1", "Q2", "Q3"} for q in qs)
+    assert st.get_subject(store=store, subject_id=subj.id).final_notes == "done"
     c = {n: i for i, n in enumerate(COLUMNS)}
     moved = []
     for r in done:
-        s = st.get_samples(store=store, run_id=r["id"])
-        assert len(s) == r["n_samples"] > 40
+        s = st.get_samples(store=store, run_id=r.id)
+        assert len(s) == r.n_samples > 40
         held = s[:, c["axis_0"]] == 1.0
         assert held.sum() > 10, "the held key did not reach the loop"
         assert np.all(s[held, c["uh_a"]] == pytest.approx(0.8))

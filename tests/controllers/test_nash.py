@@ -172,8 +172,11 @@ def test_best_response_rejects_a_silently_wrong_care(monkeypatch):
 @pytest.mark.slow
 def test_hard_games_cold_start_never_returns_a_wrong_root():
     """The seeded hard set (tests/controllers/hard_games.py: rank-1 Q, R over 3 decades,
-    strong cross-weights). Measured: 83/100 solved (76 with the team-LQR start alone, 7 more
-    by the fallbacks), 0 of them wrong by an independent best-response check."""
+    strong cross-weights). Measured: 83/100 solved on an Intel Xeon (76 with the team-LQR
+    start alone, 7 more by the fallbacks), 82/100 on an AMD EPYC (OpenBLAS picks its kernels
+    per CPU and a borderline game flips), 0 of them wrong by an independent best-response
+    check on either. The floor is the lower count less two: no CPU fails it, a regression of
+    the fallbacks does."""
     from tests.controllers.hard_games import hard_games, is_stabilising_nash
     solved = 0
     for A, B, Q, R in hard_games():
@@ -183,4 +186,4 @@ def test_hard_games_cold_start_never_returns_a_wrong_root():
             continue
         solved += 1
         assert is_stabilising_nash(A, B, Q, R, r.P, r.K)
-    assert solved >= 83
+    assert solved >= 80, solved

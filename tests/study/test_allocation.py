@@ -52,19 +52,19 @@ def test_a_drop_out_sequence_goes_to_the_next_subject(tmp_path):
     sid = create_study(store=store, config=StudyConfig(seed=4))
     study = load_study(store=store, study_id=sid)
     subs = [enrol(store=store, study=study, code=f"S{i}") for i in range(4)]
-    assert [s["slot"] for s in subs] == [0, 1, 2, 3]
-    gone = st.withdraw_subject(store=store, subject_id=subs[1]["id"], reason="felt unwell")
-    assert gone["withdrawn_reason"] == "felt unwell"
+    assert [s.slot for s in subs] == [0, 1, 2, 3]
+    gone = st.withdraw_subject(store=store, subject_id=subs[1].id, reason="felt unwell")
+    assert gone.withdrawn_reason == "felt unwell"
     with pytest.raises(ProtocolError, match="withdrawn"):
-        study.protocol.consent(subs[1]["id"]) or study.protocol.start_run(subs[1]["id"])
+        study.protocol.consent(subs[1].id) or study.protocol.start_run(subs[1].id)
     nxt = enrol(store=store, study=study, code="S4")
-    assert nxt["slot"] == 1 and nxt["sequence_index"] == subs[1]["sequence_index"]
-    assert nxt["order_json"] == subs[1]["order_json"]
-    assert nxt["labels_json"] != subs[1]["labels_json"] or nxt["idx"] != subs[1]["idx"]
-    assert enrol(store=store, study=study, code="S5")["slot"] == 4
+    assert nxt.slot == 1 and nxt.sequence_index == subs[1].sequence_index
+    assert nxt.order == subs[1].order
+    assert nxt.labels != subs[1].labels or nxt.idx != subs[1].idx
+    assert enrol(store=store, study=study, code="S5").slot == 4
     with pytest.raises(st.StoreError, match="already withdrawn"):
-        st.withdraw_subject(store=store, subject_id=subs[1]["id"], reason="again")
-    kinds = [e["kind"] for e in st.list_events(store=store, subject_id=subs[1]["id"])]
+        st.withdraw_subject(store=store, subject_id=subs[1].id, reason="again")
+    kinds = [e.kind for e in st.list_events(store=store, subject_id=subs[1].id)]
     assert "subject_withdrawn" in kinds
     store.close()
 
@@ -76,13 +76,12 @@ def test_the_pilot_and_the_server_allocate_alike(tmp_path):
     store = st.open_store(str(tmp_path / "b.db"))
     sid = create_study(store=store, config=cfg)
     study = load_study(store=store, study_id=sid)
-    import json
     for i in range(6):
         s = enrol(store=store, study=study, code=f"V{i}")
         runs = [r for r in res.runs if r.subject == i]
         served = [(st_.condition, st_.trajectory) for st_ in steps(s) if st_.kind == "run"]
         assert [(r.condition, r.trajectory) for r in runs] == served
-        assert {r.condition: r.label for r in runs} == json.loads(s["labels_json"])
+        assert {r.condition: r.label for r in runs} == s.labels
     store.close()
 
 

@@ -87,8 +87,8 @@ def test_pilot_records_the_cohort(tmp_path, capsys):
     assert out["cohort"]["seed"] == 9 and "skill k" in out["cohort"]["traits"]
     assert set(out["conditions"]["NC"]) == {"rmse_mean", "rmse_sd"}
     store = st.open_store(str(db))
-    ev = [json.loads(e["detail_json"]) for e in st.list_events(store=store)
-          if e["kind"] == "virtual_subject"]
+    ev = [e.detail for e in st.list_events(store=store)
+          if e.kind == "virtual_subject"]
     store.close()
     expect = draw_cohort(3, np.random.default_rng(9))
     assert [e["trait_threshold_m"] for e in ev] == [t.threshold_m for t in expect]
@@ -112,19 +112,19 @@ def test_pilot_faults_exercise_the_data_quality_paths(tmp_path, capsys):
     runs = st.list_runs(store=store, study_id=1)
     by = {}
     for r in runs:
-        by[r["status"]] = by.get(r["status"], 0) + 1
+        by[r.status] = by.get(r.status, 0) + 1
     assert by["interrupted"] == f["interrupted"] and by["invalid"] == f["invalid"]
     assert by["complete"] == 6 * 7                   # every run was repeated until complete
     for r in runs:
-        n = len(st.get_samples(store=store, run_id=r["id"]))
-        assert n == r["n_samples"], r                 # status, samples and record agree
-        if r["status"] == "invalid":
-            assert r["stale_samples"] > 0.02 * r["n_samples"]
+        n = len(st.get_samples(store=store, run_id=r.id))
+        assert n == r.n_samples, r                 # status, samples and record agree
+        if r.status == "invalid":
+            assert r.stale_samples > 0.02 * r.n_samples
     res = analyze(store=store)
     assert res.n == 6
     dq = res.data_quality
     assert dq["by_status"]["interrupted"] == f["interrupted"] and dq["paused_s"] > 0
     assert {r["status"] for r in dq["not_counted"]} == {"interrupted", "invalid"}
-    paused_events = [e for e in st.list_events(store=store) if e["kind"] == "run_paused"]
+    paused_events = [e for e in st.list_events(store=store) if e.kind == "run_paused"]
     assert len(paused_events) == f["paused"]
     store.close()

@@ -39,7 +39,7 @@ def test_kill_loses_at_most_one_second(tmp_path, run_for):
     assert st.interrupt_running_runs(store=store) == [run_id]
     subj = st.list_subjects(store=store, study_id=1)[0]
     study = load_study(store=store, study_id=1)
-    assert study.protocol.current(subj["id"]).kind == "familiarisation"
-    run2, _ = study.protocol.start_run(subj["id"])
-    assert run2["attempt"] == 2
-    assert st.get_run(store=store, run_id=run_id)["status"] == "interrupted"
+    assert study.protocol.current(subj.id).kind == "familiarisation"
+    run2, _ = study.protocol.start_run(subj.id)
+    assert run2.attempt == 2
+    assert st.get_run(store=store, run_id=run_id).status == "interrupted"

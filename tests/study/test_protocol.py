@@ -70,13 +70,13 @@ def _walk_to_first_run(proto, sid):
     proto.consent(sid)
     proto.instructions_done(sid)
     run, _ = proto.start_run(sid)  # familiarisation
-    proto.complete_run(run["id"], rmse=0.1, n_samples=25)
+    proto.complete_run(run.id, rmse=0.1, n_samples=25)
 
 
 def test_full_protocol_order(db, study):
     subj = enrol(store=db, study=study, code="S1", age=30, gender="f")
     proto = study.protocol
-    sid = subj["id"]
+    sid = subj.id
     with pytest.raises(ProtocolError):
         proto.start_run(sid)  # consent first
     _walk_to_first_run(proto, sid)
@@ -86,7 +86,7 @@ def test_full_protocol_order(db, study):
         kinds.append(cur.kind)
         if cur.kind == "run":
             run, _ = proto.start_run(sid)
-            proto.complete_run(run["id"], rmse=0.2, n_samples=25)
+            proto.complete_run(run.id, rmse=0.2, n_samples=25)
         elif cur.kind == "questionnaire":
             with pytest.raises(ProtocolError, match="Q1"):
                 proto.submit_questionnaire(sid, {"Q1": 11, "Q2": 1, "Q3": 1})
@@ -94,54 +94,54 @@ def test_full_protocol_order(db, study):
             assert created
             # the same submission again (a double click) adds nothing
             row2, created2 = proto.submit_questionnaire(sid, {"Q1": 5, "Q2": 6, "Q3": 7})
-            assert not created2 and row2["id"] == row["id"]
+            assert not created2 and row2.id == row.id
         elif cur.kind == "final":
             proto.submit_final(sid, "thanks")
         else:
             break
     assert kinds == ["run", "run", "questionnaire"] * 3 + ["final", "done"]
-    events = [e["kind"] for e in st.list_events(store=db, subject_id=sid)]
+    events = [e.kind for e in st.list_events(store=db, subject_id=sid)]
     assert events.count("run_started") == 7 and "finished" in events
     assert len(st.list_questionnaires(store=db, study_id=study.id)) == 3
 
 
 def test_crash_resume_keeps_the_interrupted_run_and_repeats_it(db, study):
     subj = enrol(store=db, study=study, code="S2")
-    sid = subj["id"]
+    sid = subj.id
     proto = study.protocol
     _walk_to_first_run(proto, sid)
     before = proto.current(sid)
     run, _ = proto.start_run(sid)
-    db.conn.execute("INSERT INTO samples (run_id, k, t) VALUES (?, 0, 0.0)", (run["id"],))
+    db.conn.execute("INSERT INTO samples (run_id, k, t) VALUES (?, 0, 0.0)", (run.id,))
     # "crash": the server restarts and recovers
-    assert st.interrupt_running_runs(store=db) == [run["id"]]
-    r = st.get_run(store=db, run_id=run["id"])
-    assert r["status"] == "interrupted" and r["n_samples"] == 1
+    assert st.interrupt_running_runs(store=db) == [run.id]
+    r = st.get_run(store=db, run_id=run.id)
+    assert r.status == "interrupted" and r.n_samples == 1
     after = proto.current(sid)
     assert after == before  # resumes at the start of the interrupted run
     run2, _ = proto.start_run(sid)
-    assert run2["attempt"] == run["attempt"] + 1
+    assert run2.attempt == run.attempt + 1
     s2 = st.get_subject(store=db, subject_id=sid)
-    assert s2["order_json"] == subj["order_json"] and s2["labels_json"] == subj["labels_json"]
-    assert len(st.get_samples(store=db, run_id=run["id"])) == 1  # kept
+    assert s2.order == subj.order and s2.labels == subj.labels
+    assert len(st.get_samples(store=db, run_id=run.id)) == 1  # kept
 
 
 def test_restart_adds_rows_never_overwrites(db, study):
     subj = enrol(store=db, study=study, code="S3")
-    sid = subj["id"]
+    sid = subj.id
     proto = study.protocol
     _walk_to_first_run(proto, sid)
     run, cur = proto.start_run(sid)
-    proto.complete_run(run["id"], rmse=0.3, n_samples=25)
+    proto.complete_run(run.id, rmse=0.3, n_samples=25)
     with pytest.raises(ProtocolError, match="reason"):
         proto.restart_run(sid, reason=" ")
     back = proto.restart_run(sid, reason="subject sneezed")
     assert back == cur
-    old = st.get_run(store=db, run_id=run["id"])
-    assert old["status"] == "restarted" and old["rmse"] == 0.3 and old["reason"] == "subject sneezed"
+    old = st.get_run(store=db, run_id=run.id)
+    assert old.status == "restarted" and old.rmse == 0.3 and old.reason == "subject sneezed"
     run2, _ = proto.start_run(sid)
-    assert run2["id"] != run["id"] and run2["attempt"] == 2
-    assert any(e["kind"] == "run_restart" for e in st.list_events(store=db, subject_id=sid))
+    assert run2.id != run.id and run2.attempt == 2
+    assert any(e.kind == "run_restart" for e in st.list_events(store=db, subject_id=sid))
 
 
 def test_duplicate_subject_code_is_refused(db, study):

@@ -39,8 +39,8 @@ def test_v1_database_migrates_with_every_row(tmp_path):
     try:
         assert store.conn.execute("PRAGMA user_version").fetchone()[0] == st.SCHEMA_VERSION
         run = st.get_run(store=store, run_id=7)
-        assert (run["status"], run["n_samples"], run["rmse"]) == ("complete", 2, 0.25)
-        assert all(k in run for k in st.RUN_QUALITY)
+        assert (run.status, run.n_samples, run.rmse) == ("complete", 2, 0.25)
+        assert set(run.quality()) == set(st.RUN_QUALITY)
         samples = st.get_samples(store=store, run_id=7)
         assert len(samples) == 2
         # v3's view column: unknown for samples recorded before it
@@ -109,5 +109,5 @@ def test_writer_notices_a_removed_file_and_saves_everything(tmp_path):
     s2 = st.open_store(rescue)
     ks = st.get_samples(store=s2, run_id=1)[:, 0].astype(int).tolist()
     assert ks == list(range(50))
-    assert st.get_run(store=s2, run_id=1)["status"] == "interrupted"
+    assert st.get_run(store=s2, run_id=1).status == "interrupted"
     s2.close()

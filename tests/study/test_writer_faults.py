@@ -22,7 +22,7 @@ def run_db(tmp_path):
     with store.tx() as c:
         c.execute("INSERT INTO runs (subject_id, step, kind, condition, trajectory, attempt, "
                   "status, started_at) VALUES (?, 2, 'trial', 'NC', 'step', 1, 'running', ?)",
-                  (subj["id"], time.time()))
+                  (subj.id, time.time()))
         run_id = c.execute("SELECT max(id) FROM runs").fetchone()[0]
     store.close()
     return db, run_id
@@ -70,7 +70,7 @@ def test_read_only_database_buffers_then_flushes(run_db):
         w.close()
     store = st.open_store(db)
     ks = st.get_samples(store=store, run_id=run_id)[:, 0].astype(int)
-    kinds = [e["kind"] for e in st.list_events(store=store)]
+    kinds = [e.kind for e in st.list_events(store=store)]
     store.close()
     assert list(ks) == list(range(250))
     assert "run_paused" in kinds and "samples_dropped" not in kinds
@@ -105,11 +105,10 @@ def test_full_disk_keeps_rows_up_to_the_bound_and_reports_the_rest(run_db):
         w.close()
     store = st.open_store(db)
     ks = st.get_samples(store=store, run_id=run_id)[:, 0].astype(int)
-    dropped = [e for e in st.list_events(store=store) if e["kind"] == "samples_dropped"]
+    dropped = [e for e in st.list_events(store=store) if e.kind == "samples_dropped"]
     store.close()
     assert list(ks) == list(range(1000))  # the oldest rows kept, the newest counted as lost
     assert len(dropped) == 1
-    import json
-    d = json.loads(dropped[0]["detail_json"])
+    d = dropped[0].detail
     assert d["rows"] == 500 and d["bound_rows"] == 1000 and "full" in d["error"]
-    assert dropped[0]["run_id"] == run_id
+    assert dropped[0].run_id == run_id
