@@ -35,7 +35,7 @@ def median_time(fn, repeat):
 
 def main():
     from threadpoolctl import threadpool_limits
-    # As `lisc` runs them (app/cli.py): one BLAS thread for these small matrices.
+    # As `lisc` runs them (app/cli/__init__.py): one BLAS thread for these small matrices.
     with threadpool_limits(limits=1, user_api="blas"):
         timings()
     loaded()

@@ -4,8 +4,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-import tomllib
-from pathlib import Path
 
 from controllers.references import TRAJECTORY_TYPES
 from controllers.runtime import CONDITIONS
@@ -474,13 +472,5 @@ def _stale_fraction(d, default) -> float:
 
 
 def load_config(path) -> StudyConfig:
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"study config not found: {path}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"study config {path} is not valid TOML: {exc}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"study config {path} unreadable: {exc}") from None
-    return parse_config(data)
+    from .files import load_document
+    return parse_config(load_document(path, what="study config", error=ConfigError, fmt="toml"))

@@ -1,10 +1,9 @@
 """Loading the controller set a study runs from a design JSON (written by ``lisc design``)."""
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 from controllers import ControllerSet, PAPER_PARAMS, VMParams, published_controller_set
+
+from .files import load_document
 
 __all__ = ["DesignFileError", "load_controller_set"]
 
@@ -23,16 +22,7 @@ def load_controller_set(spec: str | None, *, v: float | None = None) -> tuple:
     if spec in (None, "published"):
         params = PAPER_PARAMS if v is None else VMParams(**{**PAPER_PARAMS.to_dict(), "v": v})
         return published_controller_set(params), params
-    path = Path(spec)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DesignFileError(f"design file not found: {spec}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DesignFileError(f"design file unreadable: {spec}: {exc}") from None
-    except json.JSONDecodeError as exc:
-        raise DesignFileError(f"design file {spec} is not valid JSON ({exc.msg}, line "
-                              f"{exc.lineno})") from None
+    data = load_document(spec, what="design file", error=DesignFileError)
     if not isinstance(data, dict) or "controllers" not in data:
         raise DesignFileError(f"design file {spec} has no 'controllers' block "
                               "(write it with `lisc design`)")

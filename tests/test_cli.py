@@ -50,7 +50,7 @@ def test_bad_params_file_is_one_line(tmp_path, content, match):
 
 def test_missing_params_file():
     r = run("design", "--params", "/nonexistent/p.json")
-    assert r.returncode == 2 and "no such file" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and "not found" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_paper_json_rows(capsys):

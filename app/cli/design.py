@@ -1,22 +1,16 @@
-"""The ``lisc`` command: a thin shell over library calls.
-
-Every failure a user can cause (a bad option, an unreadable or malformed file, a model with
-no stabilising design) ends in one line ``lisc: error: …`` and exit code 2.
-"""
+"""``lisc design``, ``lisc paper``, ``lisc npdg-noise``: the controller design and the
+paper's numbers beside ours."""
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
-__all__ = ["main"]
+from .common import CLIError, at_least, load_json, positive_float, write_text
 
+__all__ = ["register", "load_params", "BLAS_THREADS", "blas_setting"]
 
-from app.errors import CLIError
-
-#: BLAS threads for every command (see :func:`main`).
+#: BLAS threads for every command (see :func:`app.cli.main`).
 BLAS_THREADS = 1
 
 
@@ -27,20 +21,14 @@ def blas_setting() -> list:
             for i in threadpool_info() if i.get("user_api") == "blas"]
 
 
-def _load_params(spec: str, v: float | None):
+def load_params(spec: str, v: float | None):
+    """``--params`` ("paper" or a JSON file of VMParams, bare or in a design file's
+    ``params`` block), with ``--v`` over it."""
     from controllers import PAPER_PARAMS, VMParams
     if spec == "paper":
         params = PAPER_PARAMS
     else:
-        path = Path(spec)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise CLIError(f"--params: no such file: {spec}") from None
-        except json.JSONDecodeError as exc:
-            raise CLIError(f"--params: {spec} is not valid JSON ({exc.msg}, line {exc.lineno})") from None
-        except OSError as exc:
-            raise CLIError(f"--params: cannot read {spec}: {exc.strerror}") from None
+        data = load_json(spec, "--params")
         try:
             params = VMParams.from_dict(data.get("params", data) if isinstance(data, dict) else data)
         except ValueError as exc:
@@ -62,10 +50,8 @@ def _fmt(a, nd=3) -> str:
 def cmd_design(args) -> int:
     from controllers import run_design
     from app.versions import library_versions
-    params = _load_params(args.params, args.v)
+    params = load_params(args.params, args.v)
     t0 = time.perf_counter()
-    if not (args.rho > 0 and args.rho < float("inf")):
-        raise CLIError(f"--rho: expected a positive number, got {args.rho}")
     design = run_design(params, xi_method=args.xi, lisc_rho=args.rho,
                         progress=lambda s: print(f"[design] {s} …", file=sys.stderr))
     total = time.perf_counter() - t0
@@ -73,12 +59,7 @@ def cmd_design(args) -> int:
     d["library_versions"] = library_versions()
     d["blas"] = {"libraries": blas_setting(), "threads_limit": BLAS_THREADS}
     d["timings_s"]["total"] = total
-    out = Path(args.out)
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(d, indent=2))
-    except OSError as exc:
-        raise CLIError(f"--out: cannot write {out}: {exc.strerror}") from None
+    out = write_text(args.out, json.dumps(d, indent=2), "--out")
     f, n, li = design.fisc, design.npdg, design.lisc
     rows = [
         ("params", f"v={params.v} L={params.L} α_e={params.alpha_e} a_e={params.a_e}", ""),
@@ -106,7 +87,7 @@ def cmd_design(args) -> int:
 
 def cmd_paper(args) -> int:
     from controllers.reproduction import reproduction_rows
-    params = _load_params(args.params, None)
+    params = load_params(args.params, None)
     rows = reproduction_rows(params, noise_seeds=args.seeds)
     if args.json:
         print(json.dumps([r.to_dict() for r in rows], indent=2, default=str))
@@ -123,18 +104,14 @@ def cmd_paper(args) -> int:
 
 def cmd_npdg_noise(args) -> int:
     import numpy as np
-    from controllers import NoiseStudyConfig, PUBLISHED, noise_study, run_design
-    params = _load_params(args.params, None)
-    if args.seeds < 2:
-        raise CLIError("--seeds: at least 2 (a standard deviation needs two)")
+    from controllers import NoiseStudyConfig, PUBLISHED, noise_study, run_design, system_matrices
+    params = load_params(args.params, None)
     design = run_design(params, progress=lambda s: print(f"[design] {s} …", file=sys.stderr))
     cfg = NoiseStudyConfig(seeds=args.seeds)
-    from controllers import system_matrices
-    sys_m = system_matrices(params)
     t0 = time.perf_counter()
-    rows = noise_study(sys_m, [design.fisc.K_a, design.fisc.K_h],
-                       [design.fisc.P_a, design.fisc.P_h],
-                       [np.array([[design.fisc.R_a[0, 0]]]), design.human.R_hh], config=cfg,
+    f = design.fisc
+    rows = noise_study(system_matrices(params), [f.K_a, f.K_h], [f.P_a, f.P_h],
+                       [np.array([[f.R_a[0, 0]]]), design.human.R_hh], config=cfg,
                        rng=np.random.default_rng(args.seed))
     el = time.perf_counter() - t0
     print(f"x0 per run: {list(cfg.x0s)}; horizon {cfg.horizon} s at dt {cfg.dt} s; "
@@ -151,20 +128,16 @@ def cmd_npdg_noise(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="lisc", description="Limited information shared control: "
-                                "design, simulation and user studies.")
-    sub = p.add_subparsers(dest="command", required=True)
-
+def register(sub) -> None:
+    from controllers import XI_METHODS
     d = sub.add_parser("design", help="run NC and design steps 1–4, write a design JSON")
     d.add_argument("--params", default="paper", help="'paper' or a JSON file of VMParams")
     d.add_argument("--v", type=float, default=None, help="override the velocity (m/s)")
     d.add_argument("--out", default="design.json")
-    from controllers import XI_METHODS
     d.add_argument("--xi", choices=XI_METHODS, default="paper",
                    help="how the cooperation state's Ξ is formed (default: paper, which "
                         "reproduces the printed Ξ; see docs/paper-errata.md erratum 10)")
-    d.add_argument("--rho", type=float, default=1e-4,
+    d.add_argument("--rho", type=positive_float, default=1e-4,
                    help="LISC's gain regulariser ρ in mismatch² + ρ‖K_LI‖² (default 1e-4; "
                         "smaller: larger gains, closer to FISC; docs/lisc-xi.md)")
     d.set_defaults(fn=cmd_design)
@@ -173,40 +146,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true")
     r.add_argument("--brief", action="store_true", help="omit the matrices")
     r.add_argument("--params", default="paper")
-    r.add_argument("--seeds", type=int, default=20, help="seeds for the noise table")
+    r.add_argument("--seeds", type=at_least(2), default=20, help="seeds for the noise table")
     r.set_defaults(fn=cmd_paper)
 
     n = sub.add_parser("npdg-noise", help="Table res_traj_noise: NPDG identification with noise")
-    n.add_argument("--seeds", type=int, default=20)
+    n.add_argument("--seeds", type=at_least(2), default=20,
+                   help="seeds per noise level (a standard deviation needs two)")
     n.add_argument("--seed", type=int, default=0)
     n.add_argument("--params", default="paper")
     n.set_defaults(fn=cmd_npdg_noise)
-
-    from app import cli_ext
-    cli_ext.register(sub)
-    return p
-
-
-def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    from controllers import DesignError
-    from threadpoolctl import threadpool_limits
-    try:
-        # The matrices here are at most 9×9: BLAS threads only fight each other (and the
-        # 25 Hz loop) over them; on 2 loaded cores they made `lisc design` 10× slower.
-        with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):
-            return args.fn(args)
-    except CLIError as exc:
-        print(f"lisc: error: {exc}", file=sys.stderr)
-        return 2
-    except DesignError as exc:
-        print(f"lisc: error: design failed: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("lisc: interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,48 @@
+"""The ``lisc`` command: a thin shell over library calls, one module per command family
+(:mod:`.design`, :mod:`.simulate`, :mod:`.analysis`, :mod:`.serve`; shared helpers in
+:mod:`.common`).
+
+Every failure a user can cause (a bad option, an unreadable or malformed file, a model with
+no stabilising design) ends in one line ``lisc: error: …`` and exit code 2.
+"""
+from __future__ import annotations
+
+import sys
+
+from . import analysis, design, serve, simulate
+from .common import CLIError, Parser
+from .design import BLAS_THREADS
+
+__all__ = ["main", "build_parser"]
+
+
+def build_parser() -> Parser:
+    p = Parser(prog="lisc", description="Limited information shared control: design, "
+               "simulation and user studies.")
+    sub = p.add_subparsers(dest="command", required=True)
+    for family in (design, serve, analysis, simulate):
+        family.register(sub)
+    return p
+
+
+def main(argv=None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:     # --help, or a bad argument (one line already printed)
+        return exc.code
+    from controllers import DesignError
+    from threadpoolctl import threadpool_limits
+    try:
+        # The matrices here are at most 9×9: BLAS threads only fight each other (and the
+        # 25 Hz loop) over them; on 2 loaded cores they made `lisc design` 10× slower.
+        with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):
+            return args.fn(args)
+    except CLIError as exc:
+        print(f"lisc: error: {exc}", file=sys.stderr)
+        return 2
+    except DesignError as exc:
+        print(f"lisc: error: design failed: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("lisc: interrupted", file=sys.stderr)
+        return 130

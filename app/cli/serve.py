@@ -1,0 +1,153 @@
+"""``lisc serve``: the web app. Everything that cannot work (a taken port, a design file
+that does not load, a database that is someone else's) is refused with one line before the
+server starts."""
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+from .common import CLIError, positive_int
+
+__all__ = ["register"]
+
+
+def cmd_serve(args) -> int:
+    import uvicorn
+    from app.config import Settings, experimenter_token
+    from app.main import create_app
+    from study.config import ConfigError, load_config
+    from study.designs import DesignFileError, load_controller_set
+    cfg = None
+    if args.study:
+        try:
+            cfg = load_config(args.study)
+            load_controller_set(cfg.controllers, v=cfg.v)   # the design file must load now
+        except ConfigError as exc:
+            raise CLIError(f"--study: {exc}") from None
+        except DesignFileError as exc:
+            raise CLIError(f"--study {args.study}: controllers: {exc}") from None
+    parent = Path(args.db).parent
+    if parent.exists() and not parent.is_dir():
+        raise CLIError(f"--db: {parent} is a file, not a folder; the database goes in a "
+                         "folder (it is created if missing)")
+    from study.store import DatabaseInUse, lock_database
+    try:
+        # Held until the process ends (the kernel drops it on kill -9): a second server on
+        # the same database would mark this one's live runs interrupted under it.
+        db_lock = lock_database(args.db)
+    except DatabaseInUse as exc:
+        raise CLIError(str(exc)) from None
+    except OSError as exc:
+        raise CLIError(f"--db: cannot use {args.db}: {exc.strerror}") from None
+    if (args.tls_cert is None) != (args.tls_key is None):
+        raise CLIError("--tls-cert and --tls-key go together")
+    for opt, path in (("--tls-cert", args.tls_cert), ("--tls-key", args.tls_key)):
+        if path is not None and not Path(path).is_file():
+            raise CLIError(f"{opt}: no such file: {path}")
+    _check_port_free(args.host, args.port)
+    if not args.no_viewer:
+        _check_port_free("127.0.0.1", args.viewer_port, option="--viewer-port")
+    if cfg is not None:
+        _check_same_study(args.db, args.study, cfg)
+    settings = Settings(host=args.host, port=args.port, db=args.db, study=args.study,
+                        viewer=not args.no_viewer, viewer_port=args.viewer_port,
+                        countdown_s=args.countdown, state_every=args.state_every,
+                        max_body=args.max_body)
+    try:
+        token = experimenter_token(settings)
+    except (ValueError, OSError) as exc:
+        raise CLIError(str(exc)) from None
+    shown = "localhost" if args.host in ("127.0.0.1", "0.0.0.0", "::") else args.host
+    scheme = "https" if args.tls_cert else "http"
+    print(f"lisc: dashboard {scheme}://{shown}:{args.port}/login?token={token}", flush=True)
+    print(f"lisc: database {args.db} (token in {Path(args.db).with_name('lisc-token.txt')} "
+          f"unless LISC_TOKEN is set)", flush=True)
+    # uvicorn re-raises a captured SIGTERM after its graceful shutdown, with the handler
+    # found at start: that one exits 0, so a stop that was asked for and done exits 0; a
+    # SIGTERM before uvicorn has taken over (while the app starts) stops the start.
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    # A SIGTERM waits at most 0.5 s for open connections before the app's own bounded
+    # shutdown (the viewer's and subjects' sockets would otherwise hold it for seconds).
+    import logging
+    from app.security import RedactTokens
+    logging.getLogger("uvicorn.access").addFilter(RedactTokens())
+    # Forwarded headers (X-Forwarded-For, -Proto) only from the named proxy: trusting them
+    # from anyone let a client pick the address the login backoff counts against.
+    proxy = {"proxy_headers": bool(args.forwarded_allow_ips),
+             "forwarded_allow_ips": args.forwarded_allow_ips or None}
+    tls = {"ssl_certfile": args.tls_cert, "ssl_keyfile": args.tls_key} if args.tls_cert else {}
+    from app.limits import header_timeout_protocol
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="warning",
+                ws_max_size=65536, ws_per_message_deflate=False, timeout_graceful_shutdown=0.5,
+                timeout_keep_alive=5, http=header_timeout_protocol(10.0), **proxy, **tls)
+    db_lock.release()
+    return 0
+
+
+def _exit_on_sigterm(*_) -> None:
+    raise SystemExit(0)
+
+
+def _check_same_study(db: str, path: str, cfg) -> None:
+    """``--study`` names the study to create in a new database. On a database that already
+    holds studies it must be one of them (the server would otherwise ignore it)."""
+
+    from study import store as st
+    from study.config import StudyConfig
+    if not Path(db).is_file():
+        return
+    store = st.open_store(db)
+    try:
+        rows = st.list_studies(store=store)
+    finally:
+        store.close()
+    if not rows:
+        return
+    for r in rows:
+        if StudyConfig.from_dict(r.config) == cfg:
+            print(f"lisc: --study {path} is study #{r.id} {r.name!r} in {db}", flush=True)
+            return
+    last = rows[-1]
+    raise CLIError(f"--study: {path} differs from the study already in {db} "
+                     f"(#{last.id} {last.name!r}); use another --db for a new study, "
+                     "or add it from the dashboard (New study)")
+
+
+def _check_port_free(host: str, port: int, option: str = "--host/--port") -> None:
+    """One line if the port is taken (before an address that would belong to nothing is
+    printed)."""
+    import errno
+    import socket
+    fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+    s = socket.socket(fam, socket.SOCK_STREAM)
+    try:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((host, port))
+    except OSError as exc:
+        prefix = "" if option == "--host/--port" else f"{option}: "
+        raise CLIError(f"{prefix}port {port} is in use" if exc.errno == errno.EADDRINUSE
+                         else f"{option}: cannot listen on {host}:{port}: {exc.strerror}"
+                         ) from None
+    finally:
+        s.close()
+
+
+def register(sub) -> None:
+    sv = sub.add_parser("serve", help="the web app: subject pages, dashboard, 3D view")
+    sv.add_argument("--host", default="127.0.0.1")
+    sv.add_argument("--port", type=int, default=8000)
+    sv.add_argument("--db", default="data/lisc.db")
+    sv.add_argument("--study", default=None, help="study TOML to create if the db has none")
+    sv.add_argument("--viewer-port", type=int, default=8081,
+                    help="the 3D view's internal port, on 127.0.0.1 only (the app relays it)")
+    sv.add_argument("--max-body", type=positive_int, default=1 << 20, metavar="BYTES",
+                    help="largest HTTP request body (413 beyond; default 1 MiB)")
+    sv.add_argument("--forwarded-allow-ips", default=None, metavar="IPS",
+                    help="trust X-Forwarded-* only from these proxy addresses (default: none)")
+    sv.add_argument("--tls-cert", default=None, help="serve HTTPS with this certificate (PEM)")
+    sv.add_argument("--tls-key", default=None, help="… and this private key (PEM)")
+    sv.add_argument("--no-viewer", action="store_true", help="no 3D view (state only)")
+    sv.add_argument("--countdown", type=float, default=3.0, help="seconds before each run")
+    sv.add_argument("--state-every", type=positive_int, default=5, metavar="N",
+                    help="send the subject's state every N ticks (default 5: 5 Hz)")
+    sv.set_defaults(fn=cmd_serve)
