@@ -1,4 +1,6 @@
-"""Dependencies: settings, the store, the session manager, experimenter authentication."""
+"""Dependencies: the server's state and its parts (settings, store, writer, live runs,
+replays), experimenter authentication. Routes take these, never ``request.app.state``; a
+test swaps any of them with ``app.dependency_overrides``."""
 from __future__ import annotations
 
 import asyncio
@@ -7,23 +9,56 @@ import time
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Path, Request
+from starlette.requests import HTTPConnection
 
 from study.store import Store
+from study.writer import SampleWriter
+
+from .config import Settings
+from .live import SessionManager
+from .replay import Replays
+from .state import AppState
+
+__all__ = ["get_state", "StateDep", "StoreDep", "SettingsDep", "WriterDep", "SessionsDep",
+           "ReplaysDep", "RowId", "require_experimenter", "ExperimenterDep", "AuthLimiter",
+           "check_token", "session_token"]
 
 
-__all__ = ["get_state", "StoreDep", "RowId", "require_experimenter", "ExperimenterDep",
-           "AuthLimiter", "check_token", "session_token"]
+def get_state(conn: HTTPConnection) -> AppState:
+    """The running server's :class:`AppState` (for HTTP requests and websockets alike)."""
+    return conn.app.state.lisc
 
 
-def get_state(request: Request):
-    return request.app.state.lisc
+StateDep = Annotated[AppState, Depends(get_state)]
 
 
-def get_store(request: Request) -> Store:
-    return request.app.state.lisc.store
+def get_store(state: StateDep) -> Store:
+    return state.store
+
+
+def get_settings(state: StateDep) -> Settings:
+    return state.settings
+
+
+def get_writer(state: StateDep) -> SampleWriter:
+    return state.writer
+
+
+def get_sessions(state: StateDep) -> SessionManager:
+    return state.sessions
+
+
+def get_replays(state: StateDep) -> Replays:
+    if state.replays is None:
+        raise HTTPException(409, "the viewer is disabled on this server")
+    return state.replays
 
 
 StoreDep = Annotated[Store, Depends(get_store)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+WriterDep = Annotated[SampleWriter, Depends(get_writer)]
+SessionsDep = Annotated[SessionManager, Depends(get_sessions)]
+ReplaysDep = Annotated[Replays, Depends(get_replays)]
 
 #: A row id in a path: SQLite's integers end at 2**63 - 1 (larger ones raised a 500).
 RowId = Annotated[int, Path(ge=1, le=2**63 - 1)]
@@ -79,10 +114,10 @@ def session_token(request: Request) -> str | None:
     return auth[7:] if auth.lower().startswith("bearer ") else request.cookies.get("lisc_token")
 
 
-async def require_experimenter(request: Request) -> None:
+async def require_experimenter(request: Request, state: StateDep) -> None:
     """The experimenter token (header or session cookie); a wrong one waits out its
     backoff on the loop (no thread is held) and gets 401."""
-    wait = check_token(request.app.state.lisc, request, session_token(request))
+    wait = check_token(state, request, session_token(request))
     if wait is not None:
         if wait > 0:
             await asyncio.sleep(wait)

@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
-import gc
 import sqlite3
-import sys
 import threading
 from pathlib import Path
 
@@ -19,43 +16,26 @@ from fastapi.staticfiles import StaticFiles
 from study import store as st
 from study.config import StudyConfig, load_config
 from study.protocol import ProtocolError
-from study.service import create_study, load_study
+from study.service import create_study
 from study.writer import SampleWriter
 
 from .config import Settings, experimenter_token
-from .deps import AuthLimiter, ExperimenterDep
+from .deps import AuthLimiter, ExperimenterDep, SessionsDep, WriterDep
 from .limits import BodyLimit
 from .pages import STATIC
 from .replay import Replays
 from .security import SecurityHeaders
 from .routes import experimenter, subject, viewer
-from .sessions import SessionManager
+from .live import SessionManager
+from .state import AppState
 
-__all__ = ["create_app", "AppState"]
-
-
-
-@dataclasses.dataclass
-class AppState:
-    settings: Settings
-    store: st.Store
-    writer: SampleWriter
-    sessions: SessionManager
-    viewer: object | None
-    token: str
-    limiter: AuthLimiter
-    replays: Replays
-    recovered: list
-    rejected: int = 0
-    _studies: dict = dataclasses.field(default_factory=dict)
-
-    def study(self, study_id: int):
-        if study_id not in self._studies:
-            self._studies[study_id] = load_study(store=self.store, study_id=study_id)
-        return self._studies[study_id]
+__all__ = ["create_app"]
 
 
-def create_app(settings: Settings = Settings()) -> FastAPI:
+
+def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> FastAPI:
+    """The app for ``settings``. ``on_ready()`` is called once the server's parts are built
+    (``lisc serve`` tunes the process there: :func:`app.cli.serve.tune_process`)."""
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         store = st.open_store(settings.db)
@@ -68,29 +48,29 @@ def create_app(settings: Settings = Settings()) -> FastAPI:
         hub = None
         if settings.viewer:
             from .scene import ViewerHub
-            hub = ViewerHub(settings.viewer_port)
+            hub = ViewerHub(settings.viewer_port, asyncio.get_running_loop())
         sessions = SessionManager(store, writer, settings, hub)
         sessions.bind(asyncio.get_running_loop())
         writer.on_fatal = lambda msg: sessions.call_soon(sessions.database_lost, msg)
-        app.state.lisc = AppState(settings=settings, store=store, writer=writer,
-                                  sessions=sessions, viewer=hub,
-                                  token=experimenter_token(settings), limiter=AuthLimiter(),
-                                  replays=Replays(), recovered=recovered)
-        # Everything loaded so far lives as long as the server: keep it out of the GC's
-        # full collections, whose pauses stop every run's loop (measured 150 ms at 300
-        # sessions before this and the per-tick buffers went).
-        gc.collect()
-        gc.freeze()
+        state = AppState(settings=settings, store=store, writer=writer, sessions=sessions,
+                         viewer=hub, token=experimenter_token(settings), limiter=AuthLimiter(),
+                         replays=None)
+        if hub is not None:
+            state.replays = Replays(store, hub, state.study)
+        app.state.lisc = state
+        if recovered:
+            print(f"lisc: {len(recovered)} run(s) cut off by the last stop marked "
+                  "interrupted (kept with their samples; the subjects repeat them)", flush=True)
+        on_ready()
         sessions.gc.reset()
-        # The sample writer and viser run in threads of this process; a thread holding the
-        # GIL keeps the loop waiting up to the switch interval (default 5 ms).
-        sys.setswitchinterval(0.001)
         try:
             yield
         finally:
             # Bounded whatever the database or the viewer's clients do: a SIGTERM ends the
             # process in well under 2 s (runs: 0.6 s, writer: 0.6 s, viewer: 0.3 s).
             await sessions.shutdown(timeout=0.6)
+            if state.replays is not None:
+                state.replays.close_all()
             await asyncio.to_thread(writer.close, 0.6)
             if hub is not None:
                 t = threading.Thread(target=hub.stop, name="lisc-viewer-stop", daemon=True)
@@ -135,19 +115,17 @@ def create_app(settings: Settings = Settings()) -> FastAPI:
         return JSONResponse({"detail": str(exc)}, status_code=409)
 
     @app.get("/api/x/health")
-    def health(request: Request, _: ExperimenterDep):
-        state = request.app.state.lisc
-        w = state.writer.status()
-        return {"ok": w["error"] is None, "writer": w, "active_runs": len(state.sessions.runs),
-                "ticks": state.sessions.stats.ticks, "missed": state.sessions.stats.missed,
-                "skipped": state.sessions.stats.skipped,
-                "rejected_messages": state.rejected}
+    def health(_: ExperimenterDep, writer: WriterDep, sessions: SessionsDep):
+        w = writer.status()
+        return {"ok": w["error"] is None, "writer": w, "active_runs": len(sessions.runs),
+                "ticks": sessions.stats.ticks, "missed": sessions.stats.missed,
+                "skipped": sessions.stats.skipped,
+                "rejected_messages": sessions.rejected_messages}
 
     @app.get("/api/x/ticks")
-    def ticks(request: Request, _: ExperimenterDep):
+    def ticks(_: ExperimenterDep, sessions: SessionsDep):
         """Tick counts and the lateness histogram since the server started (for load tests:
         the difference of two snapshots is a window)."""
-        sessions = request.app.state.lisc.sessions
         return {**sessions.stats.snapshot(), "gc_count": sessions.gc.count,
                 "gc_total_s": sessions.gc.total_s, "gc_max_s": sessions.gc.max_s,
                 "gc_max_by_gen_s": sessions.gc.max_by_gen,

@@ -273,9 +273,15 @@ class SceneView:
 
 
 class ViewerHub:
-    """The viser server and the pairing of viser clients with sessions."""
+    """The viser server and the pairing of viser clients with sessions (a subject's live run
+    or an experimenter's replay), by the key in the client's URL.
 
-    def __init__(self, port: int):
+    viser calls :meth:`_on_connect` and :meth:`_on_disconnect` on its own thread; they only
+    schedule the key's callbacks on ``loop``, so everything a callback touches is the
+    loop's alone."""
+
+    def __init__(self, port: int, loop):
+        self.loop = loop
         import viser
         # Loopback only: clients reach it through the app's authenticated relay.
         self.server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
@@ -338,7 +344,13 @@ class ViewerHub:
             if cb is not None:
                 self._clients[key] = client
         if cb is not None:
-            cb(client)
+            self._schedule(cb, client)
+
+    def _schedule(self, fn, *args) -> None:
+        try:
+            self.loop.call_soon_threadsafe(fn, *args)
+        except RuntimeError:    # the loop has closed: the server is stopping
+            pass
 
     def _on_disconnect(self, client) -> None:
         with self._lock:
@@ -347,4 +359,4 @@ class ViewerHub:
                 self._clients.pop(key, None)
             cb = self._gone.get(key) if key else None
         if cb is not None:
-            cb()
+            self._schedule(cb)

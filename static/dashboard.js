@@ -187,6 +187,8 @@ $("replay-open").onclick = async () => {
   $("replay-err").textContent = "";
   try {
     const r = await j(`/api/x/runs/${$("replay-run").value}/replay`, {});
+    // the previous replay's viewer key goes back to the server
+    if (replayKey) j(`/api/x/replay/${replayKey}/close`, {}).catch(() => {});
     replayKey = r.key; replayN = r.n;
     $("replay-k").max = Math.max(0, r.n - 1); $("replay-k").value = 0;
     $("replay-k").disabled = r.n === 0; $("replay-play").disabled = r.n === 0;

@@ -16,7 +16,7 @@ import math
 from . import store as st
 from .config import StudyConfig
 
-__all__ = ["Step", "steps", "plan_for_subject", "course", "Protocol", "ProtocolError"]
+__all__ = ["Step", "steps", "n_runs", "plan_for_subject", "course", "Protocol", "ProtocolError"]
 
 
 class ProtocolError(ValueError):
@@ -48,7 +48,10 @@ def course(kind: str, trajectory: str | None, config: StudyConfig, v: float):
     return make_track(TrackConfig(kind=trajectory, duration=config.run_s, v=v))
 
 
-def steps(subject: dict) -> list:
+def steps(subject: st.SubjectRow) -> list[Step]:
+    """The subject's protocol, one :class:`Step` each: consent, instructions, the
+    familiarisation, then per condition of their order its runs and its questionnaire, the
+    final questions, done. ``subject.step`` indexes this list."""
     order = subject.order
     trajs = subject.trajectories
     out = [Step("consent"), Step("instructions"), Step("familiarisation", trajectory="step")]
@@ -62,6 +65,11 @@ def steps(subject: dict) -> list:
     return out
 
 
+def n_runs(subject: st.SubjectRow) -> int:
+    """How many trial runs the subject drives (a run step's ``index`` counts up to it)."""
+    return sum(len(subject.trajectories[c]) for c in subject.order)
+
+
 class Protocol:
     """Protocol operations on a study's subjects; the store is the only state."""
 
@@ -70,7 +78,7 @@ class Protocol:
         self.config = config
 
     # -- reading ----------------------------------------------------------------------
-    def subject(self, subject_id: int) -> dict:
+    def subject(self, subject_id: int) -> st.SubjectRow:
         return st.get_subject(store=self.store, subject_id=subject_id)
 
     def current(self, subject_id: int) -> Step:

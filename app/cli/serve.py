@@ -8,7 +8,7 @@ from pathlib import Path
 
 from .common import CLIError, positive_int
 
-__all__ = ["register"]
+__all__ = ["register", "tune_process"]
 
 
 def cmd_serve(args) -> int:
@@ -77,11 +77,26 @@ def cmd_serve(args) -> int:
              "forwarded_allow_ips": args.forwarded_allow_ips or None}
     tls = {"ssl_certfile": args.tls_cert, "ssl_keyfile": args.tls_key} if args.tls_cert else {}
     from app.limits import header_timeout_protocol
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="warning",
+    uvicorn.run(create_app(settings, on_ready=tune_process), host=args.host, port=args.port, log_level="warning",
                 ws_max_size=65536, ws_per_message_deflate=False, timeout_graceful_shutdown=0.5,
                 timeout_keep_alive=5, http=header_timeout_protocol(10.0), **proxy, **tls)
     db_lock.release()
     return 0
+
+
+def tune_process() -> None:
+    """Process-wide settings for a server whose event loop ticks every run at 25 Hz (called
+    by the app once its parts are built)."""
+    import gc
+    import sys
+    # Everything loaded so far lives as long as the server: keep it out of the GC's full
+    # collections, whose pauses stop every run's loop (measured 150 ms at 300 sessions
+    # before this and the per-tick buffers went).
+    gc.collect()
+    gc.freeze()
+    # The sample writer and viser run in threads of this process; a thread holding the GIL
+    # keeps the loop waiting up to the switch interval (default 5 ms).
+    sys.setswitchinterval(0.001)
 
 
 def _exit_on_sigterm(*_) -> None:

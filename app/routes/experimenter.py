@@ -22,7 +22,8 @@ from study.report import build_report
 from study.service import create_study, enrol
 
 from ..pages import STATIC
-from ..deps import ExperimenterDep, RowId, StoreDep, check_token, get_state
+from ..deps import (ExperimenterDep, ReplaysDep, RowId, SessionsDep, StateDep, StoreDep,
+                    WriterDep, check_token)
 from ..schemas import LoginIn, ReasonIn, SeekIn, StudyCreate, SubjectCreate
 
 router = APIRouter()
@@ -40,11 +41,11 @@ def _session(resp: Response, token: str, request: Request) -> Response:
 
 
 @router.get("/login", include_in_schema=False)
-async def login_page(request: Request, token: str | None = None):
+async def login_page(request: Request, state: StateDep, token: str | None = None):
     """``/login?token=…`` (the address `lisc serve` prints) sets the session cookie and
     redirects to a URL without the token, so it stays out of the history and the logs."""
     if token is not None:
-        wait = check_token(get_state(request), request, token[:256])
+        wait = check_token(state, request, token[:256])
         if wait is None:
             return _session(RedirectResponse("/dashboard", status_code=303), token, request)
         if wait > 0:
@@ -54,8 +55,8 @@ async def login_page(request: Request, token: str | None = None):
 
 
 @router.post("/login")
-async def login(body: LoginIn, request: Request):
-    wait = check_token(get_state(request), request, body.token)
+async def login(body: LoginIn, request: Request, state: StateDep):
+    wait = check_token(state, request, body.token)
     if wait is not None:
         if wait > 0:
             await asyncio.sleep(wait)
@@ -72,8 +73,8 @@ def logout():
 
 
 @router.get("/dashboard", include_in_schema=False)
-def dashboard(request: Request):
-    if check_token(get_state(request), request, request.cookies.get("lisc_token")) is not None:
+def dashboard(request: Request, state: StateDep):
+    if check_token(state, request, request.cookies.get("lisc_token")) is not None:
         return RedirectResponse("/login")
     return FileResponse(STATIC / "dashboard.html", media_type="text/html")
 
@@ -97,7 +98,7 @@ def new_study(body: StudyCreate, _: ExperimenterDep, store: StoreDep):
     return {"id": sid}
 
 
-def _subject_row(request, s, study, sessions):
+def _subject_row(s, study, sessions):
     sp = steps(s)
     cur = sp[s.step]
     live = sessions.runs.get(s.id)
@@ -130,22 +131,19 @@ def _subject_row(request, s, study, sessions):
 
 
 @router.get("/api/x/studies/{study_id}/subjects")
-def subjects(study_id: RowId, request: Request, _: ExperimenterDep, store: StoreDep):
-    state = get_state(request)
+def subjects(study_id: RowId, _: ExperimenterDep, state: StateDep):
     study = state.study(study_id)
-    return [_subject_row(request, s, study, state.sessions)
-            for s in st.list_subjects(store=store, study_id=study_id)]
+    return [_subject_row(s, study, state.sessions)
+            for s in st.list_subjects(store=state.store, study_id=study_id)]
 
 
 @router.post("/api/x/studies/{study_id}/subjects")
-def add_subject(study_id: RowId, body: SubjectCreate, request: Request, _: ExperimenterDep,
-                store: StoreDep):
-    state = get_state(request)
+def add_subject(study_id: RowId, body: SubjectCreate, _: ExperimenterDep, state: StateDep):
     if state.sessions.db_lost:
         raise HTTPException(503, f"no new subjects: {state.sessions.db_lost}")
     study = state.study(study_id)
-    s = enrol(store=store, study=study, code=body.code, age=body.age, gender=body.gender)
-    return _subject_row(request, s, study, state.sessions)
+    s = enrol(store=state.store, study=study, code=body.code, age=body.age, gender=body.gender)
+    return _subject_row(s, study, state.sessions)
 
 
 @router.get("/api/x/studies/{study_id}/runs")
@@ -154,33 +152,33 @@ def runs(study_id: RowId, _: ExperimenterDep, store: StoreDep):
 
 
 @router.get("/api/x/subjects/{subject_id}/live")
-def live(subject_id: RowId, request: Request, _: ExperimenterDep):
-    state = get_state(request)
-    rows = state.sessions.recent(subject_id, 25 * 20)
+async def live(subject_id: RowId, _: ExperimenterDep, sessions: SessionsDep):
+    # On the loop (async def): it reads a live run, which only the loop writes.
+    rows = sessions.recent(subject_id, 25 * 20)
     from controllers.loop import COLUMNS
     cols = {c: ([] if rows is None else rows[:, i].tolist()) for i, c in enumerate(COLUMNS)
             if c in ("t", "d_m", "u_a", "uh_a", "uh_alpha", "axis_0", "axis_1")}
-    lr = state.sessions.runs.get(subject_id)
+    lr = sessions.runs.get(subject_id)
     return {"active": lr is not None, "phase": lr.phase if lr else None, **cols}
 
 
 # Pause and resume run on the event loop (async def): they change a live run's state, which
 # only the loop may touch; the audit event goes through the writer's queue.
 @router.post("/api/x/subjects/{subject_id}/pause")
-async def pause(subject_id: RowId, body: ReasonIn, request: Request, _: ExperimenterDep):
-    state = get_state(request)
-    lr = state.sessions.runs.get(subject_id)
+async def pause(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, sessions: SessionsDep,
+                writer: WriterDep):
+    lr = sessions.runs.get(subject_id)
     if lr is None:
         raise HTTPException(409, "no active run")
     lr.set_pause("experimenter")
-    state.writer.event("experimenter_pause", subject_id=subject_id, run_id=lr.run.id,
+    writer.event("experimenter_pause", subject_id=subject_id, run_id=lr.run.id,
                        detail={"reason": body.reason})
     return {"ok": True}
 
 
 @router.post("/api/x/subjects/{subject_id}/resume")
-async def resume(subject_id: RowId, request: Request, _: ExperimenterDep):
-    lr = get_state(request).sessions.runs.get(subject_id)
+async def resume(subject_id: RowId, _: ExperimenterDep, sessions: SessionsDep):
+    lr = sessions.runs.get(subject_id)
     if lr is None:
         raise HTTPException(409, "no active run")
     lr.clear_pause("experimenter")
@@ -188,17 +186,15 @@ async def resume(subject_id: RowId, request: Request, _: ExperimenterDep):
 
 
 @router.post("/api/x/subjects/{subject_id}/abort")
-async def abort(subject_id: RowId, body: ReasonIn, request: Request, _: ExperimenterDep):
-    state = get_state(request)
-    if not await state.sessions.stop_run(subject_id, "aborted", body.reason):
+async def abort(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, sessions: SessionsDep):
+    if not await sessions.stop_run(subject_id, "aborted", body.reason):
         raise HTTPException(409, "no active run")
     return {"ok": True}
 
 
 @router.post("/api/x/subjects/{subject_id}/restart")
-async def restart(subject_id: RowId, body: ReasonIn, request: Request, _: ExperimenterDep,
+async def restart(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, state: StateDep,
                   store: StoreDep):
-    state = get_state(request)
     # The database calls run in threads: this route runs on the loop every run ticks on.
     s = await asyncio.to_thread(st.get_subject, store=store, subject_id=subject_id)
     await state.sessions.stop_run(subject_id, "restarted", body.reason)
@@ -211,16 +207,15 @@ async def restart(subject_id: RowId, body: ReasonIn, request: Request, _: Experi
 
 
 @router.post("/api/x/subjects/{subject_id}/withdraw")
-async def withdraw(subject_id: RowId, body: ReasonIn, request: Request, _: ExperimenterDep,
-                   store: StoreDep):
+async def withdraw(subject_id: RowId, body: ReasonIn, _: ExperimenterDep,
+                   sessions: SessionsDep, store: StoreDep):
     """The subject drops out: a live run is aborted, their data stay but enter no test, and
     their slot (sequence) goes to the next subject enrolled."""
-    state = get_state(request)
     await asyncio.to_thread(st.get_subject, store=store, subject_id=subject_id)
-    await state.sessions.stop_run(subject_id, "aborted", f"withdrawn: {body.reason}")
+    await sessions.stop_run(subject_id, "aborted", f"withdrawn: {body.reason}")
     await asyncio.to_thread(st.withdraw_subject, store=store, subject_id=subject_id,
                             reason=body.reason)
-    state.sessions.push(subject_id, {"type": "step_changed"})
+    sessions.push(subject_id, {"type": "step_changed"})
     return {"ok": True}
 
 
@@ -264,19 +259,23 @@ def samples(run_id: RowId, _: ExperimenterDep, store: StoreDep):
 
 
 @router.post("/api/x/runs/{run_id}/replay")
-def replay(run_id: RowId, request: Request, _: ExperimenterDep, store: StoreDep):
+def replay(run_id: RowId, _: ExperimenterDep, replays: ReplaysDep, store: StoreDep):
     """Open a viser replay of a recorded run: returns the viewer key for the iframe."""
-    state = get_state(request)
-    if state.viewer is None:
-        raise HTTPException(409, "the viewer is disabled on this server")
     run = st.get_run(store=store, run_id=run_id)
-    key = state.replays.open(state, run)
-    return {"key": key, "n": run.n_samples or 0}
+    return {"key": replays.open(run), "n": run.n_samples or 0}
 
 
+# Seek and close run on the loop (async def), where the replay's view is drawn.
 @router.post("/api/x/replay/{key}/seek")
-def seek(key: str, body: SeekIn, request: Request, _: ExperimenterDep):
-    state = get_state(request)
-    if not state.replays.seek(key, body.k):
+async def seek(key: str, body: SeekIn, _: ExperimenterDep, replays: ReplaysDep):
+    if not replays.seek(key, body.k):
         raise HTTPException(404, "no such replay, or its viewer is not connected yet")
+    return {"ok": True}
+
+
+@router.post("/api/x/replay/{key}/close")
+async def close_replay(key: str, _: ExperimenterDep, replays: ReplaysDep):
+    """Give the replay's viewer key back (the dashboard closes one when it opens another)."""
+    if not replays.close(key):
+        raise HTTPException(404, "no such replay")
     return {"ok": True}

@@ -9,33 +9,35 @@ import json
 import sqlite3
 import time
 
-from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, HTTPException, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse
 from pydantic import TypeAdapter, ValidationError
 
 from study import store as st
 from study.config import subject_texts
-from study.protocol import ProtocolError, steps
+from study.protocol import ProtocolError, n_runs, steps
 
 from ..pages import STATIC
-from ..deps import StoreDep, get_state
+from ..deps import StateDep, StoreDep
 from ..schemas import (ClientMessage, FinalIn, OkOut, QuestionnaireIn, QuestionnaireOut,
                        SubjectStateOut)
-from ..sessions import SubjectChannel
+from ..live import SubjectChannel
 
 router = APIRouter()
 _msg = TypeAdapter(ClientMessage)
 
 
-def _subject(store, token: str) -> dict:
+def subject_of(token: str, store: StoreDep) -> st.SubjectRow:
+    """The subject whose link holds ``token`` (404 for any other)."""
     s = st.get_subject_by_token(store=store, token=token) if len(token) < 100 else None
     if s is None:
         raise HTTPException(404, "unknown link")
     return s
 
 
-def _study(request, subject):
-    return get_state(request).study(subject.study_id)
+SubjectDep = Annotated[st.SubjectRow, Depends(subject_of)]
 
 
 @router.get("/s/{token}", include_in_schema=False)
@@ -48,16 +50,13 @@ def subject_page(token: str, store: StoreDep):
 
 
 @router.get("/api/s/{token}/state", response_model=SubjectStateOut)
-def subject_state(token: str, request: Request, store: StoreDep):
-    s = _subject(store, token)
-    study = _study(request, s)
-    sp = steps(s)
-    cur = sp[s.step]
+def subject_state(s: SubjectDep, state: StateDep):
+    study = state.study(s.study_id)
+    cur = steps(s)[s.step]
     labels = s.labels
-    state = get_state(request)
     live = state.sessions.runs.get(s.id)
     out = {"step": "done" if s.withdrawn else cur.kind,
-           "run": cur.index, "n_runs": sum(1 for x in sp if x.kind == "run"),
+           "run": cur.index, "n_runs": n_runs(s),
            "label": labels.get(cur.condition) if cur.condition else None,
            "duration_s": (study.config.familiarisation_s if cur.kind == "familiarisation"
                           else study.config.run_s),
@@ -72,37 +71,32 @@ def subject_state(token: str, request: Request, store: StoreDep):
 
 
 @router.post("/api/s/{token}/consent", response_model=OkOut)
-def consent(token: str, request: Request, store: StoreDep):
-    s = _subject(store, token)
-    _study(request, s).protocol.consent(s.id)
+def consent(s: SubjectDep, state: StateDep):
+    state.study(s.study_id).protocol.consent(s.id)
     return {"ok": True}
 
 
 @router.post("/api/s/{token}/instructions", response_model=OkOut)
-def instructions(token: str, request: Request, store: StoreDep):
-    s = _subject(store, token)
-    _study(request, s).protocol.instructions_done(s.id)
+def instructions(s: SubjectDep, state: StateDep):
+    state.study(s.study_id).protocol.instructions_done(s.id)
     return {"ok": True}
 
 
 @router.post("/api/s/{token}/questionnaire", response_model=QuestionnaireOut)
-def questionnaire(token: str, body: QuestionnaireIn, request: Request, store: StoreDep):
-    s = _subject(store, token)
-    row, created = _study(request, s).protocol.submit_questionnaire(s.id, body.answers,
-                                                                     body.notes)
+def questionnaire(body: QuestionnaireIn, s: SubjectDep, state: StateDep):
+    _, created = state.study(s.study_id).protocol.submit_questionnaire(s.id, body.answers,
+                                                                        body.notes)
     return {"ok": True, "created": created}
 
 
 @router.post("/api/s/{token}/final", response_model=OkOut)
-def final(token: str, body: FinalIn, request: Request, store: StoreDep):
-    s = _subject(store, token)
-    _study(request, s).protocol.submit_final(s.id, body.notes)
+def final(body: FinalIn, s: SubjectDep, state: StateDep):
+    state.study(s.study_id).protocol.submit_final(s.id, body.notes)
     return {"ok": True}
 
 
 @router.websocket("/ws/s/{token}")
-async def subject_socket(websocket: WebSocket, token: str):
-    state = websocket.app.state.lisc
+async def subject_socket(websocket: WebSocket, token: str, state: StateDep):
     store = state.store
     # Every database call from the loop runs in a thread: the database may be locked by
     # another program for seconds, and every subject's 25 Hz tick shares this loop.
@@ -163,7 +157,7 @@ async def subject_socket(websocket: WebSocket, token: str):
                     msg = None
                     reason = exc.errors()[0]["msg"] if exc.errors() else "invalid message"
             if msg is None:
-                state.rejected += 1
+                state.sessions.rejected_messages += 1
                 if bad <= 5 or bad % 100 == 0:
                     writer.event("message_rejected", study_id=s.study_id, subject_id=s.id,
                                  detail={"reason": reason, "count": bad})

@@ -21,6 +21,8 @@ from fastapi.responses import Response
 
 from study import store as st
 
+from ..deps import StateDep
+
 router = APIRouter()
 
 #: Client → server messages a view needs (viser 1.1.1, pinned): the camera.
@@ -82,8 +84,7 @@ def message_type(raw: bytes) -> str | None:
 
 
 @router.websocket("/v/{key}")
-async def viewer_socket(websocket: WebSocket, key: str):
-    state = websocket.app.state.lisc
+async def viewer_socket(websocket: WebSocket, key: str, state: StateDep):
     hub = state.viewer
     if hub is None or len(key) > 64 or not _same_origin(websocket):
         await websocket.close(code=1008)     # before the upgrade: an HTTP 403
@@ -99,10 +100,9 @@ async def viewer_socket(websocket: WebSocket, key: str):
 
 
 @router.websocket("/v/s/{token}")
-async def subject_viewer_socket(websocket: WebSocket, token: str):
+async def subject_viewer_socket(websocket: WebSocket, token: str, state: StateDep):
     """The subject's view: one address for the whole session (so the page is cached),
     relayed to the viewer key of the subject's current run."""
-    state = websocket.app.state.lisc
     hub = state.viewer
     if hub is None or len(token) > 100 or not _same_origin(websocket):
         await websocket.close(code=1008)
@@ -112,7 +112,7 @@ async def subject_viewer_socket(websocket: WebSocket, token: str):
     if live is None or live.viewer_key is None:
         await websocket.close(code=1008, reason="no run to show")
         return
-    await viewer_socket(websocket, live.viewer_key)
+    await viewer_socket(websocket, live.viewer_key, state)
 
 
 async def _relay(state, hub, websocket: WebSocket, key: str) -> None:

@@ -7,7 +7,8 @@ import json
 import pytest
 
 from app.config import Settings
-from app import sessions as sess
+from app import live as sess
+import app.live.ticks  # noqa: F401  (sess.ticks: the module the test patches)
 from app.scheduler import FixedRateScheduler, VirtualClock
 from study import store as st
 from study.config import StudyConfig
@@ -60,7 +61,7 @@ def test_catch_up_ticks_never_tick_a_finished_run(env, monkeypatch):
     complete run was stored as interrupted."""
     store, writer, make = env
     study, subj = make(familiarisation_s=0.4, run_s=0.4)
-    monkeypatch.setattr(sess, "FixedRateScheduler",
+    monkeypatch.setattr(sess.ticks, "FixedRateScheduler",
                         lambda dt: FixedRateScheduler(dt, VirtualClock()))
     failures = []
     monkeypatch.setattr(sess.SessionManager, "run_failed",

@@ -1,0 +1,255 @@
+"""All live runs of the server process: who runs, which socket each subject has open, and
+the end of every run.
+
+The end of a run has one owner: the tick that fills the last sample takes the run out of
+its tick group at once (nothing ticks a finished run), and :meth:`SessionManager.finish`
+records it. A run that has all its samples is recorded ``complete`` whatever asked to end
+it (an abort, a crash report or the shutdown racing the last tick), or ``invalid`` when more
+than ``max_stale_fraction`` of its samples had stale input; every run row records its
+stale samples, time paused, missed ticks and dropped (out-of-order) input messages.
+"""
+from __future__ import annotations
+
+import asyncio
+import sqlite3
+import threading
+
+from study import store as st
+from study.rows import RunRow, SubjectRow
+
+from ..scheduler import GcWatch, TickStats
+from .channel import SubjectChannel
+from .run import LiveRun, RunContext
+from .ticks import TickGroups
+
+__all__ = ["SessionManager"]
+
+
+class SessionManager:
+    """All live runs of this server process, by subject id."""
+
+    def __init__(self, store, writer, settings, viewer=None):
+        self.store = store
+        self.writer = writer
+        self.viewer = viewer
+        self.runs: dict[int, LiveRun] = {}
+        self.channels: dict[int, SubjectChannel] = {}
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.stats = TickStats()
+        self.gc = GcWatch()
+        self.ticker = TickGroups(self.channels.get, self.run_failed)
+        self.rejected_messages = 0         # subject messages refused (bad type or shape)
+        # What every live run may reach (and nothing else of the manager).
+        self.context = RunContext(writer=writer, ticker=self.ticker, push=self.push,
+                                  stats=self.stats, viewer=viewer, finish=self.finish,
+                                  countdown_s=settings.countdown_s,
+                                  state_every=settings.state_every)
+        self.db_lost: str | None = None   # set when the database file is lost
+        # subject -> their newest run, kept after it ends for the dashboard plot. Its samples
+        # are the loop's own preallocated array: no per-tick copies, nothing for the GC.
+        self.last: dict[int, LiveRun] = {}
+
+    def bind(self, loop) -> None:
+        self.loop = loop
+
+    def call_soon(self, fn, *args) -> None:
+        """Run ``fn`` on the event loop (safe from other threads: the writer's)."""
+        if self.loop is not None:
+            self.loop.call_soon_threadsafe(fn, *args)
+
+    def push(self, subject_id: int, msg: dict) -> None:
+        ch = self.channels.get(subject_id)
+        if ch is not None:
+            ch.send(msg)
+
+    def recent(self, subject_id: int, n: int):
+        """The last ``n`` sample rows of the subject's newest run (an (m, ncols) view), or
+        None before their first run."""
+        lr = self.last.get(subject_id)
+        if lr is None:
+            return None
+        k = lr.loop.k
+        return lr.loop.samples[max(0, k - n): k]
+
+    def start(self, subject: SubjectRow, run: RunRow, step, study) -> LiveRun:
+        old = self.runs.get(subject.id)
+        if old is not None and old.task is not None and not old.task.done():
+            old.task.cancel()
+            self._release(old)
+        lr = LiveRun(self.context, subject, run, step, study)
+        self.runs[subject.id] = lr
+        self.last[subject.id] = lr
+        if subject.id not in self.channels:
+            lr.set_pause("socket")
+        if self.db_lost:
+            lr.set_pause("database")
+        lr.task = asyncio.get_running_loop().create_task(lr.main())
+        lr.task.add_done_callback(self._task_done)
+        return lr
+
+    def _task_done(self, task: asyncio.Task) -> None:
+        """A run's task that ends with an exception is reported and its run interrupted."""
+        if task.cancelled() or task.exception() is None:
+            return
+        lr = next((r for r in self.runs.values() if r.task is task), None)
+        self.run_failed(lr, task.exception())
+
+    def run_failed(self, lr: LiveRun | None, exc: BaseException) -> None:
+        """A run that raised: report it, log it, and end the run as interrupted."""
+        import traceback
+        traceback.print_exception(exc)
+        if lr is None or lr.ended:
+            return
+        self.writer.event("run_crashed", subject_id=lr.subject_id, run_id=lr.run.id,
+                          detail={"error": repr(exc)})
+        if lr.task is not None and not lr.task.done():
+            lr.task.cancel()
+        asyncio.get_running_loop().create_task(
+            self.finish(lr, "interrupted", f"internal error: {exc!r}"))
+
+    def _release(self, lr: LiveRun) -> None:
+        if self.viewer is not None and lr.viewer_key:
+            self.viewer.drop_key(lr.viewer_key)
+
+    async def _in_thread(self, fn, timeout: float | None):
+        """``fn()`` off the loop. With a timeout, in a daemon thread: a shutdown must not
+        wait at interpreter exit for a thread stuck on a locked database."""
+        if timeout is None:
+            return await asyncio.to_thread(fn)
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+
+        def done(res, exc):
+            if not fut.done():
+                fut.set_exception(exc) if exc is not None else fut.set_result(res)
+
+        def work():
+            try:
+                res, exc = fn(), None
+            except BaseException as e:  # handed to the awaiting task
+                res, exc = None, e
+            try:
+                loop.call_soon_threadsafe(done, res, exc)
+            except RuntimeError:        # the loop is gone: nobody waits any more
+                pass
+        threading.Thread(target=work, name="lisc-finish", daemon=True).start()
+        return await asyncio.wait_for(fut, max(0.0, timeout))
+
+    async def finish(self, lr: LiveRun, status: str, reason: str | None = None, *,
+                     deadline: float | None = None) -> None:
+        """End a run: flush its samples, then record its end (both off the loop).
+
+        A run with all its samples is ``complete`` whatever asked to end it, or ``invalid``
+        (a trial run with too much stale input). With a ``deadline`` (the shutdown's, on the
+        loop's clock) each step waits only until then; a run whose end could not be recorded
+        in time stays 'running' with its samples, and the next start marks it interrupted.
+        """
+        if lr.ended:
+            return
+        if lr.loop.done and status in ("interrupted", "aborted", "restarted"):
+            status, reason = "complete", None
+        quality = lr.quality()
+        n = lr.loop.k
+        if status == "complete" and lr.step.kind == "run" and n and \
+                quality["stale_samples"] > lr.max_stale_fraction * n:
+            status = "invalid"
+            reason = (f"stale input in {quality['stale_samples']} of {n} samples "
+                      f"({quality['stale_samples'] / n:.1%}, limit "
+                      f"{lr.max_stale_fraction:.1%}): the run is repeated")
+        lr.ended = status
+        self.ticker.remove(lr)
+        lr.phase = "ended" if status != "complete" else "finished"
+        loop = asyncio.get_running_loop()
+
+        def left():
+            return None if deadline is None else deadline - loop.time()
+        try:
+            flushed = await self._in_thread(
+                lambda: self.writer.flush(10.0 if deadline is None else max(0.0, left())),
+                None if deadline is None else left())
+        except asyncio.TimeoutError:
+            flushed = False
+        if status == "complete":
+            def record():
+                lr.study.protocol.complete_run(lr.run.id, rmse=lr.loop.rmse(),
+                                               n_samples=n, quality=quality)
+        elif status in ("aborted", "interrupted", "invalid"):
+            rmse = lr.loop.rmse() if status == "invalid" else None
+
+            def record():
+                st.finish_run(store=self.store, run_id=lr.run.id, status=status, rmse=rmse,
+                              n_samples=n, reason=reason, quality=quality)
+        else:
+            record = None
+        if deadline is not None:
+            # Shutting down: one bounded attempt, and only once the samples are in (the
+            # run's status and its samples must agree; the startup recovery counts them).
+            if record is not None and flushed:
+                try:
+                    await self._in_thread(record, left())
+                except (asyncio.TimeoutError, sqlite3.Error) as exc:
+                    print(f"lisc: run {lr.run.id} left 'running' for the next start to "
+                          f"mark interrupted ({exc!r})", flush=True)
+            return
+        # The database may be locked, read-only or full: keep the run (and the subject's
+        # place) until its end is recorded; the dashboard shows the writer's error meanwhile.
+        while record is not None:
+            try:
+                await asyncio.to_thread(record)
+                break
+            except sqlite3.Error:
+                self.push(lr.subject_id, {"type": "error", "message":
+                                          "Saving the run; please wait a moment."})
+                await asyncio.sleep(2.0)
+        self._release(lr)
+        if self.runs.get(lr.subject_id) is lr:
+            self.runs.pop(lr.subject_id, None)
+        self.push(lr.subject_id, {"type": "step_changed"})
+
+    async def stop_run(self, subject_id: int, status: str, reason: str | None) -> bool:
+        lr = self.runs.get(subject_id)
+        if lr is None:
+            return False
+        if lr.task is not None:
+            lr.task.cancel()
+        await self.finish(lr, status, reason)
+        return True
+
+    def database_lost(self, message: str) -> None:
+        """The writer found the database file removed or replaced (it saved everything to a
+        rescue file): every run pauses and no new run starts until the server restarts."""
+        self.db_lost = message
+        for lr in list(self.runs.values()):
+            lr.set_pause("database")
+
+    def attach(self, subject_id: int, channel: SubjectChannel) -> bool:
+        """Register the subject's socket; False if another one is open (a second tab)."""
+        if subject_id in self.channels:
+            return False
+        self.channels[subject_id] = channel
+        lr = self.runs.get(subject_id)
+        if lr is not None:
+            lr.new_connection()
+            lr.clear_pause("socket")
+        return True
+
+    def detach(self, subject_id: int, channel: SubjectChannel) -> None:
+        if self.channels.get(subject_id) is channel:
+            del self.channels[subject_id]
+            lr = self.runs.get(subject_id)
+            if lr is not None:
+                lr.set_pause("socket")
+
+    async def shutdown(self, timeout: float = 1.0) -> None:
+        """End every live run as interrupted (complete if it has all its samples), within
+        ``timeout`` s whatever the database does."""
+        self.ticker.cancel()
+        deadline = asyncio.get_running_loop().time() + timeout
+        runs = list(self.runs.values())
+        for lr in runs:
+            if lr.task is not None:
+                lr.task.cancel()
+        await asyncio.gather(*(self.finish(lr, "interrupted", "server shut down during the run",
+                                           deadline=deadline) for lr in runs),
+                             return_exceptions=True)
+        self.gc.close()

@@ -1,0 +1,97 @@
+"""The 25 Hz tick groups: every running run of the process, ticked by a few shared tasks."""
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from typing import Callable
+
+from ..scheduler import FixedRateScheduler
+from .run import LiveRun
+
+__all__ = ["TickGroups"]
+
+
+class TickGroups:
+    """Every running run of the process, ticked by a few shared 25 Hz tasks.
+
+    One task per run waking 25 times a second costs a timer, a future and a coroutine
+    resume per tick; with hundreds of subjects that overhead, not the 10 µs loop step,
+    filled the event loop. Runs are spread over ``n_groups`` phase groups whose deadlines
+    are ``dt / n_groups`` apart; a group ticks all its runs back to back at its deadline
+    (each run's lateness is measured at its own step) and only then publishes their views
+    and states. Each group keeps the scheduler's policy: catch up ≤ 3 periods, then
+    re-anchor and count the skipped ticks.
+    """
+
+    def __init__(self, channel_for: Callable, on_failure: Callable, dt: float = 0.04,
+                 n_groups: int = 8):
+        self._channel_for = channel_for     # subject id -> their SubjectChannel or None
+        self._on_failure = on_failure       # (run, exception): a run that raised
+        self.dt = float(dt)
+        self.n = int(n_groups)
+        self.members: list[dict] = [{} for _ in range(self.n)]
+        self.tasks: list = [None] * self.n
+        self._wake = [None] * self.n
+        self._t0 = time.perf_counter()
+
+    def add(self, lr: LiveRun) -> None:
+        g = min(range(self.n), key=lambda i: len(self.members[i]))
+        self.members[g][id(lr)] = lr
+        lr.group = g
+        if self.tasks[g] is None or self.tasks[g].done():
+            self._wake[g] = asyncio.Event()
+            self.tasks[g] = asyncio.get_running_loop().create_task(self._run(g))
+        self._wake[g].set()
+
+    def remove(self, lr: LiveRun) -> None:
+        g = lr.group
+        if g is not None:
+            self.members[g].pop(id(lr), None)
+            lr.group = None
+
+    def _anchor(self, g: int) -> float:
+        """The next deadline of group g on its fixed phase."""
+        phase = self._t0 + g * self.dt / self.n
+        now = time.perf_counter()
+        return phase + math.ceil((now - phase) / self.dt) * self.dt
+
+    async def _run(self, g: int) -> None:
+        members, wake = self.members[g], self._wake[g]
+        sched = FixedRateScheduler(self.dt)
+        sched.start(self._anchor(g))
+        while True:
+            if not members:
+                wake.clear()
+                await wake.wait()
+                sched.start(self._anchor(g))
+            info = await sched.wait_async()
+            ticked = []
+            for lr in list(members.values()):
+                if lr.pause_reasons or lr.ended or lr.group != g:
+                    continue
+                try:
+                    if lr.tick(info.deadline, info.missed, info.skipped):
+                        ticked.append(lr)
+                except Exception as exc:  # one run's failure must not stop the others
+                    self.remove(lr)
+                    self._on_failure(lr, exc)
+            out = []
+            for lr in ticked:
+                try:
+                    msg = lr.publish()
+                except Exception as exc:
+                    self.remove(lr)
+                    self._on_failure(lr, exc)
+                    continue
+                if msg is not None:
+                    out.append((lr.subject_id, msg))
+            for sid, msg in out:
+                ch = self._channel_for(sid)
+                if ch is not None:
+                    await ch.send_now(msg)
+
+    def cancel(self) -> None:
+        for t in self.tasks:
+            if t is not None:
+                t.cancel()

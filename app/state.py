@@ -1,0 +1,43 @@
+"""What one running server holds (``app.state.lisc``), reached by routes only through the
+dependencies in :mod:`app.deps`."""
+from __future__ import annotations
+
+import dataclasses
+import threading
+
+from study import store as st
+from study.service import LoadedStudy, load_study
+from study.writer import SampleWriter
+
+from .config import Settings
+from .live import SessionManager
+from .replay import Replays
+
+__all__ = ["AppState"]
+
+
+@dataclasses.dataclass
+class AppState:
+    """The server's parts: the settings, the store and its sample writer, the live runs,
+    the viewer hub (None with --no-viewer) and the replays, the experimenter token and its
+    failed-attempt backoff, and a cache of the loaded studies."""
+    settings: Settings
+    store: st.Store
+    writer: SampleWriter
+    sessions: SessionManager
+    viewer: object | None
+    replays: Replays | None
+    token: str
+    limiter: object
+    _studies: dict = dataclasses.field(default_factory=dict)
+    _lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)
+
+    def study(self, study_id: int) -> LoadedStudy:
+        """The study (loaded once; routes in worker threads share the cache)."""
+        with self._lock:
+            s = self._studies.get(study_id)
+        if s is None:
+            s = load_study(store=self.store, study_id=study_id)
+            with self._lock:
+                s = self._studies.setdefault(study_id, s)
+        return s
