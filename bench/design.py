@@ -22,6 +22,7 @@ from controllers import (PUBLISHED, design_fisc, design_lisc, identify_npdg,
                          run_design, system_matrices, vm_game_nash)
 from controllers.pipeline import IDENT_X0S
 from controllers.npdg import closed_loop_trajectory
+from controllers.game import split_R_a
 
 
 def median_time(fn, repeat):
@@ -45,9 +46,9 @@ def main():
 def timings():
     m = system_matrices()
     Qa = np.array(PUBLISHED.Q_a_FI)
-    nash = vm_game_nash(m, Qa, np.eye(1), np.zeros((2, 2)))
-    cold = median_time(lambda: vm_game_nash(m, Qa, np.eye(1), np.zeros((2, 2))), 200)
-    warm = median_time(lambda: vm_game_nash(m, Qa * 1.01, np.eye(1), np.zeros((2, 2)),
+    nash = vm_game_nash(m, Qa, *split_R_a(PUBLISHED.R_a_FI))
+    cold = median_time(lambda: vm_game_nash(m, Qa, *split_R_a(PUBLISHED.R_a_FI)), 200)
+    warm = median_time(lambda: vm_game_nash(m, Qa * 1.01, *split_R_a(PUBLISHED.R_a_FI),
                                             K0=nash.K), 200)
     fisc = design_fisc(m)
     t_fisc = median_time(lambda: design_fisc(m), 5)

@@ -10,7 +10,7 @@ import scipy.optimize
 
 from ._validation import DesignError
 from .game import (GlobalCost, HumanModel, PAPER_GLOBAL_COST, PAPER_HUMAN, automation_weights,
-                   global_cost, vm_game_nash)
+                   global_cost, join_R_a, split_R_a, vm_game_nash)
 from .model import SystemMatrices
 
 __all__ = ["FISCDesign", "design_fisc", "THETA0", "THETA_BOUNDS"]
@@ -57,6 +57,56 @@ class FISCDesign:
     equilibrium_jumps: int
     sqp_message: str
 
+    @property
+    def R_aa(self) -> np.ndarray:
+        """(1, 1): the automation's weight on its own input."""
+        return split_R_a(self.R_a)[0]
+
+    @property
+    def R_ah(self) -> np.ndarray:
+        """(2, 2): the automation's weight on the human's input."""
+        return split_R_a(self.R_a)[1]
+
+
+class _InnerNash:
+    """The inner level of eq. optim_flad along the SQP: each Nash solve warm-started from
+    the last accepted gains (so the SQP follows one branch of equilibria), with the count of
+    solves, of jumps between branches, and the best point evaluated."""
+
+    def __init__(self, sys, human, cost):
+        self.sys, self.human, self.cost = sys, human, cost
+        self.K = None            # the warm start: the last accepted gains
+        self.solves = 0
+        self.jumps = 0           # solves whose gain moved > 25 % from the warm start
+        self.best_J, self.best_K = np.inf, None
+
+    def solve(self, theta):
+        Q_a, R_aa, R_ah = automation_weights(theta)
+        self.solves += 1
+        res = vm_game_nash(self.sys, Q_a, R_aa, R_ah, self.human, K0=self.K)
+        if self.K is not None:
+            prev, new = np.vstack(self.K), np.vstack(res.K)
+            if np.abs(new - prev).max() > 0.25 * max(np.abs(prev).max(), 1e-12):
+                self.jumps += 1
+        self.K = res.K
+        return res
+
+    def objective(self, theta) -> float:
+        """J_g at θ for the SQP; 1e6 (a wall) where the game has no stabilising equilibrium."""
+        try:
+            res = self.solve(theta)
+        except DesignError:
+            saved, self.K = self.K, None
+            try:  # the warm start may be poor after a large step: try the default start
+                res = self.solve(theta)
+            except DesignError:
+                self.K = saved
+                return 1e6
+        J = global_cost(res.A_cl, np.vstack(res.K), self.cost)
+        if J < self.best_J:
+            self.best_J, self.best_K = J, res.K
+        return J
+
 
 def design_fisc(sys: SystemMatrices, *, human: HumanModel = PAPER_HUMAN,
                 cost: GlobalCost = PAPER_GLOBAL_COST, theta0=THETA0, bounds=THETA_BOUNDS,
@@ -79,58 +129,27 @@ def design_fisc(sys: SystemMatrices, *, human: HumanModel = PAPER_HUMAN,
         The Nash game at θ0 has no stabilising equilibrium, or SLSQP did not converge.
     """
     theta0 = np.asarray(theta0, dtype=float)
-    state = {"K": None, "solves": 0, "jumps": 0, "best": (np.inf, None)}
-
-    def solve(theta):
-        Q_a, R_aa, R_ah = automation_weights(theta)
-        state["solves"] += 1
-        res = vm_game_nash(sys, Q_a, R_aa, R_ah, human, K0=state["K"])
-        if state["K"] is not None:
-            prev = np.vstack(state["K"])
-            new = np.vstack(res.K)
-            if np.abs(new - prev).max() > 0.25 * max(np.abs(prev).max(), 1e-12):
-                state["jumps"] += 1
-        state["K"] = res.K
-        return res
-
-    def objective(theta):
-        try:
-            res = solve(theta)
-        except DesignError:
-            try:  # the warm start may be poor after a large step: try the default start
-                saved, state["K"] = state["K"], None
-                res = solve(theta)
-            except DesignError:
-                state["K"] = saved
-                return 1e6  # no stabilising equilibrium: a wall for the SQP
-        J = global_cost(res.A_cl, np.vstack(res.K), cost)
-        if J < state["best"][0]:
-            state["best"] = (J, res.K)
-        return J
-
+    inner = _InnerNash(sys, human, cost)
     try:
-        nash0 = solve(theta0)
+        nash0 = inner.solve(theta0)
     except DesignError as exc:
         raise DesignError(f"FISC: no stabilising Nash equilibrium at θ0: {exc}") from exc
     J0 = global_cost(nash0.A_cl, np.vstack(nash0.K), cost)
-    opt = scipy.optimize.minimize(objective, theta0, method="SLSQP", bounds=bounds,
+    opt = scipy.optimize.minimize(inner.objective, theta0, method="SLSQP", bounds=bounds,
                                   options={"maxiter": maxiter, "ftol": ftol})
     if not opt.success:
         raise DesignError(f"FISC: SLSQP did not converge: {opt.message}")
     # Finish on the branch the SQP followed (equilibria need not be unique: a cold start
     # could land on another one): warm-started from the best point it evaluated.
-    state["K"] = state["best"][1]
-    final = solve(opt.x)
+    inner.K = inner.best_K
+    final = inner.solve(opt.x)
     J_final = global_cost(final.A_cl, np.vstack(final.K), cost)
     if abs(J_final - opt.fun) > 1e-6 * max(1.0, abs(opt.fun)):
         raise DesignError(f"FISC: the final Nash solve left the SQP's equilibrium branch "
                           f"(J_g {J_final:.6g} against the SQP's {opt.fun:.6g})")
     Q_a, R_aa, R_ah = automation_weights(opt.x)
-    R_a = np.zeros((3, 3))
-    R_a[0, 0] = R_aa[0, 0]
-    R_a[1:, 1:] = R_ah
-    return FISCDesign(theta=opt.x, Q_a=Q_a, R_a=R_a, K_a=final.K[0], K_h=final.K[1],
-                      P_a=final.P[0], P_h=final.P[1],
+    return FISCDesign(theta=opt.x, Q_a=Q_a, R_a=join_R_a(R_aa, R_ah), K_a=final.K[0],
+                      K_h=final.K[1], P_a=final.P[0], P_h=final.P[1],
                       J_g=global_cost(final.A_cl, np.vstack(final.K), cost), J_g0=J0,
-                      iterations=int(opt.nit), nash_solves=state["solves"],
-                      equilibrium_jumps=state["jumps"], sqp_message=str(opt.message))
+                      iterations=int(opt.nit), nash_solves=inner.solves,
+                      equilibrium_jumps=inner.jumps, sqp_message=str(opt.message))

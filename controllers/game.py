@@ -13,7 +13,7 @@ from .model import SystemMatrices
 from .nash import NashResult, feedback_nash
 
 __all__ = ["HumanModel", "PAPER_HUMAN", "GlobalCost", "PAPER_GLOBAL_COST", "global_cost",
-           "vm_game_nash", "automation_weights"]
+           "vm_game_nash", "published_fi_nash", "automation_weights", "join_R_a", "split_R_a"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +60,30 @@ def vm_game_nash(sys: SystemMatrices, Q_a, R_aa, R_ah, human: HumanModel = PAPER
     """Feedback Nash of the automation (player 0) and the human (player 1)."""
     R = [[R_aa, R_ah], [human.R_ha, human.R_hh]]
     return feedback_nash(sys.A, [sys.B_a, sys.B_h], [Q_a, human.Q], R, K0=K0)
+
+
+def join_R_a(R_aa, R_ah) -> np.ndarray:
+    """(3, 3) ``blkdiag(R_aa, R_ah)``: the automation's input weights in the paper's layout
+    (:func:`split_R_a` splits it again)."""
+    R_a = np.zeros((3, 3))
+    R_a[:1, :1] = R_aa
+    R_a[1:, 1:] = R_ah
+    return R_a
+
+
+def split_R_a(R_a) -> tuple:
+    """``(R_aa (1, 1), R_ah (2, 2))`` of a (3, 3) ``blkdiag(R_aa, R_ah)`` (e.g.
+    ``PUBLISHED.R_a_FI``); the inverse of :func:`join_R_a`."""
+    R_a = np.asarray(R_a, dtype=float)
+    return R_a[:1, :1], R_a[1:, 1:]
+
+
+def published_fi_nash(sys: SystemMatrices, human: HumanModel = PAPER_HUMAN, *,
+                      K0=None) -> NashResult:
+    """The feedback Nash equilibrium of the paper's printed FI game: the automation's
+    ``Q_a_FI`` and ``R_a_FI`` (:data:`~controllers.published.PUBLISHED`) against ``human``."""
+    from .published import PUBLISHED
+    return vm_game_nash(sys, PUBLISHED.Q_a_FI, *split_R_a(PUBLISHED.R_a_FI), human, K0=K0)
 
 
 def global_cost(A_cl, K, cost: GlobalCost = PAPER_GLOBAL_COST, *, x0=None, tau=None) -> float:

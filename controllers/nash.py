@@ -98,6 +98,21 @@ def _acl(A, B, K):
     return A - sum(B[i] @ K[i] for i in range(len(B)))
 
 
+def _stage_weight(Q, R, K, i, *, but=None):
+    """Player i's state weight under the gains ``K``: ``Q_i + Σ_j K_jᵀ R_ij K_j`` (over
+    ``j ≠ but`` when given)."""
+    return Q[i] + sum(K[j].T @ R[i][j] @ K[j] for j in range(len(K)) if j != but)
+
+
+def _coupled_terms(A, B, Q, R, P):
+    """The terms of each player's coupled Riccati equation (below), with ``K`` and ``A_c``."""
+    K = _gains(B, R, P)
+    Ac = _acl(A, B, K)
+    terms = [[Ac.T @ P[i], P[i] @ Ac, Q[i]] + [K[j].T @ R[i][j] @ K[j] for j in range(len(B))]
+             for i in range(len(B))]
+    return terms, K, Ac
+
+
 def coupled_residual(A, B, Q, R, P) -> float:
     """Relative residual of the coupled Riccati equations (SPEC erratum 2).
 
@@ -108,14 +123,10 @@ def coupled_residual(A, B, Q, R, P) -> float:
     Returns the max over players of ``‖res_i‖_F`` divided by the sum of the Frobenius norms
     of the terms.
     """
-    K = _gains(B, R, P)
-    Ac = _acl(A, B, K)
     worst = 0.0
-    for i in range(len(B)):
-        terms = [Ac.T @ P[i], P[i] @ Ac, Q[i]] + [K[j].T @ R[i][j] @ K[j] for j in range(len(B))]
-        res = sum(terms)
+    for terms in _coupled_terms(A, B, Q, R, P)[0]:
         scale = sum(np.linalg.norm(t) for t in terms)
-        worst = max(worst, float(np.linalg.norm(res) / max(scale, np.finfo(float).tiny)))
+        worst = max(worst, float(np.linalg.norm(sum(terms)) / max(scale, np.finfo(float).tiny)))
     return worst
 
 
@@ -135,7 +146,7 @@ def _best_response(A, B, Q, R, K, i, *, balanced: bool, check: bool):
     :func:`feedback_nash`, whose result the acceptance test verifies as a whole."""
     N = len(B)
     Ai = A - sum(B[j] @ K[j] for j in range(N) if j != i)
-    Qi = Q[i] + sum(K[j].T @ R[i][j] @ K[j] for j in range(N) if j != i)
+    Qi = _stage_weight(Q, R, K, i, but=i)
     try:
         Pi = scipy.linalg.solve_continuous_are(Ai, B[i], (Qi + Qi.T) / 2, R[i][i],
                                                balanced=balanced)
@@ -162,8 +173,7 @@ def evaluate_policy(A, B, Q, R, K):
         raise DesignError("the gains do not stabilise the closed loop")
     P = []
     for i in range(len(B)):
-        W = Q[i] + sum(K[j].T @ R[i][j] @ K[j] for j in range(len(B)))
-        Pi = scipy.linalg.solve_continuous_lyapunov(Ac.T, -W)
+        Pi = scipy.linalg.solve_continuous_lyapunov(Ac.T, -_stage_weight(Q, R, K, i))
         P.append((Pi + Pi.T) / 2)
     return P
 
@@ -186,11 +196,10 @@ def _unpack(z, N, n):
 
 
 def _coupled_F(A, B, Q, R, P):
-    N = len(B)
-    K = _gains(B, R, P)
-    Ac = _acl(A, B, K)
-    return [Ac.T @ P[i] + P[i] @ Ac + Q[i] + sum(K[j].T @ R[i][j] @ K[j] for j in range(N))
-            for i in range(N)], K, Ac
+    """The coupled Riccati equations' left-hand sides ``F_i(P)``, with ``K`` and ``A_c``."""
+    terms, K, Ac = _coupled_terms(A, B, Q, R, P)
+    # in this order: Newton's iterates (and FISC's optimum after them) are kept bit for bit
+    return [t[0] + t[1] + t[2] + sum(t[3:]) for t in terms], K, Ac
 
 
 def _newton(A, B, Q, R, P0, *, max_iter):

@@ -10,7 +10,7 @@ import numpy as np
 
 from .cooperation import XI_METHODS, CooperationState, cooperation_state, reconstruction_error
 from .fisc import FISCDesign, design_fisc
-from .game import GlobalCost, HumanModel, PAPER_GLOBAL_COST, PAPER_HUMAN
+from .game import GlobalCost, HumanModel, PAPER_GLOBAL_COST, PAPER_HUMAN, published_fi_nash
 from .lisc import LISCDesign, design_lisc
 from .model import PAPER_PARAMS, VMParams, system_matrices
 from .nc import design_nc
@@ -79,9 +79,8 @@ class ControllerSet:
 def published_controller_set(params: VMParams = PAPER_PARAMS) -> ControllerSet:
     """The paper's printed gains (K_NC, K_FI, Ξ, K_LI); K_h is the Nash human against the
     printed Q_a_FI (the printed K_FI itself is not a Nash gain, SPEC erratum 5)."""
-    from .game import vm_game_nash
     sys = system_matrices(params)
-    nash = vm_game_nash(sys, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    nash = published_fi_nash(sys)
     return ControllerSet(source="published", v=params.v, K_NC=np.array(PUBLISHED.K_NC),
                          K_FI=np.array(PUBLISHED.K_FI), Xi_a=np.array(PUBLISHED.Xi_a),
                          Xi_h=np.array(PUBLISHED.Xi_h), K_LI=np.array(PUBLISHED.K_LI),
@@ -205,10 +204,10 @@ def run_design(params: VMParams = PAPER_PARAMS, *, human: HumanModel = PAPER_HUM
         K_hat = estimate_gains(X, U)
         x_max = float(np.linalg.norm(X, axis=1).max())
         res = identify_npdg(sys.A, [sys.B_a, sys.B_h], K_hat, [fisc.P_a, fisc.P_h],
-                            [np.array([[fisc.R_a[0, 0]]]), human.R_hh], x_max=x_max,
+                            [fisc.R_aa, human.R_hh], x_max=x_max,
                             exact=True)
         sig = differential_distance(X, U, [sys.B_a, sys.B_h], [fisc.P_a, fisc.P_h],
-                                    [np.array([[fisc.R_a[0, 0]]]), human.R_hh],
+                                    [fisc.R_aa, human.R_hh],
                                     res.P_care, res.R_p)
         A_p = sys.A - sys.B @ res.K_p
         Xp = np.vstack([closed_loop_trajectory(A_p, x0, t) for x0 in IDENT_X0S])

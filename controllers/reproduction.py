@@ -17,7 +17,7 @@ import scipy.linalg
 
 from ._validation import DesignError
 from .cooperation import XI_METHODS, cooperation_state, reconstruction_error
-from .game import PAPER_HUMAN, vm_game_nash
+from .game import PAPER_HUMAN, published_fi_nash, split_R_a
 from .lisc import extended_system, lisc_closed_loop, lisc_mismatch
 from .model import PAPER_PARAMS, VMParams, system_matrices
 from .nash import coupled_residual
@@ -121,7 +121,7 @@ def reproduction_rows(params: VMParams = PAPER_PARAMS, *, design=None, noise_see
 
     # The cooperation state as an estimate (erratum 10): the printed Ξ along the Nash loop
     # of the printed Q_a_FI, beside the correct-costate and least-squares forms.
-    nash = vm_game_nash(sys, P.Q_a_FI, np.eye(1), np.zeros((2, 2)), PAPER_HUMAN)
+    nash = published_fi_nash(sys)
     K0 = np.vstack(nash.K)
     errs = {m: reconstruction_error(sys.A, sys.B, K0, np.hstack([c.Xi_a, c.Xi_h]))
             for m in XI_METHODS
@@ -144,7 +144,7 @@ def reproduction_rows(params: VMParams = PAPER_PARAMS, *, design=None, noise_see
 
     # Erratum 2: the printed coupled Riccati equation evaluated at the true equilibrium.
     Bs = [sys.B_a, sys.B_h]
-    Rs = [[np.eye(1), np.zeros((2, 2))], [np.zeros((1, 1)), PAPER_HUMAN.R_hh]]
+    Rs = [[*split_R_a(PUBLISHED.R_a_FI)], [np.zeros((1, 1)), PAPER_HUMAN.R_hh]]
     Qs = [P.Q_a_FI, PAPER_HUMAN.Q]
     # As printed, only the j = i term of the sum is dimensionally valid for every player;
     # it enters with a minus sign where the correct condition has K_iᵀR_iiK_i with a plus.
@@ -220,7 +220,7 @@ def reproduction_rows(params: VMParams = PAPER_PARAMS, *, design=None, noise_see
     rng = rng if rng is not None else np.random.default_rng(0)
     table = noise_study(sys, [design.fisc.K_a, design.fisc.K_h],
                         [design.fisc.P_a, design.fisc.P_h],
-                        [np.array([[design.fisc.R_a[0, 0]]]), design.human.R_hh],
+                        [design.fisc.R_aa, design.human.R_hh],
                         config=cfg, rng=rng)
     pub = [list(r) for r in P.noise_table]
     ours = [[r.snr_db, round(r.max_sigma_mean, 4), round(r.max_dx_mean, 4),

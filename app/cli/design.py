@@ -111,7 +111,7 @@ def cmd_npdg_noise(args) -> int:
     t0 = time.perf_counter()
     f = design.fisc
     rows = noise_study(system_matrices(params), [f.K_a, f.K_h], [f.P_a, f.P_h],
-                       [np.array([[f.R_a[0, 0]]]), design.human.R_hh], config=cfg,
+                       [f.R_aa, design.human.R_hh], config=cfg,
                        rng=np.random.default_rng(args.seed))
     el = time.perf_counter() - t0
     print(f"x0 per run: {list(cfg.x0s)}; horizon {cfg.horizon} s at dt {cfg.dt} s; "

@@ -3,13 +3,14 @@ import numpy as np
 import pytest
 
 from controllers import (PUBLISHED, XI_METHODS, cooperation_state, reconstruction_error,
-                         system_matrices, vm_game_nash)
+                         system_matrices)
+from controllers.game import published_fi_nash
 
 
 @pytest.fixture(scope="module")
 def loop():
     m = system_matrices()
-    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    nash = published_fi_nash(m)
     return m, np.vstack(nash.K)
 
 

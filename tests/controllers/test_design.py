@@ -6,7 +6,7 @@ from controllers import (DesignError, LISCController, PUBLISHED, design_lisc,
                          extended_system, global_cost, lisc_closed_loop, lisc_mismatch,
                          system_matrices, vm_game_nash)
 from controllers.lisc import lisc_mismatch_sampled
-from controllers.game import GlobalCost
+from controllers.game import GlobalCost, published_fi_nash
 
 
 def test_global_cost_closed_form():
@@ -22,7 +22,7 @@ def test_fisc_improves_global_cost(paper_design):
     f = paper_design.fisc
     assert f.J_g < f.J_g0
     m = system_matrices()
-    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    nash = published_fi_nash(m)
     # Our optimum is at least as good as the printed Q_a_FI under the same J_g.
     assert f.J_g <= global_cost(nash.A_cl, np.vstack(nash.K)) + 1e-9
     Acl = m.A - m.B_a @ f.K_a - m.B_h @ f.K_h
@@ -60,7 +60,7 @@ def test_designed_lisc_is_stable_and_close_to_fisc(paper_design):
     # K_LI and Ξ, with the Nash pair of the printed Q_a_FI, give 0.826 and 0.84.
     assert li.mismatch < 0.7 and li.mismatch_continuous < 0.6
     m = system_matrices()
-    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    nash = published_fi_nash(m)
     pub, _ = lisc_mismatch(m, PUBLISHED.K_LI, nash.K[0], nash.K[1], PUBLISHED.Xi_a,
                            PUBLISHED.Xi_h)
     pub_s, _ = lisc_mismatch_sampled(m, PUBLISHED.K_LI, nash.K[0], nash.K[1],
@@ -74,7 +74,7 @@ def test_lisc_design_is_the_same_across_runs_and_blas_threads():
     """The same inputs give the same K_LI to 1e-6, with one BLAS thread or two."""
     from threadpoolctl import threadpool_limits
     m = system_matrices()
-    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    nash = published_fi_nash(m)
     args = (m, nash.K[0], nash.K[1], np.array(PUBLISHED.Xi_a), np.array(PUBLISHED.Xi_h))
     out = []
     for threads in (1, 2, 1):
@@ -86,7 +86,7 @@ def test_lisc_design_is_the_same_across_runs_and_blas_threads():
 
 def test_lisc_design_raises_when_the_optimiser_does_not_converge():
     m = system_matrices()
-    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    nash = published_fi_nash(m)
     with pytest.raises(DesignError, match="did not converge"):
         design_lisc(m, nash.K[0], nash.K[1], np.array(PUBLISHED.Xi_a),
                     np.array(PUBLISHED.Xi_h), maxiter=3)
@@ -95,7 +95,7 @@ def test_lisc_design_raises_when_the_optimiser_does_not_converge():
 def test_sampled_mismatch_tends_to_the_continuous_one():
     """The 25 Hz figure is the runtime's loop: as dt → 0 it tends to the continuous one."""
     m = system_matrices()
-    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    nash = published_fi_nash(m)
     args = (m, PUBLISHED.K_LI, nash.K[0], nash.K[1], PUBLISHED.Xi_a, PUBLISHED.Xi_h)
     cont, _ = lisc_mismatch(*args)
     fine, _ = lisc_mismatch_sampled(*args, dt=1e-3)
@@ -168,6 +168,6 @@ def test_fisc_finishes_on_the_branch_the_sqp_followed(paper_design):
     point) and its J_g is the SQP's optimum, below the start's."""
     f = paper_design.fisc
     m = system_matrices()
-    again = vm_game_nash(m, f.Q_a, f.R_a[:1, :1], f.R_a[1:, 1:], K0=[f.K_a, f.K_h])
+    again = vm_game_nash(m, f.Q_a, f.R_aa, f.R_ah, K0=[f.K_a, f.K_h])
     np.testing.assert_allclose(again.K[0], f.K_a, atol=1e-8)
     assert f.J_g < f.J_g0

@@ -7,8 +7,9 @@ from hypothesis.extra import numpy as hnp
 from controllers import DesignError, coupled_residual, feedback_nash, lqr, system_matrices
 from controllers.nash import best_response_gain
 from controllers.published import PUBLISHED
+from controllers.game import published_fi_nash, split_R_a
 
-R_GAME = [[np.eye(1), np.zeros((2, 2))], [np.zeros((1, 1)), np.diag([1.05, 0.9])]]
+R_GAME = [[*split_R_a(PUBLISHED.R_a_FI)], [np.zeros((1, 1)), np.diag([1.05, 0.9])]]
 Q_H = np.diag([4.5, 1.0, 0.5, 0.5])
 
 
@@ -155,13 +156,12 @@ def test_best_response_rejects_a_silently_wrong_care(monkeypatch):
     """scipy's CARE can return a non-stabilising or inaccurate P without raising (issue 13
     §5: P ≈ 4e8 with residual 1 was seen): best_response_gain checks and raises."""
 
-    from controllers import vm_game_nash
     from controllers.published import PUBLISHED
     m = system_matrices()
-    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    nash = published_fi_nash(m)
     B = [m.B_a, m.B_h]
     Q = [np.asarray(PUBLISHED.Q_a_FI), np.eye(4)]
-    R = [[np.eye(1), np.zeros((2, 2))], [np.zeros((1, 1)), np.diag([1.05, 0.9])]]
+    R = [[*split_R_a(PUBLISHED.R_a_FI)], [np.zeros((1, 1)), np.diag([1.05, 0.9])]]
     best_response_gain(m.A, B, Q, R, nash.K, 0)          # the real one passes
     monkeypatch.setattr(scipy.linalg, "solve_continuous_are",
                         lambda *a, **k: 4e8 * np.eye(4))

@@ -1,16 +1,17 @@
 import numpy as np
 import pytest
 
-from controllers import (DesignError, PAPER_HUMAN, PUBLISHED, closed_loop_trajectory, csme,
+from controllers import (DesignError, PAPER_HUMAN, closed_loop_trajectory, csme,
                          differential_distance, epsilon_bound, estimate_gains, identify_npdg,
-                         lemma_bound, system_matrices, vm_game_nash)
+                         lemma_bound, system_matrices)
 from controllers.noise_study import NoiseStudyConfig, add_noise, noise_study
+from controllers.game import published_fi_nash
 
 
 @pytest.fixture(scope="module")
 def game():
     m = system_matrices()
-    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    nash = published_fi_nash(m)
     K = np.vstack(nash.K)
     t = np.arange(0, 10.0001, 0.04)
     X = np.vstack([closed_loop_trajectory(m.A - m.B @ K, 0.1 * np.eye(4)[i], t)

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from controllers import (PUBLISHED, cooperation_state, lisc_closed_loop, lqr, system_matrices,
-                         vm_game_nash)
+from controllers import (PUBLISHED, cooperation_state, lisc_closed_loop, lqr, system_matrices)
+from controllers.game import published_fi_nash
 
 
 def test_P_p_from_printed_Q_p_R_p():
@@ -30,7 +30,7 @@ def test_cooperation_state_with_the_printed_minus_sign_does_not_reproduce():
 
 def test_published_lisc_closed_loop_is_stable():
     m = system_matrices()
-    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    nash = published_fi_nash(m)
     A = lisc_closed_loop(m, PUBLISHED.K_LI, nash.K[1], PUBLISHED.Xi_a, PUBLISHED.Xi_h)
     assert np.linalg.eigvals(A).real.max() < 0
 
@@ -38,7 +38,7 @@ def test_published_lisc_closed_loop_is_stable():
 def test_printed_K_FI_is_not_the_nash_gain_of_printed_weights():
     # Erratum 5: the printed K_FI differs from the Nash gain by more than rounding.
     m = system_matrices()
-    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    nash = published_fi_nash(m)
     assert np.abs(nash.K[0] - PUBLISHED.K_FI).max() > 0.3
 
 

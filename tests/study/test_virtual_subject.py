@@ -5,6 +5,7 @@ from controllers import PAPER_PARAMS, published_controller_set, system_matrices
 from study.latin_square import carryover_counts, williams_design
 from study.pilot import run_pilot, simulate_run
 from study.virtual_subject import SubjectTraits, best_response_gain, draw_cohort
+from controllers.game import published_fi_nash
 
 
 @pytest.mark.parametrize("cond", ["NC", "FISC", "LISC"])
@@ -34,9 +35,8 @@ def test_best_response_stabilises_the_loop(cond):
 
 def test_fisc_best_response_to_nash_gain_is_the_nash_human():
     # Against the Nash automation gain the human's best response is the Nash K_h.
-    from controllers import PUBLISHED, vm_game_nash
     m = system_matrices()
-    nash = vm_game_nash(m, PUBLISHED.Q_a_FI, np.eye(1), np.zeros((2, 2)))
+    nash = published_fi_nash(m)
     cs = published_controller_set()
     import dataclasses
     cs2 = dataclasses.replace(cs, K_FI=nash.K[0])
