@@ -158,6 +158,11 @@ class SceneView:
         with client.atomic():
             sc.set_up_direction("+z")
             sc.configure_default_lights(cast_shadow=False)   # software WebGL: no shadows
+            # No image-based lighting: its one-off prefiltering stalled software WebGL for
+            # 6-8 s at every run start (each run reloads the view), longer than a short run.
+            # An ambient light stands in for the light it gave (the colours stay as they were).
+            sc.configure_environment_map(hdri=None)
+            sc.add_light_ambient("/lights/ambient", intensity=1.0)
             self.root = sc.add_frame("/root", show_axes=False)
             self.world = sc.add_frame("/root/world", show_axes=False)
             # A pale sky behind everything (the background is otherwise white).

@@ -116,6 +116,36 @@ def lisc_mismatch(sys: SystemMatrices, K_LI, K_FI, K_h, Xi_a, Xi_h, *, Sigma0=No
     return err / np.sqrt(ref2), err
 
 
+def integrator_zoh(k_s: float, dt: float) -> tuple:
+    """LISC's integrator over one tick, exactly: ``u̇_a = −k_s u_a + r`` with ``r`` held gives
+    ``u_a[k+1] = a u_a[k] + b r[k]``, ``a = e^{−k_s dt}``, ``b = (1 − a)/k_s`` (``b = dt`` as
+    ``k_s → 0``). ``k_s`` in 1/s, ``dt`` in s."""
+    a = float(np.exp(-k_s * dt))
+    b = dt if abs(k_s * dt) < 1e-9 else (1.0 - a) / k_s
+    return a, b
+
+
+def lisc_sampled(disc, K_LI, Xi_a, Xi_h, dt: float) -> tuple:
+    """The plant with LISC as the runtime runs them at ``dt``, open in the human's input:
+    ``z = [x; u_a]`` (5,), ``z[k+1] = M z[k] + N u_h[k]`` with ``M`` (5, 5), ``N`` (5, 2).
+
+    ``disc`` is the ZOH of (A, B) at ``dt`` (:func:`~controllers.model.discretize`); LISC
+    applies its held ``u_a[k]`` and integrates ``u̇_a = −K_LI x_e`` over the tick in its own
+    feedback ``k_s = K_LI[2] + K_LI[3:]·Ξ_a`` (:func:`integrator_zoh`), the rest of it
+    (``[K_LI[0], K_LI[1]]`` on ``[d_v, dθ]`` and ``K_LI[3:]·Ξ_h`` on u_h) held."""
+    Bda, Bdh = disc.Bd[:, :1], disc.Bd[:, 1:]
+    k = np.asarray(K_LI, dtype=float).reshape(5)
+    ks = float(k[2] + k[3:] @ np.asarray(Xi_a, dtype=float).reshape(2))
+    a, b = integrator_zoh(ks, dt)
+    M = np.zeros((5, 5))
+    M[:4, :4] = disc.Ad
+    M[:4, 4:5] = Bda
+    M[4, 2:4] = -b * k[:2]
+    M[4, 4] = a
+    N = np.vstack([Bdh, -b * (k[3:] @ np.asarray(Xi_h, dtype=float)).reshape(1, 2)])
+    return M, N
+
+
 def _sampled_loops(sys: SystemMatrices, K_LI, K_FI, K_h, Xi_a, Xi_h, dt: float, disc=None):
     """The FISC and LISC loops as the runtime runs them at ``dt``: ``(F, M)``, (4, 4), (5, 5).
 
@@ -127,19 +157,9 @@ def _sampled_loops(sys: SystemMatrices, K_LI, K_FI, K_h, Xi_a, Xi_h, dt: float, 
     """
     from .model import discretize
     d = disc if disc is not None else discretize(sys.A, sys.B, dt)
-    Bda, Bdh = d.Bd[:, :1], d.Bd[:, 1:]
-    k = np.asarray(K_LI, dtype=float).reshape(5)
-    ks = float(k[2] + k[3:] @ np.asarray(Xi_a).reshape(2))
-    kh = (k[3:] @ np.asarray(Xi_h)).reshape(1, 2)
-    a = float(np.exp(-ks * dt))
-    b = dt if abs(ks * dt) < 1e-9 else (1.0 - a) / ks
-    M = np.zeros((5, 5))
-    M[:4, :4] = d.Ad - Bdh @ K_h
-    M[:4, 4:5] = Bda
-    k_meas = np.array([[0.0, 0.0, k[0], k[1]]])
-    M[4:5, :4] = -b * (k_meas - kh @ K_h)
-    M[4, 4] = a
-    F = d.Ad - Bda @ K_FI - Bdh @ K_h
+    M, N = lisc_sampled(d, K_LI, Xi_a, Xi_h, dt)
+    M[:, :4] -= N @ K_h            # the human plays u_h = −K_h x
+    F = d.Ad - d.Bd[:, :1] @ K_FI - d.Bd[:, 1:] @ K_h
     return F, M
 
 
@@ -365,10 +385,8 @@ class LISCController:
 
     def _coeffs(self, dt):
         if dt != self._cache_dt:
-            ks = self._k_self
-            a = float(np.exp(-ks * dt))
-            b = dt if abs(ks * dt) < 1e-9 else (1.0 - a) / ks
-            self._cache_dt, self._a, self._b = dt, a, b
+            self._cache_dt = dt
+            self._a, self._b = integrator_zoh(self._k_self, dt)
         return self._a, self._b
 
     def step(self, measured, u_h, dt: float) -> float:

@@ -178,18 +178,8 @@ def _internal_model(condition: str, cs: ControllerSet, params: VMParams, dt: flo
         return d.Ad - Bd_a @ K_a, Bd_h
     if condition == "FISC":
         return d.Ad - Bd_a @ np.asarray(cs.K_FI).reshape(1, 4), Bd_h
-    k = np.asarray(cs.K_LI).reshape(5)
-    Xa, Xh = np.asarray(cs.Xi_a).reshape(2), np.asarray(cs.Xi_h).reshape(2, 2)
-    ks = k[2] + k[3:] @ Xa
-    a = math.exp(-ks * dt)
-    b = dt if abs(ks * dt) < 1e-9 else (1 - a) / ks
-    M = np.zeros((5, 5))
-    M[:4, :4] = d.Ad
-    M[:4, 4:5] = Bd_a
-    M[4, 2:4] = -b * k[:2]
-    M[4, 4] = a
-    N = np.vstack([Bd_h, -b * (k[3:] @ Xh).reshape(1, 2)])
-    return M, N
+    from controllers.lisc import lisc_sampled
+    return lisc_sampled(d, cs.K_LI, cs.Xi_a, cs.Xi_h, dt)
 
 
 class VirtualSubject:

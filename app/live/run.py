@@ -198,7 +198,7 @@ class LiveRun:
         if client is None:
             return
         if self.scene is None or self.scene.client is not client:
-            from .scene import SceneView
+            from ..scene import SceneView
             self.scene = SceneView(client, self.track, view=self.view)
         self.scene.view = self.view
         self.scene.update(self.loop.k, self.loop.x)

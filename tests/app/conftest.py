@@ -48,6 +48,22 @@ def api(url, path, body=None, token=TOKEN):
         return json.loads(r.read())
 
 
+def wait_written(url, timeout: float = 15.0) -> dict:
+    """Until what the server had queued for the database when called is committed: nothing
+    pending, or (a run still ticking always has rows pending) two commits since the call,
+    the second of which took its rows after the call. Returns the writer's status."""
+    deadline = time.monotonic() + timeout
+    w = api(url, "/api/x/health")["writer"]
+    seen = [w["committed_rows"]]
+    while not (w["pending_rows"] == 0 and w["pending_events"] == 0) and len(seen) < 3:
+        assert time.monotonic() < deadline, f"the writer did not commit within {timeout} s: {w}"
+        time.sleep(0.05)
+        w = api(url, "/api/x/health")["writer"]
+        if w["committed_rows"] > seen[-1]:
+            seen.append(w["committed_rows"])
+    return w
+
+
 def new_subject(url, code):
     """A subject added by the experimenter who has consented and read the instructions."""
     s = api(url, "/api/x/studies/1/subjects", {"code": code})

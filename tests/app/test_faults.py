@@ -10,7 +10,7 @@ import pytest
 
 from study import store as st
 
-from .conftest import SubjectSocket, TOKEN, Server, api, new_subject
+from .conftest import SubjectSocket, TOKEN, Server, api, new_subject, wait_written
 from .faults import kill_cycle
 
 
@@ -125,7 +125,7 @@ def test_tab_closed_and_reopened_and_network_cut(tmp_path):
         s1, s2 = asyncio.run(go())
         for seen in (s1, s2):
             assert any(m.get("phase") == "countdown" for m in seen)
-        time.sleep(1.0)
+        wait_written(srv.url)
         store = st.open_store(str(srv.db))
         run = st.list_runs(store=store, subject_id=sid)[0]
         samples = st.get_samples(store=store, run_id=run.id)

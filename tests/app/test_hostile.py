@@ -16,7 +16,7 @@ from hypothesis import strategies as hs
 
 from study import store as st
 
-from .conftest import TOKEN, Server, api, http, new_subject
+from .conftest import TOKEN, Server, api, http, new_subject, wait_written
 
 
 pytestmark = pytest.mark.e2e   # a real server process or a real browser
@@ -390,7 +390,7 @@ def test_y_bystander_kept_its_rate_and_nothing_invalid_was_stored(env):
     assert t1["skipped"] - env["t0"]["skipped"] == 0
     assert not env["bystander"].errors
     assert env["bystander"].thread.is_alive()
-    time.sleep(1.0)  # one writer interval
+    wait_written(env["srv"].url)
     store = st.open_store(str(env["srv"].db))
     with store.lock:
         bad = store.conn.execute(

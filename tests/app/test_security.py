@@ -15,7 +15,7 @@ import websockets
 from study import store as st
 from study.export import safe_cell
 
-from .conftest import TOKEN, Server, SubjectSocket, api, http, new_subject
+from .conftest import TOKEN, Server, SubjectSocket, api, http, new_subject, wait_written
 
 
 pytestmark = pytest.mark.e2e   # a real server process or a real browser
@@ -147,7 +147,7 @@ def test_second_viewer_is_refused_and_share_url_is_dropped(srv):
     assert second_result in (403, 1008), second_result
     assert frames > 0
     count("second viewer clients refused")
-    time.sleep(1.0)
+    wait_written(srv.url)
     store = st.open_store(str(srv.db))
     dropped = [e.detail for e in st.list_events(store=store)
                if e.kind == "viewer_message_dropped"]

@@ -1,0 +1,174 @@
+"""The routes in-process: FastAPI's TestClient on the real app (its lifespan opens a real
+store in a temporary folder; no viewer), with dependency overrides where a test needs a
+part swapped. Most route behaviour is tested here, without a server process; the e2e
+modules test what only a real process and a browser can show."""
+import json
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.config import Settings
+from app.deps import get_replays, require_experimenter
+from app.main import create_app
+from study import store as st
+
+TOKEN = "in-process-token-0123456789"
+STUDY = 'name = "in-process"\nseed = 5\nfamiliarisation_s = 1.0\nrun_s = 1.0\n'
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+CONDITION_NAMES = ("NC", "FISC", "LISC", "FI", "LI")
+
+
+@pytest.fixture
+def app(tmp_path):
+    study = tmp_path / "study.toml"
+    study.write_text(STUDY)
+    return create_app(Settings(db=str(tmp_path / "lisc.db"), study=str(study), viewer=False,
+                               token=TOKEN, countdown_s=0.0, state_every=1))
+
+
+@pytest.fixture
+def client(app):
+    with TestClient(app) as c:
+        yield c
+
+
+def _subject(client, code="R01"):
+    r = client.post("/api/x/studies/1/subjects", json={"code": code}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    row = r.json()
+    return row, row["link"].split("/")[-1]
+
+
+def test_the_experimenter_api_needs_the_token(client):
+    assert client.get("/api/x/studies").status_code == 401
+    assert client.get("/api/x/studies", headers={"Authorization": "Bearer wrong"}).status_code == 401
+    r = client.get("/api/x/studies", headers=AUTH)
+    assert r.status_code == 200
+    assert [s["name"] for s in r.json()] == ["in-process"]
+
+
+def test_an_override_replaces_the_authentication(app):
+    """Routes take their parts as dependencies: overriding one changes the route."""
+    app.dependency_overrides[require_experimenter] = lambda: None
+    with TestClient(app) as c:
+        assert c.get("/api/x/studies").status_code == 200
+    app.dependency_overrides.clear()
+    with TestClient(app) as c:
+        assert c.get("/api/x/studies").status_code == 401
+
+
+def test_a_subject_walks_consent_and_instructions_and_steps_are_enforced(client):
+    row, tok = _subject(client)
+    assert row["step"] == "consent" and row["can"]["withdraw"]
+    st_ = client.get(f"/api/s/{tok}/state").json()
+    assert st_["step"] == "consent" and st_["n_runs"] == 6 and st_["run"] == 0
+    assert client.post(f"/api/s/{tok}/instructions", json={}).status_code == 409  # not yet
+    assert client.post(f"/api/s/{tok}/consent", json={}).json() == {"ok": True}
+    assert client.post(f"/api/s/{tok}/consent", json={}).status_code == 409      # done once
+    assert client.post(f"/api/s/{tok}/instructions", json={}).json() == {"ok": True}
+    assert client.get(f"/api/s/{tok}/state").json()["step"] == "familiarisation"
+    kinds = [e.kind for e in st.list_events(store=client.app.state.lisc.store,
+                                             subject_id=row["id"])]
+    assert kinds[:3] == ["subject_added", "consented", "instructions_read"]
+
+
+def test_errors_are_mapped_one_way(client):
+    assert client.get("/api/s/not-a-token/state").status_code == 404
+    r = client.post("/api/x/subjects/999/withdraw", json={"reason": "x"}, headers=AUTH)
+    assert r.status_code == 404 and "no subject 999" in r.json()["detail"]
+    row, _ = _subject(client)
+    r = client.post("/api/x/studies/1/subjects", json={"code": "R01"}, headers=AUTH)
+    assert r.status_code == 409 and "already exists" in r.json()["detail"]
+    r = client.post("/api/x/studies/1/subjects", json={"code": 5}, headers=AUTH)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "code"
+    r = client.post(f"/api/x/subjects/{row['id']}/pause", json={"reason": "x"}, headers=AUTH)
+    assert r.status_code == 409 and r.json()["detail"] == "no active run"
+
+
+def test_withdrawal_ends_the_subjects_session(client):
+    row, tok = _subject(client)
+    r = client.post(f"/api/x/subjects/{row['id']}/withdraw", json={"reason": "unwell"},
+                    headers=AUTH)
+    assert r.json() == {"ok": True}
+    assert client.get(f"/api/s/{tok}/state").json()["step"] == "done"
+    rows = client.get("/api/x/studies/1/subjects", headers=AUTH).json()
+    assert rows[0]["withdrawn"] and rows[0]["withdrawn_reason"] == "unwell"
+    assert not any(rows[0]["can"][k] for k in ("pause", "resume", "abort", "restart", "withdraw"))
+
+
+def test_replays_are_refused_without_a_viewer_and_reach_the_registry_with_one(client):
+    store = client.app.state.lisc.store
+    row, tok = _subject(client)
+    for step in ("consent", "instructions"):
+        client.post(f"/api/s/{tok}/{step}", json={})
+    run, _ = client.app.state.lisc.study(1).protocol.start_run(row["id"])
+    r = client.post(f"/api/x/runs/{run.id}/replay", json={}, headers=AUTH)
+    assert r.status_code == 409 and "viewer is disabled" in r.json()["detail"]
+
+    class Registry:
+        opened = []
+
+        def open(self, run_row):
+            self.opened.append(run_row)
+            return "key-1"
+
+        def close(self, key):
+            return key == "key-1"
+    client.app.dependency_overrides[get_replays] = Registry
+    try:
+        r = client.post(f"/api/x/runs/{run.id}/replay", json={}, headers=AUTH)
+        assert r.json() == {"key": "key-1", "n": 0}
+        assert Registry.opened[0] == st.get_run(store=store, run_id=run.id)
+        assert client.post("/api/x/replay/key-1/close", json={}, headers=AUTH).json() == {"ok": True}
+        assert client.post("/api/x/replay/other/close", json={}, headers=AUTH).status_code == 404
+    finally:
+        client.app.dependency_overrides.clear()
+
+
+def test_a_familiarisation_run_over_the_socket(client):
+    """The live run in-process: start over the websocket, hold an input, and the run ends
+    complete with all its samples, the step moves on, and no message names a condition."""
+    row, tok = _subject(client)
+    for step in ("consent", "instructions"):
+        client.post(f"/api/s/{tok}/{step}", json={})
+    frames = []
+    with client.websocket_connect(f"/ws/s/{tok}") as ws:
+        ws.send_text(json.dumps({"type": "start"}))
+        deadline = time.monotonic() + 20
+        seq = 0
+        while time.monotonic() < deadline:
+            seq += 1
+            ws.send_text(json.dumps({"type": "input", "axes": [0.5, 0.0], "seq": seq}))
+            msg = ws.receive_text()
+            frames.append(msg)
+            if json.loads(msg)["type"] == "step_changed":
+                break
+        else:
+            pytest.fail(f"the run did not end: {frames[-3:]}")
+    store = client.app.state.lisc.store
+    run = st.list_runs(store=store, subject_id=row["id"])[0]
+    assert (run.kind, run.status, run.n_samples) == ("familiarisation", "complete", 25)
+    x = st.get_samples(store=store, run_id=run.id)
+    assert len(x) == 25 and (x[1:, st.SAMPLE_COLUMNS.index("axis_0")] == 0.5).all()
+    assert client.get(f"/api/s/{tok}/state").json()["step"] == "run"
+    text = "\n".join(frames)
+    assert not any(f'"{c}"' in text for c in CONDITION_NAMES), text[:500]
+
+
+def test_a_rejected_message_is_counted_and_the_socket_stays_open(client):
+    row, tok = _subject(client)
+    with client.websocket_connect(f"/ws/s/{tok}") as ws:
+        ws.send_text('{"type": "input", "axes": [9, 9]}')
+        assert json.loads(ws.receive_text())["type"] == "error"
+        ws.send_text(json.dumps({"type": "ping"}))
+        assert json.loads(ws.receive_text()) == {"type": "pong"}
+    health = client.get("/api/x/health", headers=AUTH).json()
+    assert health["rejected_messages"] == 1 and health["ok"]
+
+
+def test_a_second_tab_is_refused(client):
+    _, tok = _subject(client)
+    with client.websocket_connect(f"/ws/s/{tok}"):
+        with client.websocket_connect(f"/ws/s/{tok}") as second:
+            assert json.loads(second.receive_text())["type"] == "refused"
