@@ -11,7 +11,7 @@ from . import store as st
 from .config import StudyConfig, TestFamily, families_of
 from .protocol import steps
 from .service import load_study
-from .tables import counted_runs
+from .tables import runs_frame
 
 __all__ = ["collect", "analyze", "Analysis", "OutcomeResult", "FamilyResult", "AnalysisError",
            "data_quality"]
@@ -24,28 +24,33 @@ class AnalysisError(ValueError):
 def collect(*, store: st.Store, study_id: int) -> dict:
     """Per subject: RMSE per condition (mean of the latest complete run of each trajectory)
     and the answers per condition; which subjects are complete and why others are not."""
+    import pandas as pd
     study = load_study(store=store, study_id=study_id)
     cfg = study.config
     subjects = st.list_subjects(store=store, study_id=study_id)
-    runs = st.list_runs(store=store, study_id=study_id)
-    qs = st.list_questionnaires(store=store, study_id=study_id)
+    # one rule for the analysis, the export and the report: the runs table's "counted"
+    runs = runs_frame(store=store, study_id=study_id)
+    latest = runs[runs["counted"]]
+    per_run = {code: {f"{r.condition}/{r.trajectory}": None if pd.isna(r.rmse) else float(r.rmse)
+                      for r in g.itertuples()}
+               for code, g in latest.groupby("subject")}
+    # a condition's RMSE needs every trajectory of the study (count skips a missing RMSE)
+    per_condition = (latest[latest["trajectory"].isin(cfg.trajectories)]
+                     .groupby(["subject", "condition"])["rmse"].agg(["count", "mean"]))
+    answers_of = {}
+    for q in st.list_questionnaires(store=store, study_id=study_id):
+        answers_of.setdefault(q.subject_id, {})[q.condition] = q.answers
     by_subject = {}
-    counted = counted_runs(runs)     # one rule for the analysis, the export and the report
     for s in subjects:
         sp = steps(s)
-        latest = {(r.condition, r.trajectory): r for r in runs
-                  if r.subject_id == s.id and r.id in counted}
         rmse, missing = {}, []
         for c in cfg.conditions:
-            vals = [latest[(c, t)].rmse for t in cfg.trajectories if (c, t) in latest]
-            if len(vals) == len(cfg.trajectories) and all(v is not None for v in vals):
-                rmse[c] = float(np.mean(vals))
+            if (s.code, c) in per_condition.index and \
+                    per_condition.loc[(s.code, c), "count"] == len(cfg.trajectories):
+                rmse[c] = float(per_condition.loc[(s.code, c), "mean"])
             else:
                 missing.append(f"{c} runs")
-        answers = {}
-        for q in qs:
-            if q.subject_id == s.id:
-                answers[q.condition] = q.answers
+        answers = answers_of.get(s.id, {})
         missing_q = [c for c in cfg.conditions if c not in answers]
         if s.withdrawn:   # a drop-out: their data enter no test
             missing = [f"withdrawn ({s.withdrawn_reason})"]
@@ -58,8 +63,7 @@ def collect(*, store: st.Store, study_id: int) -> dict:
             "questionnaire_complete": not missing_q and not s.withdrawn,
             "withdrawn": s.withdrawn,
             "missing": missing + [f"{c} questionnaire" for c in missing_q],
-            "at_step": sp[s.step].kind, "runs": {f"{k[0]}/{k[1]}": v.rmse
-                                                    for k, v in latest.items()},
+            "at_step": sp[s.step].kind, "runs": per_run.get(s.code, {}),
         }
     return {"study": study, "subjects": by_subject}
 

@@ -287,11 +287,9 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
     head = ["run_id", "subject", "condition", "trajectory", "attempt", "status", *cols]
     pd.DataFrame(columns=head).to_csv(p, index=False)
     for r in runs:
-        x = st.get_samples(store=store, run_id=r.id)
-        if not len(x):
+        df = st.samples_frame(store=store, run_id=r.id)
+        if df.empty:
             continue
-        df = pd.DataFrame(x, columns=cols)
-        df["k"] = df["k"].astype(int)
         for c, v in (("status", r.status), ("attempt", r.attempt),
                      ("trajectory", r.trajectory), ("condition", r.condition or "NC"),
                      ("subject", safe_cell(r.subject_code)), ("run_id", r.id)):

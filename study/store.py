@@ -25,6 +25,7 @@ __all__ = ["Store", "open_store", "StoreError", "NotFound", "SCHEMA_VERSION", "S
            "get_subject_by_token", "list_subjects", "withdraw_subject", "set_subject_step", "create_run",
            "finish_run", "get_run", "list_runs", "interrupt_running_runs", "save_questionnaire",
            "list_questionnaires", "log_event", "append_event", "list_events", "insert_samples", "get_samples",
+           "samples_frame",
            "set_final_notes", "DEFAULT_DB", "complete_run", "RUN_QUALITY", "DatabaseInUse", "lock_database",
            "file_identity", "StudyRow", "SubjectRow", "RunRow", "QuestionnaireRow", "EventRow"]
 
@@ -631,3 +632,15 @@ def get_samples(*, store: Store, run_id: int):
         rows = store.conn.execute(f"SELECT {cols} FROM samples WHERE run_id = ? ORDER BY k",
                                   (run_id,)).fetchall()
     return np.array([tuple(r) for r in rows], dtype=float).reshape(-1, len(SAMPLE_COLUMNS))
+
+
+def samples_frame(*, store: Store, run_id: int):
+    """The run's samples as a table (columns :data:`SAMPLE_COLUMNS`, ``k`` an integer),
+    ordered by k: what the export writes."""
+    import pandas as pd
+    cols = ", ".join(f'"{c}"' for c in SAMPLE_COLUMNS)
+    with store.lock:
+        df = pd.read_sql_query(f"SELECT {cols} FROM samples WHERE run_id = ? ORDER BY k",
+                               store.conn, params=(run_id,))
+    df["k"] = df["k"].astype(int)
+    return df

@@ -25,15 +25,15 @@ def iso_utc(t):
 
 def counted_runs(runs) -> set:
     """Ids of the attempts the analysis uses: the latest complete trial attempt of each
-    subject, condition and trajectory."""
-    latest = {}
-    for r in runs:
-        if r.kind != "trial" or r.status != "complete":
-            continue
-        key = (r.subject_id, r.condition, r.trajectory)
-        if key not in latest or r.attempt > latest[key].attempt:
-            latest[key] = r
-    return {r.id for r in latest.values()}
+    subject, condition and trajectory (the highest ``attempt`` of each group)."""
+    import pandas as pd
+    done = pd.DataFrame([(r.id, r.subject_id, r.condition, r.trajectory, r.attempt)
+                         for r in runs if r.kind == "trial" and r.status == "complete"],
+                        columns=["id", "subject_id", "condition", "trajectory", "attempt"])
+    if done.empty:
+        return set()
+    latest = done.groupby(["subject_id", "condition", "trajectory"])["attempt"].idxmax()
+    return {int(i) for i in done.loc[latest, "id"]}
 
 
 def runs_frame(*, store: st.Store, study_id: int):

@@ -2,7 +2,6 @@
 subjects (in memory, into a database, or against a running server)."""
 from __future__ import annotations
 
-import csv
 import json
 from pathlib import Path
 
@@ -12,14 +11,13 @@ __all__ = ["register"]
 
 
 def _write_samples_csv(path: Path, samples, extra: dict | None = None) -> None:
+    """One run's samples (:data:`controllers.loop.COLUMNS`), ``extra`` as leading columns."""
+    import pandas as pd
     from controllers.loop import COLUMNS
-    extra = extra or {}
-    with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow([*extra.keys(), *COLUMNS])
-        pre = list(extra.values())
-        for row in samples:
-            w.writerow([*pre, *(f"{v:.9g}" for v in row)])
+    df = pd.DataFrame(samples, columns=list(COLUMNS))
+    for i, (name, value) in enumerate((extra or {}).items()):
+        df.insert(i, name, value)
+    df.to_csv(path, index=False, float_format="%.9g")
 
 
 def cmd_simulate(args) -> int:
@@ -70,6 +68,7 @@ def _print_rmse_table(table: dict, header: str) -> None:
 
 
 def cmd_pilot(args) -> int:
+    import pandas as pd
     from study.pilot import run_pilot
     if args.server:
         return _pilot_server(args)
@@ -87,12 +86,11 @@ def cmd_pilot(args) -> int:
         out = Path(args.out)
         try:
             out.mkdir(parents=True, exist_ok=True)
-            with (out / "runs.csv").open("w", newline="") as f:
-                w = csv.writer(f)
-                w.writerow(["subject", "position", "condition", "label", "trajectory", "rmse"])
-                for r in res.runs:
-                    w.writerow([r.subject, r.position, r.condition, r.label, r.trajectory,
-                                f"{r.rmse:.6f}"])
+            pd.DataFrame([(r.subject, r.position, r.condition, r.label, r.trajectory, r.rmse)
+                          for r in res.runs],
+                         columns=["subject", "position", "condition", "label", "trajectory",
+                                  "rmse"]).to_csv(out / "runs.csv", index=False,
+                                                  float_format="%.6f")
             for r in res.runs:
                 _write_samples_csv(out / f"samples_s{r.subject:03d}_{r.position}.csv", r.samples,
                                    {"subject": r.subject, "condition": r.condition,
