@@ -18,7 +18,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controllers import (PUBLISHED, design_fisc, design_lisc, identify_npdg,
+from controllers import (PUBLISHED, LISCTarget, design_fisc, design_lisc, identify_npdg,
                          run_design, system_matrices, vm_game_nash)
 from controllers.pipeline import IDENT_X0S
 from controllers.npdg import closed_loop_trajectory
@@ -61,7 +61,8 @@ def timings():
                                               delta_grid=[0.15]), 10)
     d = run_design()
     c = d.controllers
-    t_lisc = median_time(lambda: design_lisc(m, c.K_FI, c.K_h, c.Xi_a, c.Xi_h), 3)
+    target = LISCTarget(K_FI=c.K_FI, K_h=c.K_h, Xi_a=c.Xi_a, Xi_h=c.Xi_h)
+    t_lisc = median_time(lambda: design_lisc(m, target), 3)
     t_all = median_time(run_design, 3)
     t_cli = median_time(lambda: subprocess.run([sys.executable, "-m", "app.cli", "design",
                                                 "--out", "/tmp/lisc-bench-design.json"],

@@ -8,7 +8,7 @@ from .cooperation import XI_METHODS, CooperationState, cooperation_state, recons
 from .fisc import FISCDesign, design_fisc
 from .game import (GlobalCost, HumanModel, PAPER_GLOBAL_COST, PAPER_HUMAN, global_cost,
                    published_fi_nash, vm_game_nash)
-from .lisc import (LISCController, LISCDesign, design_lisc, extended_system, lisc_closed_loop,
+from .lisc import (LISCController, LISCDesign, LISCTarget, design_lisc, extended_system, lisc_closed_loop,
                    lisc_mismatch)
 from .model import (PAPER_PARAMS, DiscreteSystem, SystemMatrices, VMParams, discretize,
                     system_matrices)
@@ -24,7 +24,7 @@ from .riccati import LQRResult, lqr
 __all__ = [
     "DesignError", "CooperationState", "cooperation_state", "reconstruction_error", "XI_METHODS", "FISCDesign", "design_fisc",
     "GlobalCost", "HumanModel", "PAPER_GLOBAL_COST", "PAPER_HUMAN", "global_cost",
-    "vm_game_nash", "published_fi_nash", "LISCController", "LISCDesign", "design_lisc", "extended_system",
+    "vm_game_nash", "published_fi_nash", "LISCController", "LISCDesign", "LISCTarget", "design_lisc", "extended_system",
     "lisc_closed_loop", "lisc_mismatch", "PAPER_PARAMS", "DiscreteSystem", "SystemMatrices",
     "VMParams", "discretize", "system_matrices", "NashResult", "coupled_residual",
     "feedback_nash", "design_nc", "NoiseRow", "NoiseStudyConfig", "noise_study", "NPDGResult",

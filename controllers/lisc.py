@@ -35,7 +35,7 @@ from ._validation import DesignError, as_matrix, check_shape
 from .model import SystemMatrices
 from .riccati import lqr
 
-__all__ = ["LISCDesign", "extended_system", "lisc_closed_loop", "lisc_mismatch",
+__all__ = ["LISCDesign", "LISCTarget", "extended_system", "lisc_closed_loop", "lisc_mismatch",
            "lisc_mismatch_sampled", "design_lisc", "LISCController", "MEASURED_STATES",
            "LISC_STARTS"]
 
@@ -88,7 +88,37 @@ def lisc_closed_loop(sys: SystemMatrices, K_LI, K_h, Xi_a, Xi_h) -> np.ndarray:
     return A
 
 
-def lisc_mismatch(sys: SystemMatrices, K_LI, K_FI, K_h, Xi_a, Xi_h, *, Sigma0=None) -> tuple:
+@dataclasses.dataclass(frozen=True)
+class LISCTarget:
+    """What a LISC is designed to reproduce (eq. optim_varga_k): the FISC closed loop and the
+    cooperation state it is read through.
+
+    Attributes
+    ----------
+    K_FI : (1, 4) ndarray, the automation's FISC gain, ``u_a = −K_FI x``
+    K_h : (2, 4) ndarray, the human's Nash gain of the FI game, ``u_h = −K_h x``
+    Xi_a, Xi_h : (2, 1), (2, 2) ndarrays, the cooperation state ``x_κ = Ξ_a u_a + Ξ_h u_h``
+    """
+
+    K_FI: np.ndarray
+    K_h: np.ndarray
+    Xi_a: np.ndarray
+    Xi_h: np.ndarray
+
+    def __post_init__(self):
+        for name, shape in (("K_FI", (1, 4)), ("K_h", (2, 4)), ("Xi_a", (2, 1)),
+                            ("Xi_h", (2, 2))):
+            M = as_matrix(getattr(self, name), name)
+            check_shape(M, shape, name)
+            object.__setattr__(self, name, M)
+
+    @classmethod
+    def of(cls, fisc, coop) -> "LISCTarget":
+        """From a FISC design (``.K_a``, ``.K_h``) and a cooperation state (``.Xi_a``, ``.Xi_h``)."""
+        return cls(K_FI=fisc.K_a, K_h=fisc.K_h, Xi_a=coop.Xi_a, Xi_h=coop.Xi_h)
+
+
+def lisc_mismatch(sys: SystemMatrices, K_LI, target: LISCTarget, *, Sigma0=None) -> tuple:
     """``(relative, absolute)`` L2 mismatch of u_a between the FISC and LISC closed loops.
 
     .. math::
@@ -99,6 +129,7 @@ def lisc_mismatch(sys: SystemMatrices, K_LI, K_FI, K_h, Xi_a, Xi_h, *, Sigma0=No
     Both loops start at the same x0 ~ N(0, Sigma0) (default I), LISC with u_a(0) = 0.
     Returns ``(inf, inf)`` when the LISC loop is not stable.
     """
+    K_FI, K_h, Xi_a, Xi_h = target.K_FI, target.K_h, target.Xi_a, target.Xi_h
     A_FI = sys.A - sys.B_a @ K_FI - sys.B_h @ K_h
     A_LI = lisc_closed_loop(sys, K_LI, K_h, Xi_a, Xi_h)
     if np.linalg.eigvals(A_LI).real.max() >= 0:
@@ -146,7 +177,7 @@ def lisc_sampled(disc, K_LI, Xi_a, Xi_h, dt: float) -> tuple:
     return M, N
 
 
-def _sampled_loops(sys: SystemMatrices, K_LI, K_FI, K_h, Xi_a, Xi_h, dt: float, disc=None):
+def _sampled_loops(sys: SystemMatrices, K_LI, target: LISCTarget, dt: float, disc=None):
     """The FISC and LISC loops as the runtime runs them at ``dt``: ``(F, M)``, (4, 4), (5, 5).
 
     The plant is the exact ZOH of (A, B) with every input held over the tick; the human
@@ -157,13 +188,13 @@ def _sampled_loops(sys: SystemMatrices, K_LI, K_FI, K_h, Xi_a, Xi_h, dt: float, 
     """
     from .model import discretize
     d = disc if disc is not None else discretize(sys.A, sys.B, dt)
-    M, N = lisc_sampled(d, K_LI, Xi_a, Xi_h, dt)
-    M[:, :4] -= N @ K_h            # the human plays u_h = −K_h x
-    F = d.Ad - d.Bd[:, :1] @ K_FI - d.Bd[:, 1:] @ K_h
+    M, N = lisc_sampled(d, K_LI, target.Xi_a, target.Xi_h, dt)
+    M[:, :4] -= N @ target.K_h            # the human plays u_h = −K_h x
+    F = d.Ad - d.Bd[:, :1] @ target.K_FI - d.Bd[:, 1:] @ target.K_h
     return F, M
 
 
-def lisc_mismatch_sampled(sys: SystemMatrices, K_LI, K_FI, K_h, Xi_a, Xi_h, *,
+def lisc_mismatch_sampled(sys: SystemMatrices, K_LI, target: LISCTarget, *,
                           dt: float = 0.04) -> tuple:
     r"""``(relative, absolute)`` mismatch of u_a between FISC and LISC as run at ``dt``.
 
@@ -176,11 +207,10 @@ def lisc_mismatch_sampled(sys: SystemMatrices, K_LI, K_FI, K_h, Xi_a, Xi_h, *,
     u_a[0] = 0 (discrete Lyapunov equations). The continuous figure is :func:`lisc_mismatch`.
     Returns ``(inf, inf)`` when the sampled LISC loop is not stable.
     """
-    K_FI = as_matrix(K_FI, "K_FI")
-    F, M = _sampled_loops(sys, K_LI, K_FI, K_h, Xi_a, Xi_h, dt)
+    F, M = _sampled_loops(sys, K_LI, target, dt)
     if np.abs(np.linalg.eigvals(M)).max() >= 1:
         return float("inf"), float("inf")
-    return _sampled_error(F, M, K_FI, dt, _sampled_reference(F, K_FI, dt))
+    return _sampled_error(F, M, target.K_FI, dt, _sampled_reference(F, target.K_FI, dt))
 
 
 def _sampled_reference(F, K_FI, dt) -> float:
@@ -249,14 +279,15 @@ def _assemble(K_c, K_z, Xi_a):
 _WALL = 30.0   # |log q| beyond this is numerically meaningless; an optimum there raises
 
 
-def _objective(sys, K_FI, K_h, Xi_a, Xi_h, *, rho, dt):
+def _objective(sys, target: LISCTarget, *, rho, dt):
     """``(objective(p), gains(p))`` of :func:`design_lisc` over p = (log q, K_z)."""
     from .model import discretize
+    K_FI, Xi_a = target.K_FI, target.Xi_a
     A_e, B_e = extended_system(sys, Xi_a)
     A_c, B_c = A_e[:3, :3], B_e[:3]
     R = np.eye(1)
     disc = discretize(sys.A, sys.B, dt)   # once: the objective runs thousands of times
-    F, _ = _sampled_loops(sys, np.zeros((1, 5)), K_FI, K_h, Xi_a, Xi_h, dt, disc)
+    F, _ = _sampled_loops(sys, np.zeros((1, 5)), target, dt, disc)
     ref2 = _sampled_reference(F, K_FI, dt)
 
     def gains(p):
@@ -271,7 +302,7 @@ def _objective(sys, K_FI, K_h, Xi_a, Xi_h, *, rho, dt):
         except DesignError:
             return 1e6
         K_LI = _assemble(K_c, K_z, Xi_a)
-        _, M = _sampled_loops(sys, K_LI, K_FI, K_h, Xi_a, Xi_h, dt, disc)
+        _, M = _sampled_loops(sys, K_LI, target, dt, disc)
         if np.abs(np.linalg.eigvals(M)).max() >= 1:
             return 1e6
         rel, _ = _sampled_error(F, M, K_FI, dt, ref2)
@@ -283,9 +314,10 @@ def _objective(sys, K_FI, K_h, Xi_a, Xi_h, *, rho, dt):
 LISC_STARTS = ((0.0, 0.0, 0.0, 0.0, 0.0), (2.0, 4.0, 2.0, 0.0, 0.0))
 
 
-def design_lisc(sys: SystemMatrices, K_FI, K_h, Xi_a, Xi_h, *, rho: float = 1e-4,
+def design_lisc(sys: SystemMatrices, target: LISCTarget, *, rho: float = 1e-4,
                 dt: float = 0.04, starts=LISC_STARTS, maxiter: int = 2000) -> LISCDesign:
-    r"""Design K_LI by eq. optim_varga_k on the controllable part (module docstring).
+    r"""Design K_LI by eq. optim_varga_k on the controllable part (module docstring): the
+    LISC that reproduces ``target`` (the FISC loop, :meth:`LISCTarget.of`).
 
     .. math::
         \min_{q, K_z}\ m_s(K_{LI})^2 + ρ\,\lVert K_{LI}\rVert_F^2\quad\text{s.t.}\quad
@@ -310,15 +342,8 @@ def design_lisc(sys: SystemMatrices, K_FI, K_h, Xi_a, Xi_h, *, rho: float = 1e-4
         raise ValueError(f"rho: expected a positive number, got {rho}")
     if not (dt > 0 and np.isfinite(dt)):
         raise ValueError(f"dt: expected a positive number, got {dt}")
-    K_FI = as_matrix(K_FI, "K_FI")
-    check_shape(K_FI, (1, 4), "K_FI")
-    K_h = as_matrix(K_h, "K_h")
-    check_shape(K_h, (2, 4), "K_h")
-    Xi_a = as_matrix(Xi_a, "Xi_a")
-    check_shape(Xi_a, (2, 1), "Xi_a")
-    Xi_h = as_matrix(Xi_h, "Xi_h")
-    check_shape(Xi_h, (2, 2), "Xi_h")
-    objective, gains = _objective(sys, K_FI, K_h, Xi_a, Xi_h, rho=rho, dt=dt)
+    Xi_a, Xi_h, K_h = target.Xi_a, target.Xi_h, target.K_h
+    objective, gains = _objective(sys, target, rho=rho, dt=dt)
     wall = _WALL
     R = np.eye(1)
     # BFGS on central-difference gradients: the objective is smooth, and the gradient to
@@ -338,10 +363,10 @@ def design_lisc(sys: SystemMatrices, K_FI, K_h, Xi_a, Xi_h, *, rho: float = 1e-4
                           f"(log q = {np.round(best.x[:3], 2).tolist()})")
     K_c, K_z = gains(best.x)
     K_LI = _assemble(K_c, K_z, Xi_a)
-    rel, ab = lisc_mismatch_sampled(sys, K_LI, K_FI, K_h, Xi_a, Xi_h, dt=dt)
-    rel_c, _ = lisc_mismatch(sys, K_LI, K_FI, K_h, Xi_a, Xi_h)
+    rel, ab = lisc_mismatch_sampled(sys, K_LI, target, dt=dt)
+    rel_c, _ = lisc_mismatch(sys, K_LI, target)
     eigs = np.linalg.eigvals(lisc_closed_loop(sys, K_LI, K_h, Xi_a, Xi_h))
-    _, M = _sampled_loops(sys, K_LI, K_FI, K_h, Xi_a, Xi_h, dt)
+    _, M = _sampled_loops(sys, K_LI, target, dt)
     s_eigs = np.log(np.linalg.eigvals(M).astype(complex)) / dt
     return LISCDesign(K_LI=K_LI, Q_LI=np.diag(np.exp(best.x[:3])), R_LI=R, K_c=K_c, K_z=K_z,
                       mismatch=rel, mismatch_abs=ab, mismatch_continuous=rel_c,

@@ -11,7 +11,7 @@ import numpy as np
 from .cooperation import XI_METHODS, CooperationState, cooperation_state, reconstruction_error
 from .fisc import FISCDesign, design_fisc
 from .game import GlobalCost, HumanModel, PAPER_GLOBAL_COST, PAPER_HUMAN, published_fi_nash
-from .lisc import LISCDesign, design_lisc
+from .lisc import LISCDesign, LISCTarget, design_lisc
 from .model import PAPER_PARAMS, VMParams, system_matrices
 from .nc import design_nc
 from .npdg import (NPDGResult, closed_loop_trajectory, csme, differential_distance,
@@ -224,8 +224,7 @@ def run_design(params: VMParams = PAPER_PARAMS, *, human: HumanModel = PAPER_HUM
                                           np.hstack([c.Xi_a, c.Xi_h])) for m, c in every.items()}
         return every[xi_method], errors
     coop, xi_errors = timed("cooperation", step_coop)
-    lisc = timed("lisc", lambda: design_lisc(sys, fisc.K_a, fisc.K_h, coop.Xi_a, coop.Xi_h,
-                                             rho=lisc_rho))
+    lisc = timed("lisc", lambda: design_lisc(sys, LISCTarget.of(fisc, coop), rho=lisc_rho))
     return Design(params=params, human=human, cost=cost, K_NC=K_NC, fisc=fisc, npdg=npdg,
                   npdg_max_sigma=max_sig, npdg_max_dx=max_dx, npdg_csme=E, coop=coop,
                   lisc=lisc, timings=timings, xi_errors=xi_errors)

@@ -18,7 +18,7 @@ import scipy.linalg
 from ._validation import DesignError
 from .cooperation import XI_METHODS, cooperation_state, reconstruction_error
 from .game import PAPER_HUMAN, published_fi_nash, split_R_a
-from .lisc import extended_system, lisc_closed_loop, lisc_mismatch
+from .lisc import LISCTarget, extended_system, lisc_closed_loop, lisc_mismatch
 from .model import PAPER_PARAMS, VMParams, system_matrices
 from .nash import coupled_residual
 from .nc import design_nc
@@ -182,8 +182,9 @@ def reproduction_rows(params: VMParams = PAPER_PARAMS, *, design=None, noise_see
                          None, "stable" if stable else "not-reproducible",
                          "only stability is checked: published K_LI and Ξ with the Nash human of "
                          "the printed Q_a_FI"))
-    K_FI_p = np.asarray(P.K_FI, dtype=float).reshape(1, 4)
-    mis, _ = lisc_mismatch(sys, P.K_LI, K_FI_p, nash.K[1], P.Xi_a, P.Xi_h)
+    printed = LISCTarget(K_FI=np.reshape(P.K_FI, (1, 4)), K_h=nash.K[1], Xi_a=P.Xi_a,
+                         Xi_h=P.Xi_h)
+    mis, _ = lisc_mismatch(sys, P.K_LI, printed)
     rows.append(ReproRow(
         "LISC_vs_printed_K_FI", "LISC approximates FISC (implied)",
         {"relative_L2_mismatch_u_a": round(mis, 4)}, None, "not-reproducible",

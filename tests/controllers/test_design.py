@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from controllers import (DesignError, LISCController, PUBLISHED, design_lisc,
+from controllers import (DesignError, LISCController, LISCTarget, PUBLISHED, design_lisc,
                          extended_system, global_cost, lisc_closed_loop, lisc_mismatch,
                          system_matrices, vm_game_nash)
 from controllers.lisc import lisc_mismatch_sampled
@@ -61,13 +61,26 @@ def test_designed_lisc_is_stable_and_close_to_fisc(paper_design):
     assert li.mismatch < 0.7 and li.mismatch_continuous < 0.6
     m = system_matrices()
     nash = published_fi_nash(m)
-    pub, _ = lisc_mismatch(m, PUBLISHED.K_LI, nash.K[0], nash.K[1], PUBLISHED.Xi_a,
-                           PUBLISHED.Xi_h)
-    pub_s, _ = lisc_mismatch_sampled(m, PUBLISHED.K_LI, nash.K[0], nash.K[1],
-                                     PUBLISHED.Xi_a, PUBLISHED.Xi_h)
+    published = _published_target(nash)
+    pub, _ = lisc_mismatch(m, PUBLISHED.K_LI, published)
+    pub_s, _ = lisc_mismatch_sampled(m, PUBLISHED.K_LI, published)
     assert pub > li.mismatch_continuous and pub_s > li.mismatch
     # every start reached the same optimum (no local minimum taken for the design)
     assert max(li.starts) - min(li.starts) < 1e-9
+
+
+def _published_target(nash):
+    """The FI Nash pair of the printed game read through the printed Ξ."""
+    return LISCTarget(K_FI=nash.K[0], K_h=nash.K[1], Xi_a=PUBLISHED.Xi_a, Xi_h=PUBLISHED.Xi_h)
+
+
+def test_lisc_target_checks_its_shapes():
+    nash = published_fi_nash(system_matrices())
+    with pytest.raises(ValueError, match="Xi_h: expected shape"):
+        LISCTarget(K_FI=nash.K[0], K_h=nash.K[1], Xi_a=PUBLISHED.Xi_a, Xi_h=np.eye(3))
+    with pytest.raises(ValueError, match="K_FI: contains non-finite"):
+        LISCTarget(K_FI=np.full((1, 4), np.nan), K_h=nash.K[1], Xi_a=PUBLISHED.Xi_a,
+                   Xi_h=PUBLISHED.Xi_h)
 
 
 def test_lisc_design_is_the_same_across_runs_and_blas_threads():
@@ -75,7 +88,7 @@ def test_lisc_design_is_the_same_across_runs_and_blas_threads():
     from threadpoolctl import threadpool_limits
     m = system_matrices()
     nash = published_fi_nash(m)
-    args = (m, nash.K[0], nash.K[1], np.array(PUBLISHED.Xi_a), np.array(PUBLISHED.Xi_h))
+    args = (m, _published_target(nash))
     out = []
     for threads in (1, 2, 1):
         with threadpool_limits(limits=threads, user_api="blas"):
@@ -88,15 +101,14 @@ def test_lisc_design_raises_when_the_optimiser_does_not_converge():
     m = system_matrices()
     nash = published_fi_nash(m)
     with pytest.raises(DesignError, match="did not converge"):
-        design_lisc(m, nash.K[0], nash.K[1], np.array(PUBLISHED.Xi_a),
-                    np.array(PUBLISHED.Xi_h), maxiter=3)
+        design_lisc(m, _published_target(nash), maxiter=3)
 
 
 def test_sampled_mismatch_tends_to_the_continuous_one():
     """The 25 Hz figure is the runtime's loop: as dt → 0 it tends to the continuous one."""
     m = system_matrices()
     nash = published_fi_nash(m)
-    args = (m, PUBLISHED.K_LI, nash.K[0], nash.K[1], PUBLISHED.Xi_a, PUBLISHED.Xi_h)
+    args = (m, PUBLISHED.K_LI, _published_target(nash))
     cont, _ = lisc_mismatch(*args)
     fine, _ = lisc_mismatch_sampled(*args, dt=1e-3)
     coarse, _ = lisc_mismatch_sampled(*args, dt=0.04)
