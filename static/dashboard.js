@@ -16,6 +16,8 @@ async function loadStudies() {
   const sel = $("study");
   sel.replaceChildren(...s.map((x) => option(x.id, `#${x.id} ${x.name} (${x.controllers})`)));
   if (s.length) { studyId = studyId || s[s.length - 1].id; sel.value = studyId; }
+  // A subject joins a study: until the list is here there is none to add them to.
+  $("add-btn").disabled = !studyId;
   links();
 }
 $("study").onchange = () => { studyId = +$("study").value; links(); refresh(); };
@@ -88,6 +90,7 @@ async function refresh() {
 
 $("add").onsubmit = async (e) => {
   e.preventDefault();
+  if (!studyId) return;
   $("add-err").textContent = "";
   const body = {code: $("code").value.trim()};
   if ($("age").value) body.age = parseInt($("age").value, 10);

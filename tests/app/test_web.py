@@ -11,7 +11,7 @@ import pytest
 from controllers.loop import COLUMNS
 from study import store as st
 
-from .conftest import TOKEN, http
+from .conftest import TOKEN, api, http
 
 
 pytestmark = pytest.mark.e2e   # a real server process or a real browser
@@ -125,14 +125,22 @@ def session(server, browser):
     page.click("#btn-consent")
     page.click("#btn-instructions")
     _drive_run(page, rec, "ArrowRight")  # familiarisation
-    for n in range(6):
+    # The server's step says what comes next: a run the protocol repeats (stale input on a
+    # loaded machine) is driven again, not taken for the questionnaire.
+    token = link.rsplit("/", 1)[-1]
+    answered = drives = 0
+    while answered < 3:
+        drives += 1
+        assert drives <= 12, "runs kept being repeated"
         _drive_run(page, rec, "ArrowRight")
-        if n % 2 == 1:
+        if api(server.url, f"/api/s/{token}/state", token="")["step"] == "questionnaire":
             page.wait_for_selector("#questionnaire.on", timeout=40000)
-            for q, v in (("Q1", 7), ("Q2", 5 + n // 2), ("Q3", 6)):
+            for q, v in (("Q1", 7), ("Q2", 5 + answered), ("Q3", 6)):
                 page.check(f"input[name={q}][value='{v}']")
-            page.fill("#q-notes", f"notes {n}")
+            page.fill("#q-notes", f"notes {answered}")
             page.click("#btn-q")
+            answered += 1
+            wait_js(page, "!document.getElementById('questionnaire').classList.contains('on')")
     page.wait_for_selector("#final.on", timeout=40000)
     page.fill("#f-notes", "done")
     page.click("#btn-final")
