@@ -5,7 +5,10 @@ Measures, on loopback: key press → the tip moving in the rendered view (keydow
 → the viser message that moves the tip arrives in the view → the next frame that draws),
 target p95 < 80 ms (two ticks); and the view's rendered frame rate. Twice: at 1280 × 900
 (the view at the browser's own resolution) and at 480 × 320 with ``?dpr=0.5`` (the view
-rendered at half resolution: what a slow machine without a GPU can draw at ≥ 20 fps).
+rendered at half resolution: what a slow machine without a GPU can draw at ≥ 20 fps). Also
+the time from Start to the page showing the run, and the page's longest main-thread stall
+in it (the view loads and builds its scene then: issue 16 found a 6-8 s stall, longer than a
+short run, from viser's image-based lighting).
 """
 from __future__ import annotations
 
@@ -30,6 +33,9 @@ INIT = r"""
 (() => {
   const T = () => performance.timeOrigin + performance.now();
   window.__keys = []; window.__tip = []; window.__draws = [];
+  // the longest the page's main thread went without running a 20 ms timer
+  window.__stall = 0; let last = performance.now();
+  setInterval(() => { const n = performance.now(); window.__stall = Math.max(window.__stall, n - last); last = n; }, 20);
   addEventListener("keydown", (e) => { if (!e.repeat) window.__keys.push(T()); }, true);
   let drew = false;
   for (const C of [self.WebGLRenderingContext, self.WebGL2RenderingContext]) {
@@ -76,12 +82,16 @@ def measure(b, srv, trials: int, viewport: tuple, query: str) -> dict:
     page.goto(srv.url + link + query)
     page.click("#btn-consent")
     page.click("#btn-instructions")
+    page.evaluate("window.__stall = 0")
+    t_start = time.time()
     page.click("#btn-start")
     t_end = time.time() + 30   # wait_for_function's eval is blocked by the CSP
     while not page.evaluate("live && live.phase === 'running'"):
         assert time.time() < t_end, "the run never started"
         page.wait_for_timeout(50)
+    shown = time.time() - t_start
     page.wait_for_timeout(1500)
+    stall = page.evaluate("window.__stall")
     view = next(f for f in page.frames if "/viewer/" in f.url)
     lat, pipe = [], []
     for _ in range(trials):
@@ -112,7 +122,8 @@ def measure(b, srv, trials: int, viewport: tuple, query: str) -> dict:
             lat.append(after[0] - k)
     span = (draws[-1] - draws[0]) / 1000 if len(draws) > 1 else float("nan")
     fps = (len(draws) - 1) / span if span else float("nan")
-    return {"lat": np.array(lat), "pipe": np.array(pipe), "fps": fps, "trials": trials}
+    return {"lat": np.array(lat), "pipe": np.array(pipe), "fps": fps, "trials": trials,
+            "shown": shown, "stall": stall}
 
 
 def report(name: str, r: dict) -> None:
@@ -127,6 +138,8 @@ def report(name: str, r: dict) -> None:
     if len(pipe):
         print(f"key press → the tip update arrives in the view (before rendering): "
               f"p50 {np.percentile(pipe, 50):.0f} ms, p95 {np.percentile(pipe, 95):.0f} ms")
+    print(f"Start → the page shows the run: {r['shown']:.2f} s (countdown 1 s); longest "
+          f"main-thread stall from Start to 1.5 s after: {r['stall'] / 1000:.2f} s")
     print(f"view frame rate (frames in which WebGL drew): {r['fps']:.1f} fps"
           + ("   target ≥ 20 fps" if "480" in name else ""))
 

@@ -2,6 +2,7 @@
 a study's config, its statistics and what leaves the database."""
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 
@@ -52,16 +53,29 @@ def _print_analysis(res) -> None:
                   f"{h2.ci.hi:.4f}], α = {h2.alpha:g} → {h2.decision}")
 
 
-def cmd_analyze(args) -> int:
+@contextlib.contextmanager
+def _study_errors(out: str | None = None):
+    """What reading a study can raise, as the one-line errors of the CLI: no such study names
+    ``--study-id``, an unwritable output names ``--out``, the rest (too few subjects, a bad
+    value) is said as it is."""
     from study.store import StoreError
-    from study.analysis import AnalysisError, analyze
-    store = existing_store(args.db)
     try:
-        res = analyze(store=store, study_id=args.study_id)
-    except (AnalysisError, ValueError) as exc:
-        raise CLIError(str(exc)) from None
+        yield
     except StoreError as exc:
         raise CLIError(f"--study-id: {exc}") from None
+    except OSError as exc:
+        if out is None:
+            raise
+        raise CLIError(f"--out: cannot write {out}: {exc}") from None
+    except ValueError as exc:   # AnalysisError is one
+        raise CLIError(str(exc)) from None
+
+
+def cmd_analyze(args) -> int:
+    from study.analysis import analyze
+    store = existing_store(args.db)
+    with _study_errors():
+        res = analyze(store=store, study_id=args.study_id)
     if args.json:
         print(json.dumps(res.to_dict(), indent=1))
     else:
@@ -70,33 +84,20 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from study.store import StoreError
-    from study.analysis import AnalysisError
     from study.report import build_report
     store = existing_store(args.db)
-    try:
+    with _study_errors():
         text = build_report(store=store, study_id=args.study_id)
-    except (AnalysisError, ValueError) as exc:
-        raise CLIError(str(exc)) from None
-    except StoreError as exc:
-        raise CLIError(f"--study-id: {exc}") from None
     write_text(args.out, text, "--out")
     print(f"wrote {args.out} ({len(text) // 1024} KiB)")
     return 0
 
 
 def cmd_export(args) -> int:
-    from study.store import StoreError
     from study.export import export_csv
     store = existing_store(args.db)
-    try:
+    with _study_errors(out=args.out):
         paths = export_csv(store=store, out_dir=args.out, study_id=args.study_id)
-    except StoreError as exc:
-        raise CLIError(f"--study-id: {exc}") from None
-    except OSError as exc:
-        raise CLIError(f"--out: cannot write {args.out}: {exc}") from None
-    except ValueError as exc:
-        raise CLIError(str(exc)) from None
     for p in paths:
         print(f"wrote {p}")
     return 0
