@@ -160,7 +160,8 @@ class SceneView:
             sc.configure_default_lights(cast_shadow=False)   # software WebGL: no shadows
             # No image-based lighting: its one-off prefiltering stalled software WebGL for
             # 6-8 s at every run start (each run reloads the view), longer than a short run.
-            # An ambient light stands in for the light it gave (the colours stay as they were).
+            # An ambient light stands in for the light it gave (the pixel tests' colour
+            # classes still hold).
             sc.configure_environment_map(hdri=None)
             sc.add_light_ambient("/lights/ambient", intensity=1.0)
             self.root = sc.add_frame("/root", show_axes=False)

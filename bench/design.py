@@ -60,8 +60,7 @@ def timings():
                                               [np.eye(1), np.diag([1.05, 0.9])], x_max=xm,
                                               delta_grid=[0.15]), 10)
     d = run_design()
-    c = d.controllers
-    target = LISCTarget(K_FI=c.K_FI, K_h=c.K_h, Xi_a=c.Xi_a, Xi_h=c.Xi_h)
+    target = LISCTarget.of(d.fisc, d.coop)
     t_lisc = median_time(lambda: design_lisc(m, target), 3)
     t_all = median_time(run_design, 3)
     t_cli = median_time(lambda: subprocess.run([sys.executable, "-m", "app.cli", "design",

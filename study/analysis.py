@@ -37,6 +37,8 @@ def collect(*, store: st.Store, study_id: int) -> dict:
     # a condition's RMSE needs every trajectory of the study (count skips a missing RMSE)
     per_condition = (latest[latest["trajectory"].isin(cfg.trajectories)]
                      .groupby(["subject", "condition"])["rmse"].agg(["count", "mean"]))
+    complete = per_condition.loc[per_condition["count"] == len(cfg.trajectories), "mean"]
+    rmse_of = {key: float(v) for key, v in complete.items()}
     answers_of = {}
     for q in st.list_questionnaires(store=store, study_id=study_id):
         answers_of.setdefault(q.subject_id, {})[q.condition] = q.answers
@@ -45,9 +47,8 @@ def collect(*, store: st.Store, study_id: int) -> dict:
         sp = steps(s)
         rmse, missing = {}, []
         for c in cfg.conditions:
-            if (s.code, c) in per_condition.index and \
-                    per_condition.loc[(s.code, c), "count"] == len(cfg.trajectories):
-                rmse[c] = float(per_condition.loc[(s.code, c), "mean"])
+            if (s.code, c) in rmse_of:
+                rmse[c] = rmse_of[(s.code, c)]
             else:
                 missing.append(f"{c} runs")
         answers = answers_of.get(s.id, {})

@@ -15,6 +15,7 @@ import scipy.linalg
 
 from controllers import ControllerSet, HumanModel, PAPER_HUMAN, VMParams, lqr, system_matrices
 from controllers.human_input import InputMap
+from controllers.lisc import lisc_sampled
 
 __all__ = ["SubjectTraits", "CohortModel", "COHORT", "draw_cohort", "draw_lq_cohort",
            "VirtualSubject",
@@ -178,7 +179,6 @@ def _internal_model(condition: str, cs: ControllerSet, params: VMParams, dt: flo
         return d.Ad - Bd_a @ K_a, Bd_h
     if condition == "FISC":
         return d.Ad - Bd_a @ np.asarray(cs.K_FI).reshape(1, 4), Bd_h
-    from controllers.lisc import lisc_sampled
     return lisc_sampled(d, cs.K_LI, cs.Xi_a, cs.Xi_h, dt)
 
 

@@ -68,7 +68,6 @@ def _print_rmse_table(table: dict, header: str) -> None:
 
 
 def cmd_pilot(args) -> int:
-    import pandas as pd
     from study.pilot import run_pilot
     if args.server:
         return _pilot_server(args)
@@ -83,6 +82,7 @@ def cmd_pilot(args) -> int:
     bar.close()
     table = res.table()
     if args.out:
+        import pandas as pd
         out = Path(args.out)
         try:
             out.mkdir(parents=True, exist_ok=True)
