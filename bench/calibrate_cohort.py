@@ -1,11 +1,14 @@
-"""Fit the virtual cohort on the paper's NC condition (issue 15). Prints figures.
+"""Fit the virtual cohort on the paper's NC and FISC conditions (issues 15, 21). Prints figures.
 
-Run: .venv/bin/python bench/calibrate_cohort.py [--grid]
+Run: .venv/bin/python bench/calibrate_cohort.py [--grid] [--fit-blind] [--design FILE]
 Targets, for 16-subject cohorts over seeds 0, 1, 2: NC mean RMSE within ±20 % of 0.502 m
-and between-subject SD within ±30 % of 0.264 m. Only ``threshold_m`` and ``skill_sigma`` of
-:class:`study.virtual_subject.CohortModel` are fitted (``--grid`` searches them); the NC
-effort reference of the questionnaire model is measured here too. FISC and LISC are then
-reported beside the paper's, not fitted.
+and between-subject SD within ±30 % of 0.264 m (``threshold_m``, ``skill_sigma``; ``--grid``
+searches them); FISC mean within ±25 % of 0.327 m, SD within ±35 % of 0.216 m
+(``blind_share``, the one trait added for it; ``--fit-blind`` searches it on NC and FISC
+runs only). The fits use the published controller set, the one the paper's people drove.
+LISC is never simulated during a fit: its figures below are a prediction (target: mean
+within ±25 % of 0.349 m). ``--design`` adds the same table for a designed set. The NC effort
+reference of the questionnaire model is measured here too.
 """
 from __future__ import annotations
 
@@ -32,7 +35,7 @@ TRACKS = {k: make_track(TrackConfig(kind=k, duration=100.0, v=PAPER_PARAMS.v))
           for k in ("step", "v")}
 
 
-def cohort_stats(model, seed: int, conditions=("NC",), n: int = 16) -> dict:
+def cohort_stats(model, seed: int, conditions=("NC",), n: int = 16, cs=CS) -> dict:
     """Per condition: the subjects' RMSE (mean of their two runs) and effort."""
     rng = np.random.default_rng(seed)
     traits = draw_cohort(n, rng, model)
@@ -40,7 +43,7 @@ def cohort_stats(model, seed: int, conditions=("NC",), n: int = 16) -> dict:
     for c in conditions:
         rm, ef = [], []
         for t in traits:
-            loops = [simulate_run(c, k, CS, PAPER_PARAMS, t, track=TRACKS[k], run_index=i + 1)
+            loops = [simulate_run(c, k, cs, PAPER_PARAMS, t, track=TRACKS[k], run_index=i + 1)
                      for i, k in enumerate(("step", "v"))]
             rm.append(np.mean([lp.rmse() for lp in loops]))
             ef.append(np.mean([run_effort(lp.samples) for lp in loops]))
@@ -51,6 +54,9 @@ def cohort_stats(model, seed: int, conditions=("NC",), n: int = 16) -> dict:
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--grid", action="store_true", help="search threshold_m × skill_sigma")
+    ap.add_argument("--fit-blind", action="store_true",
+                    help="search blind_share on FISC (NC and FISC runs only)")
+    ap.add_argument("--design", default=None, help="also report a designed set (design JSON)")
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
           f"{platform.python_version()}")
@@ -63,21 +69,39 @@ def main():
                 st = [cohort_stats(m, s)["NC"][0] for s in seeds]
                 print(f"  {th:.2f} {sg:.2f}: " + ", ".join(f"{x.mean():.3f} ({x.std(ddof=1):.3f})"
                                                         for x in st))
+    if args.fit_blind:
+        print("blind_share: FISC mean (SD) per seed (NC does not depend on it)")
+        for share in (0.0, 0.25, 0.5, 0.75, 1.0):
+            m = dataclasses.replace(COHORT, blind_share=share)
+            st = [cohort_stats(m, s, ("FISC",))["FISC"][0] for s in seeds]
+            print(f"  {share:.2f}: " + ", ".join(f"{x.mean():.3f} ({x.std(ddof=1):.3f})"
+                                                 for x in st), flush=True)
     t0 = time.perf_counter()
     print(f"\nthe fitted cohort: threshold_m = {COHORT.threshold_m}, skill_sigma = "
-          f"{COHORT.skill_sigma}")
+          f"{COHORT.skill_sigma}, blind_share = {COHORT.blind_share}")
     paper = dict(zip(("NC", "FISC", "LISC"), PUBLISHED.rmse))
+    sets = [("published", CS)]
+    if args.design:
+        from study.designs import load_controller_set
+        sets.append((f"designed ({args.design})", load_controller_set(args.design)[0]))
     efforts = []
-    for s in seeds:
-        st = cohort_stats(COHORT, s, ("NC", "FISC", "LISC"))
-        efforts.append(st["NC"][1])
-        cells = []
-        for c in ("NC", "FISC", "LISC"):
-            r = st[c][0]
-            cells.append(f"{c} {r.mean():.3f} ({r.std(ddof=1):.3f})")
-        nc = st["NC"][0]
-        ok = abs(nc.mean() / 0.502 - 1) <= 0.2 and abs(nc.std(ddof=1) / 0.264 - 1) <= 0.3
-        print(f"  seed {s}: " + "; ".join(cells) + f"   NC targets {'met' if ok else 'MISSED'}")
+    for name, cs in sets:
+        print(f"controller set: {name}")
+        for s in seeds:
+            st = cohort_stats(COHORT, s, ("NC", "FISC", "LISC"), cs=cs)
+            efforts.append(st["NC"][1])
+            cells = []
+            for c in ("NC", "FISC", "LISC"):
+                r = st[c][0]
+                err = r.mean() / paper[c][0] - 1
+                cells.append(f"{c} {r.mean():.3f} ({r.std(ddof=1):.3f}) {err:+.0%}")
+            nc, fi, li = (st[c][0] for c in ("NC", "FISC", "LISC"))
+            ok = abs(nc.mean() / 0.502 - 1) <= 0.2 and abs(nc.std(ddof=1) / 0.264 - 1) <= 0.3
+            ok_f = abs(fi.mean() / 0.327 - 1) <= 0.25 and abs(fi.std(ddof=1) / 0.216 - 1) <= 0.35
+            ok_l = abs(li.mean() / 0.349 - 1) <= 0.25
+            print(f"  seed {s}: " + "; ".join(cells) + f"   NC {'met' if ok else 'MISSED'}, "
+                  f"FISC {'met' if ok_f else 'MISSED'}, LISC (held out) "
+                  f"{'met' if ok_l else 'MISSED'}", flush=True)
     print("  paper:  " + "; ".join(f"{c} {m:.3f} ({sd:.3f})" for c, (m, sd) in paper.items()))
     e = np.concatenate(efforts)
     print(f"NC effort (mean |ȧ| + mean |α̇|): mean {e.mean():.4f}, SD {e.std(ddof=1):.4f} "

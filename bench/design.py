@@ -63,9 +63,15 @@ def timings():
     target = LISCTarget.of(d.fisc, d.coop)
     t_lisc = median_time(lambda: design_lisc(m, target), 3)
     t_all = median_time(run_design, 3)
-    t_cli = median_time(lambda: subprocess.run([sys.executable, "-m", "app.cli", "design",
-                                                "--out", "/tmp/lisc-bench-design.json"],
-                                               check=True, capture_output=True), 3)
+    t_cli = median_time(_cli_design, 3)
+    from controllers.lisc_task import design_lisc_task
+    t0 = time.perf_counter()
+    task = design_lisc_task(d.params, d.controllers)
+    t_task = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "app.cli", "design", "--out",
+                    "/tmp/lisc-bench-design.json"], check=True, capture_output=True)
+    t_cli_task = time.perf_counter() - t0
     print(f"machine: {platform.machine()} {platform.processor() or ''} "
           f"python {platform.python_version()}, {__import__('os').cpu_count()} cores")
     print(f"Nash solve, cold (team-LQR start)   {cold * 1e3:8.2f} ms   target < 5 ms")
@@ -74,12 +80,16 @@ def timings():
     print(f"NPDG LMI (one Δ, Clarabel)          {t_lmi * 1e3:8.1f} ms")
     print(f"LISC design (nested optimisation)   {t_lisc:8.3f} s")
     print(f"whole pipeline run_design()         {t_all:8.3f} s    target < 5 s")
-    print(f"whole `lisc design` (new process)   {t_cli:8.3f} s    (includes imports)")
+    print(f"whole `lisc design --objective mismatch` (new process) {t_cli:8.3f} s (imports incl.)")
+    print(f"LISC task design (SLSQP, {task.iterations} it, {task.evaluations} candidate runs) "
+          f"{t_task:8.3f} s    target ≤ 60 s")
+    print(f"whole `lisc design` (task, the default; new process) {t_cli_task:8.3f} s")
 
 
 def _cli_design():
-    subprocess.run([sys.executable, "-m", "app.cli", "design", "--out",
-                    "/tmp/lisc-bench-design.json"], check=True, capture_output=True)
+    # the mismatch objective: the figures before issue 21 are of this one
+    subprocess.run([sys.executable, "-m", "app.cli", "design", "--objective", "mismatch",
+                    "--out", "/tmp/lisc-bench-design.json"], check=True, capture_output=True)
 
 
 def loaded():

@@ -37,7 +37,7 @@ from .riccati import lqr
 
 __all__ = ["LISCDesign", "LISCTarget", "extended_system", "lisc_closed_loop", "lisc_mismatch",
            "lisc_mismatch_sampled", "design_lisc", "LISCController", "MEASURED_STATES",
-           "LISC_STARTS"]
+           "LISC_STARTS", "LISC_UPDATES", "lisc_sampled", "integrator_zoh"]
 
 #: Indices of the states LISC may measure: d_v, dθ.
 MEASURED_STATES = (2, 3)
@@ -156,28 +156,59 @@ def integrator_zoh(k_s: float, dt: float) -> tuple:
     return a, b
 
 
-def lisc_sampled(disc, K_LI, Xi_a, Xi_h, dt: float) -> tuple:
-    """The plant with LISC as the runtime runs them at ``dt``, open in the human's input:
-    ``z = [x; u_a]`` (5,), ``z[k+1] = M z[k] + N u_h[k]`` with ``M`` (5, 5), ``N`` (5, 2).
+#: The two sampled forms of LISC's integrator u̇_a = −K_LI x_e at the loop's tick
+#: (:func:`lisc_sampled`, :class:`LISCController`).
+LISC_UPDATES = ("lagged", "lag-free")
 
-    ``disc`` is the ZOH of (A, B) at ``dt`` (:func:`~controllers.model.discretize`); LISC
-    applies its held ``u_a[k]`` and integrates ``u̇_a = −K_LI x_e`` over the tick in its own
-    feedback ``k_s = K_LI[2] + K_LI[3:]·Ξ_a`` (:func:`integrator_zoh`), the rest of it
-    (``[K_LI[0], K_LI[1]]`` on ``[d_v, dθ]`` and ``K_LI[3:]·Ξ_h`` on u_h) held."""
+
+def _check_update(update: str) -> str:
+    if update not in LISC_UPDATES:
+        raise ValueError(f"update: expected one of {LISC_UPDATES}, got {update!r}")
+    return update
+
+
+def lisc_sampled(disc, K_LI, Xi_a, Xi_h, dt: float, *, update: str = "lagged") -> tuple:
+    """The plant with LISC as the runtime runs them at ``dt``, open in the human's input:
+    ``z = [x; w]`` (5,), ``z[k+1] = M z[k] + N u_h[k]`` with ``M`` (5, 5), ``N`` (5, 2).
+
+    ``disc`` is the ZOH of (A, B) at ``dt`` (:func:`~controllers.model.discretize`). LISC's
+    integrator ``u̇_a = −k_s u_a + r`` with ``k_s = K_LI[2] + K_LI[3:]·Ξ_a`` and
+    ``r = −[K_LI[0], K_LI[1]]·[d_v, dθ] − K_LI[3:]·Ξ_h·u_h`` is integrated exactly over the
+    tick with r held (:func:`integrator_zoh`, ``a = e^{−k_s dt}``, ``b = (1 − a)/k_s``). The
+    two sampled forms (:data:`LISC_UPDATES`) differ in which sample of r the u_a applied
+    over tick k has seen:
+
+    * ``"lagged"``: ``u_a[k+1] = a·u_a[k] + b·r[k]``; tick k applies ``u_a[k]``, formed
+      from the samples up to k − 1 (one tick of lag). ``w = u_a[k]``.
+    * ``"lag-free"``: ``u_a[k] = a·u_a[k−1] + b·r[k]``; tick k applies the integrator's
+      value after this tick's sample of d_v, dθ and u_h (available before u_a is sent:
+      the loop forms u_h first). ``w = u_a[k−1]``, the value applied last tick.
+    """
+    _check_update(update)
     Bda, Bdh = disc.Bd[:, :1], disc.Bd[:, 1:]
     k = np.asarray(K_LI, dtype=float).reshape(5)
     ks = float(k[2] + k[3:] @ np.asarray(Xi_a, dtype=float).reshape(2))
     a, b = integrator_zoh(ks, dt)
+    kh = (k[3:] @ np.asarray(Xi_h, dtype=float)).reshape(1, 2)
+    # the integrator's next value: a·w − b·k_v·[d_v, dθ] − b·k_h·u_h
+    w_next = np.zeros((1, 5))
+    w_next[0, 2:4] = -b * k[:2]
+    w_next[0, 4] = a
+    n_next = -b * kh
     M = np.zeros((5, 5))
     M[:4, :4] = disc.Ad
-    M[:4, 4:5] = Bda
-    M[4, 2:4] = -b * k[:2]
-    M[4, 4] = a
-    N = np.vstack([Bdh, -b * (k[3:] @ np.asarray(Xi_h, dtype=float)).reshape(1, 2)])
+    if update == "lagged":       # apply w, then advance it
+        M[:4, 4:5] = Bda
+        N = np.vstack([Bdh, n_next])
+    else:                        # advance w with this tick's samples, apply the new value
+        M[:4, :] += Bda @ w_next
+        N = np.vstack([Bdh + Bda @ n_next, n_next])
+    M[4:5, :] = w_next
     return M, N
 
 
-def _sampled_loops(sys: SystemMatrices, K_LI, target: LISCTarget, dt: float, disc=None):
+def _sampled_loops(sys: SystemMatrices, K_LI, target: LISCTarget, dt: float, disc=None,
+                   update: str = "lagged"):
     """The FISC and LISC loops as the runtime runs them at ``dt``: ``(F, M)``, (4, 4), (5, 5).
 
     The plant is the exact ZOH of (A, B) with every input held over the tick; the human
@@ -188,7 +219,7 @@ def _sampled_loops(sys: SystemMatrices, K_LI, target: LISCTarget, dt: float, dis
     """
     from .model import discretize
     d = disc if disc is not None else discretize(sys.A, sys.B, dt)
-    M, N = lisc_sampled(d, K_LI, target.Xi_a, target.Xi_h, dt)
+    M, N = lisc_sampled(d, K_LI, target.Xi_a, target.Xi_h, dt, update=update)
     M[:, :4] -= N @ target.K_h            # the human plays u_h = −K_h x
     F = d.Ad - d.Bd[:, :1] @ target.K_FI - d.Bd[:, 1:] @ target.K_h
     return F, M
@@ -380,23 +411,28 @@ def design_lisc(sys: SystemMatrices, target: LISCTarget, *, rho: float = 1e-4,
 class LISCController:
     """Runtime LISC (eqs. newMethodLinController, newMethodLinControllerIntegral).
 
-    Each call of :meth:`step` forms ``x_κ = Ξ_a u_a + Ξ_h u_h`` from the held input u_a and
-    the measured human inputs, ``x_e = [d_v, dθ, u_a, x_κ]``, returns the u_a to apply over
-    the coming interval and advances the integral ``u_a = ∫ u̇_a``, ``u̇_a = −K_LI x_e``.
+    Each call of :meth:`step` forms ``x_κ = Ξ_a u_a + Ξ_h u_h`` from its own u_a and the
+    measured human inputs, ``x_e = [d_v, dθ, u_a, x_κ]``, advances the integral
+    ``u_a = ∫ u̇_a``, ``u̇_a = −K_LI x_e``, and returns the u_a to apply over the coming tick.
     It starts at ``u_a(0) = 0``. It only ever sees d_v, dθ and u_h: the manipulator states
     are not part of its interface.
 
     The integral is taken exactly over the tick with the measurements held: u_a feeds back
-    on itself through ``k_s = K_LI[2] + K_LI[3:]·Ξ_a`` (21 s⁻¹ for our design, 20 s⁻¹ for the
-    published one), so ``u_a ← e^{−k_s dt} u_a + (1 − e^{−k_s dt})/k_s · r`` with r the rest of
-    ``u̇_a``. Forward Euler at 25 Hz would put k_s·dt ≈ 0.8 and miss the continuous loop by
-    more than 40 %.
+    on itself through ``k_s = K_LI[2] + K_LI[3:]·Ξ_a`` (about 20 s⁻¹ for the mismatch design
+    and the published one), so ``u_a ← e^{−k_s dt} u_a + (1 − e^{−k_s dt})/k_s · r`` with r the
+    rest of ``u̇_a``. Forward Euler at 25 Hz would put k_s·dt ≈ 0.8 and miss the continuous
+    loop by more than 40 %. ``update`` is the sampled form (:func:`lisc_sampled`, the one the
+    design and the virtual subjects' internal model use): ``"lagged"`` returns the value
+    before this tick's sample and then advances, ``"lag-free"`` advances with this tick's
+    sample and returns the new value.
     """
 
-    def __init__(self, K_LI, Xi_a, Xi_h):
+    def __init__(self, K_LI, Xi_a, Xi_h, *, update: str = "lagged"):
         self.K = as_matrix(K_LI, "K_LI").reshape(1, 5)
         self.Xi_a = as_matrix(Xi_a, "Xi_a").reshape(2, 1)
         self.Xi_h = as_matrix(Xi_h, "Xi_h").reshape(2, 2)
+        self.update = _check_update(update)
+        self._lag_free = update == "lag-free"
         k = self.K[0]
         self._k = tuple(float(v) for v in k)
         self._k_self = float(k[2] + k[3] * self.Xi_a[0, 0] + k[4] * self.Xi_a[1, 0])
@@ -430,4 +466,4 @@ class LISCController:
         a, b = self._coeffs(dt)
         ua = self.u_a
         self.u_a = a * ua + b * r
-        return ua
+        return self.u_a if self._lag_free else ua

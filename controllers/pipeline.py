@@ -11,7 +11,8 @@ import numpy as np
 from .cooperation import XI_METHODS, CooperationState, cooperation_state, reconstruction_error
 from .fisc import FISCDesign, design_fisc
 from .game import GlobalCost, HumanModel, PAPER_GLOBAL_COST, PAPER_HUMAN, published_fi_nash
-from .lisc import LISCDesign, LISCTarget, design_lisc
+from .lisc import LISC_UPDATES, LISCDesign, LISCTarget, design_lisc
+from .lisc_task import DesignCohort, LISCTaskDesign, design_lisc_task
 from .model import PAPER_PARAMS, VMParams, system_matrices
 from .nc import design_nc
 from .npdg import (NPDGResult, closed_loop_trajectory, csme, differential_distance,
@@ -19,7 +20,10 @@ from .npdg import (NPDGResult, closed_loop_trajectory, csme, differential_distan
 from .published import PUBLISHED
 
 __all__ = ["ControllerSet", "Design", "run_design", "published_controller_set",
-           "IDENT_X0S", "IDENT_HORIZON"]
+           "IDENT_X0S", "IDENT_HORIZON", "LISC_OBJECTIVES"]
+
+#: How step 4 chooses K_LI: ``task`` for a study, ``mismatch`` (eq. optim_varga_k) to reproduce.
+LISC_OBJECTIVES = ("task", "mismatch")
 
 #: Identification runs of step 2: one 10 s run per state from 0.1 in that state.
 IDENT_X0S = tuple(tuple(0.1 * float(i == j) for j in range(4)) for i in range(4))
@@ -32,6 +36,8 @@ class ControllerSet:
 
     ``source`` is ``"designed"`` (this pipeline) or ``"published"`` (the paper's constants).
     ``K_h`` is the human model's Nash gain against FISC (for virtual subjects).
+    ``lisc_update`` is the sampled form of LISC's integrator the gains were designed for
+    (:data:`controllers.lisc.LISC_UPDATES`; a file without it: ``"lagged"``).
     """
 
     source: str
@@ -42,6 +48,9 @@ class ControllerSet:
     Xi_h: np.ndarray   # (2, 2)
     K_LI: np.ndarray   # (1, 5) on [d_v, dθ, u_a, x_κ]
     K_h: np.ndarray    # (2, 4)
+    lisc_update: str = "lagged"
+    #: how LISC's gains were made (objective, design cohort), for the report
+    lisc_note: str = ""
 
     def to_dict(self) -> dict:
         return {k: (v.tolist() if isinstance(v, np.ndarray) else v)
@@ -73,7 +82,14 @@ class ControllerSet:
             v = float(d["v"])
         except (TypeError, ValueError):
             raise ValueError("controllers.v: expected a number") from None
-        return cls(source=d["source"], v=v, **out)
+        update = d.get("lisc_update", "lagged")
+        if update not in LISC_UPDATES:
+            raise ValueError(f"controllers.lisc_update: expected one of {list(LISC_UPDATES)}, "
+                             f"got {update!r}")
+        note = d.get("lisc_note", "")
+        if not isinstance(note, str):
+            raise ValueError("controllers.lisc_note: expected a string")
+        return cls(source=d["source"], v=v, lisc_update=update, lisc_note=note, **out)
 
 
 def published_controller_set(params: VMParams = PAPER_PARAMS) -> ControllerSet:
@@ -84,7 +100,7 @@ def published_controller_set(params: VMParams = PAPER_PARAMS) -> ControllerSet:
     return ControllerSet(source="published", v=params.v, K_NC=np.array(PUBLISHED.K_NC),
                          K_FI=np.array(PUBLISHED.K_FI), Xi_a=np.array(PUBLISHED.Xi_a),
                          Xi_h=np.array(PUBLISHED.Xi_h), K_LI=np.array(PUBLISHED.K_LI),
-                         K_h=nash.K[1])
+                         K_h=nash.K[1], lisc_note="the paper's printed K_LI, lagged integrator")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,12 +121,32 @@ class Design:
     timings: dict
     #: relative RMS error of [d_m, dα] from Ξ u along the FISC Nash closed loop, per method
     xi_errors: dict = dataclasses.field(default_factory=dict)
+    #: LISC designed for the task (``lisc_objective = "task"``); its K_LI is the one run.
+    #: The mismatch design (``lisc``) is always computed, for reproduction and comparison.
+    lisc_task: LISCTaskDesign | None = None
+
+    @property
+    def lisc_objective(self) -> str:
+        return "mismatch" if self.lisc_task is None else "task"
+
+    @property
+    def lisc_note(self) -> str:
+        if self.lisc_task is None:
+            return (f"LISC objective mismatch (u_a of FISC from x0 ~ N(0, I), rho = "
+                    f"{self.lisc.rho:g}), lagged integrator")
+        t, c = self.lisc_task, self.lisc_task.cohort
+        return (f"LISC objective task (d_m RMSE on the courses {', '.join(c.courses)}, "
+                f"{c.duration_s:g} s, over {c.size} LQ humans of seed {c.seed}, d_v no worse "
+                f"than FISC's), {t.update} integrator")
 
     @property
     def controllers(self) -> ControllerSet:
+        t = self.lisc_task
         return ControllerSet(source="designed", v=self.params.v, K_NC=self.K_NC,
                              K_FI=self.fisc.K_a, Xi_a=self.coop.Xi_a, Xi_h=self.coop.Xi_h,
-                             K_LI=self.lisc.K_LI, K_h=self.fisc.K_h)
+                             K_LI=self.lisc.K_LI if t is None else t.K_LI, K_h=self.fisc.K_h,
+                             lisc_update="lagged" if t is None else t.update,
+                             lisc_note=self.lisc_note)
 
     def to_dict(self) -> dict:
         """A JSON-ready dict with every matrix, the parameters and the solver figures."""
@@ -160,6 +196,8 @@ class Design:
                      "iterations": li.iterations, "converged": li.converged,
                      "optimizer_message": li.optimizer_message,
                      "starts": list(li.starts)},
+            "lisc_objective": self.lisc_objective,
+            "lisc_task": None if self.lisc_task is None else self.lisc_task.to_dict(),
             "controllers": self.controllers.to_dict(),
             "timings_s": dict(self.timings),
         }
@@ -167,7 +205,8 @@ class Design:
 
 def run_design(params: VMParams = PAPER_PARAMS, *, human: HumanModel = PAPER_HUMAN,
                cost: GlobalCost = PAPER_GLOBAL_COST, xi_method: str = "paper",
-               lisc_rho: float = 1e-4,
+               lisc_rho: float = 1e-4, lisc_objective: str = "mismatch",
+               lisc_cohort: DesignCohort = DesignCohort(), lisc_update: str = "lag-free",
                progress: Callable[[str], None] | None = None) -> Design:
     """NC, then steps 1–4: FISC (eq. optim_flad), NPDG (eq. optim_find_pot_games), the
     cooperation state (eq. coop_state_B), LISC (eq. optim_varga_k).
@@ -177,8 +216,15 @@ def run_design(params: VMParams = PAPER_PARAMS, *, human: HumanModel = PAPER_HUM
     solution of the identified (Q_p, R_p) by ``xi_method`` (one of
     :data:`controllers.cooperation.XI_METHODS`; least-squares along the FISC Nash closed
     loop). ``lisc_rho`` is LISC's gain regulariser ρ (:func:`controllers.lisc.design_lisc`).
-    ``progress`` is called with each step's name.
+    ``lisc_objective`` is ``"mismatch"`` (eq. optim_varga_k, for reproduction: the default
+    here) or ``"task"`` (:func:`controllers.lisc_task.design_lisc_task` on ``lisc_cohort``
+    with the ``lisc_update`` integrator; ``lisc design``'s default, for studies), run after
+    the mismatch design, which is kept beside it. ``progress`` is called with each step's
+    name.
     """
+    if lisc_objective not in LISC_OBJECTIVES:
+        raise ValueError(f"lisc_objective: expected one of {list(LISC_OBJECTIVES)}, got "
+                         f"{lisc_objective!r}")
     if xi_method not in XI_METHODS:
         raise ValueError(f"xi_method: expected one of {list(XI_METHODS)}, got {xi_method!r}")
     say = progress or (lambda s: None)
@@ -225,6 +271,11 @@ def run_design(params: VMParams = PAPER_PARAMS, *, human: HumanModel = PAPER_HUM
         return every[xi_method], errors
     coop, xi_errors = timed("cooperation", step_coop)
     lisc = timed("lisc", lambda: design_lisc(sys, LISCTarget.of(fisc, coop), rho=lisc_rho))
-    return Design(params=params, human=human, cost=cost, K_NC=K_NC, fisc=fisc, npdg=npdg,
-                  npdg_max_sigma=max_sig, npdg_max_dx=max_dx, npdg_csme=E, coop=coop,
-                  lisc=lisc, timings=timings, xi_errors=xi_errors)
+    design = Design(params=params, human=human, cost=cost, K_NC=K_NC, fisc=fisc, npdg=npdg,
+                    npdg_max_sigma=max_sig, npdg_max_dx=max_dx, npdg_csme=E, coop=coop,
+                    lisc=lisc, timings=timings, xi_errors=xi_errors)
+    if lisc_objective == "task":
+        task = timed("lisc_task", lambda: design_lisc_task(
+            params, design.controllers, cohort=lisc_cohort, update=lisc_update, human=human))
+        design = dataclasses.replace(design, lisc_task=task)
+    return design

@@ -191,6 +191,17 @@ def reproduction_rows(params: VMParams = PAPER_PARAMS, *, design=None, noise_see
         f"the published K_LI misses the u_a of the printed K_FI by {mis:.0%} (relative L2 over "
         "t ≥ 0, x0 ~ N(0, I), u_a(0) = 0, the Nash human of the printed Q_a_FI): the nested "
         "optimisation's settings (x0, horizon, bounds) are not given"))
+    ours_li = {"mismatch": _l(design.lisc.K_LI)}
+    note_li = (f"ours by the {design.lisc_objective} objective: {design.lisc_note}. The "
+               "mismatch design (eq. optim_varga_k on our FISC, rho = "
+               f"{design.lisc.rho:g}) is the paper's objective; the paper gives neither its "
+               "x0, horizon nor regulariser, and its K_LI was fitted to its own K_FI. "
+               "`lisc design` defaults to the task objective (d_m RMSE on the study's "
+               "courses over a design cohort of LQ humans; docs/lisc-xi.md)")
+    if design.lisc_task is not None:
+        ours_li["task"] = _l(design.lisc_task.K_LI)
+    rows.append(ReproRow("K_LI", _l(P.K_LI), ours_li, _diff(P.K_LI, design.lisc.K_LI),
+                         "not-reproducible", note_li))
 
     # Q_p, R_p: (b) and (c) of the LMI are homogeneous in (P_p, Q_p, R_p), so a scaled
     # solution solves them too; only (d)'s I ⪯ blkdiag(Q, R) fixes the scale.

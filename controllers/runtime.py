@@ -80,8 +80,8 @@ class LISCRuntime:
 
     needs = "vehicle"
 
-    def __init__(self, K_LI, Xi_a, Xi_h):
-        self._c = LISCController(K_LI, Xi_a, Xi_h)
+    def __init__(self, K_LI, Xi_a, Xi_h, *, update: str = "lagged"):
+        self._c = LISCController(K_LI, Xi_a, Xi_h, update=update)
 
     @property
     def u_a(self) -> float:
@@ -101,5 +101,5 @@ def make_controller(condition: str, cs: ControllerSet):
     if condition == "FISC":
         return FISCController(cs.K_FI)
     if condition == "LISC":
-        return LISCRuntime(cs.K_LI, cs.Xi_a, cs.Xi_h)
+        return LISCRuntime(cs.K_LI, cs.Xi_a, cs.Xi_h, update=cs.lisc_update)
     raise ValueError(f"condition: expected one of {CONDITIONS}, got {condition!r}")

@@ -11,11 +11,10 @@ import dataclasses
 import math
 
 import numpy as np
-import scipy.linalg
 
-from controllers import ControllerSet, HumanModel, PAPER_HUMAN, VMParams, lqr, system_matrices
+from controllers import ControllerSet, HumanModel, PAPER_HUMAN, VMParams
 from controllers.human_input import InputMap
-from controllers.lisc import lisc_sampled
+from controllers.lq_human import NOISE_TAU_S, best_response_gain, draw_lq_humans, internal_model
 
 __all__ = ["SubjectTraits", "CohortModel", "COHORT", "draw_cohort", "draw_lq_cohort",
            "VirtualSubject",
@@ -44,6 +43,9 @@ class SubjectTraits:
     prediction: float = 1.0      # how much of its own delay the subject predicts (0–1)
     learning: float = 0.0        # the deadband shrinks by this fraction over the runs
     fatigue: float = 0.0         # the motor noise grows by this fraction per run
+    # Automation-blind: steers by NC's best response and internal model in every condition
+    # (a blinded subject is not told what helps; the server pilot's subjects do the same).
+    blind: bool = False          # steers as if the vehicle did not help (NC's model everywhere)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,6 +76,13 @@ class CohortModel:
     prediction: tuple = (0.5, 1.0)
     learning: tuple = (0.0, 0.3)
     fatigue: tuple = (0.0, 0.05)
+    #: fitted on FISC's mean (its bound): the share of subjects who steer as if the vehicle
+    #: did not help (blinded, they are not told what runs; docs/virtual-subjects.md)
+    blind_share: float = 1.0
+
+    def __post_init__(self):
+        if not (0.0 <= self.blind_share <= 1.0):
+            raise ValueError(f"blind_share: expected 0 ≤ share ≤ 1, got {self.blind_share!r}")
 
     def to_dict(self) -> dict:
         return {
@@ -87,7 +96,9 @@ class CohortModel:
             "lapse_per_min": f"{self.lapse_per_min}·k·U(0.5, 1.5), each ~Exp({self.lapse_s} s)",
             "prediction": f"U{self.prediction} of the delay predicted",
             "learning": f"U{self.learning}: the threshold shrinks by it over the runs",
-            "fatigue": f"U{self.fatigue}: the noise grows by it per run"}
+            "fatigue": f"U{self.fatigue}: the noise grows by it per run",
+            "blind": f"Bernoulli({self.blind_share}): steers by NC's best response and "
+                     f"internal model in every condition"}
 
 
 COHORT = CohortModel()
@@ -116,7 +127,10 @@ def draw_cohort(n: int, rng: np.random.Generator, model: CohortModel = COHORT) -
             prediction=float(rng.uniform(*model.prediction)),
             learning=float(rng.uniform(*model.learning)),
             fatigue=float(rng.uniform(*model.fatigue))))
-    return out
+    # drawn after every other trait, so that the share changes no other draw (NC is the
+    # same cohort whatever blind_share is)
+    blind = rng.random(n) < model.blind_share
+    return [dataclasses.replace(t, blind=bool(b)) for t, b in zip(out, blind)]
 
 
 def draw_lq_cohort(n: int, rng: np.random.Generator) -> list:
@@ -126,60 +140,8 @@ def draw_lq_cohort(n: int, rng: np.random.Generator) -> list:
     planning; kept to check the controllers against the model they were designed for."""
     if n < 1:
         raise ValueError(f"subjects: expected ≥ 1, got {n}")
-    return [SubjectTraits(q_scale=float(np.exp(rng.normal(0, 0.3))),
-                          delay_s=float(rng.uniform(0.15, 0.3)),
-                          noise_sd=float(rng.uniform(0.02, 0.1)),
-                          seed=int(rng.integers(0, 2 ** 31 - 1))) for _ in range(n)]
-
-
-def best_response_gain(condition: str, cs: ControllerSet, params: VMParams,
-                       human: HumanModel = PAPER_HUMAN, q_scale: float = 1.0) -> np.ndarray:
-    """The human's LQ best response to the condition's automation.
-
-    NC and FISC are static policies ``u_a = −K x``: the human solves the CARE of
-    ``(A − B_a K, B_h, q·Q_h, R_hh)``; the gain acts on x (2×4). LISC is dynamic: on
-    ``z = [x, u_a]`` the automation is ``u̇_a = −K_LI x_e`` with x_κ formed from u_h, so the
-    human solves the CARE of the augmented system; the gain acts on z (2×5).
-    """
-    m = system_matrices(params)
-    Q = human.Q * q_scale
-    if condition == "NC":
-        K_a = np.zeros((1, 4))
-        K_a[0, 2:] = np.asarray(cs.K_NC).reshape(2)
-        return lqr(m.A - m.B_a @ K_a, m.B_h, Q, human.R_hh).K
-    if condition == "FISC":
-        return lqr(m.A - m.B_a @ np.asarray(cs.K_FI).reshape(1, 4), m.B_h, Q, human.R_hh).K
-    if condition == "LISC":
-        k = np.asarray(cs.K_LI).reshape(5)
-        Xa, Xh = np.asarray(cs.Xi_a).reshape(2, 1), np.asarray(cs.Xi_h).reshape(2, 2)
-        Az = np.zeros((5, 5))
-        Az[:4, :4] = m.A
-        Az[:4, 4:5] = m.B_a
-        Az[4, 2:4] = -k[:2]
-        Az[4, 4] = -(k[2] + k[3:] @ Xa[:, 0])
-        Bz = np.vstack([m.B_h, -(k[3:] @ Xh).reshape(1, 2)])
-        Qz = scipy.linalg.block_diag(Q, np.zeros((1, 1)))
-        return lqr(Az, Bz, Qz, human.R_hh).K
-    raise ValueError(f"condition: expected NC, FISC or LISC, got {condition!r}")
-
-
-def _internal_model(condition: str, cs: ControllerSet, params: VMParams, dt: float):
-    """The subject's internal model of the loop without them, ``z⁺ = M z + N u_h`` at dt.
-
-    z is x (NC, FISC) or [x, u_a] (LISC, whose discrete integrator is modelled exactly as
-    :class:`controllers.LISCController` runs it).
-    """
-    from controllers import discretize
-    m = system_matrices(params)
-    d = discretize(m.A, m.B, dt)
-    Bd_a, Bd_h = d.Bd[:, :1], d.Bd[:, 1:]
-    if condition == "NC":
-        K_a = np.zeros((1, 4))
-        K_a[0, 2:] = np.asarray(cs.K_NC).reshape(2)
-        return d.Ad - Bd_a @ K_a, Bd_h
-    if condition == "FISC":
-        return d.Ad - Bd_a @ np.asarray(cs.K_FI).reshape(1, 4), Bd_h
-    return lisc_sampled(d, cs.K_LI, cs.Xi_a, cs.Xi_h, dt)
+    return [SubjectTraits(q_scale=h.q_scale, delay_s=h.delay_s, noise_sd=h.noise_sd, seed=h.seed)
+            for h in draw_lq_humans(n, rng)]
 
 
 class VirtualSubject:
@@ -201,17 +163,20 @@ class VirtualSubject:
         self.traits = traits
         self.condition = condition
         self.input_map = input_map
-        self.K = best_response_gain(condition, cs, params, human, traits.q_scale)
+        # the loop the subject believes they are in: an automation-blind subject steers by
+        # NC's best response and internal model whatever runs
+        believed = "NC" if traits.blind else condition
+        self.K = best_response_gain(believed, cs, params, human, traits.q_scale)
         self._uses_ua = self.K.shape[1] == 5
         self._delay = max(0, int(round(traits.delay_s / dt)))
         self._buf = [np.zeros(self.K.shape[1])] * (self._delay + 1)
         self._cmd = [np.zeros(2)] * max(self._delay, 1)
-        self._M, self._N = _internal_model(condition, cs, params, dt)
+        self._M, self._N = internal_model(believed, cs, params, dt)
         self._i = 0
         # Each run its own noise stream (run_index None: the subject's one stream).
         self._rng = np.random.default_rng(traits.seed if run_index is None
                                           else [traits.seed, int(run_index)])
-        self._rho = math.exp(-dt / 0.15)
+        self._rho = math.exp(-dt / NOISE_TAU_S)
         r = 0 if run_index is None else int(run_index)
         self._noise_scale = (traits.noise_sd * (1 + traits.fatigue * r)
                              * math.sqrt(1 - self._rho ** 2))

@@ -15,20 +15,39 @@ def run(*args):
 
 
 def test_design_writes_json(tmp_path, capsys):
+    """The default objective is the task design (issue 21 §1); a small design cohort keeps
+    the test quick, and the JSON records the cohort, the integrator and the convergence."""
     out = tmp_path / "d.json"
-    assert main(["design", "--out", str(out)]) == 0
+    assert main(["design", "--out", str(out), "--cohort-size", "2", "--cohort-run-s", "30"]) == 0
     d = json.loads(out.read_text())
-    for key in ("params", "nc", "fisc", "npdg", "cooperation", "lisc", "controllers",
-                "timings_s", "library_versions"):
+    for key in ("params", "nc", "fisc", "npdg", "cooperation", "lisc", "lisc_task",
+                "controllers", "timings_s", "library_versions"):
         assert key in d
     assert d["controllers"]["source"] == "designed"
     assert d["library_versions"]["numpy"]
-    assert "K_LI" in capsys.readouterr().out
+    assert d["lisc_objective"] == "task"
+    t = d["lisc_task"]
+    assert t["converged"] is True and t["update"] == "lag-free"
+    assert t["cohort"] == {**t["cohort"], "size": 2, "seed": 2026, "duration_s": 30.0,
+                           "courses": ["step", "v"]}
+    assert max(t["radius_design_human"], t["radius_best_response"]) <= 0.995
+    assert t["dv_ratio"] <= 1.01
+    assert d["controllers"]["K_LI"] == t["K_LI"] and d["controllers"]["lisc_update"] == "lag-free"
+    assert "objective task" in d["controllers"]["lisc_note"]
+    text = capsys.readouterr().out
+    assert "K_LI" in text and "4 LISC (task)" in text and "share kept" in text
+
+
+def test_design_cohort_options_are_checked(tmp_path):
+    r = run("design", "--cohort-size", "0", "--out", str(tmp_path / "o.json"))
+    assert r.returncode == 2 and "--cohort-size" in r.stderr and "Traceback" not in r.stderr
+    r = run("design", "--objective", "best", "--out", str(tmp_path / "o.json"))
+    assert r.returncode == 2 and "--objective" in r.stderr
 
 
 def test_design_with_v(tmp_path):
     out = tmp_path / "d.json"
-    assert main(["design", "--v", "1.2", "--out", str(out)]) == 0
+    assert main(["design", "--objective", "mismatch", "--v", "1.2", "--out", str(out)]) == 0
     assert json.loads(out.read_text())["params"]["v"] == 1.2
 
 
@@ -93,12 +112,14 @@ def test_design_runs_on_one_blas_thread_and_records_it(tmp_path):
     """Issue 13 §4: the numerics run under a one-thread BLAS limit; the JSON says so, with
     the LISC convergence, the Ξ method and the reconstruction errors."""
     out = tmp_path / "d.json"
-    r = run("design", "--out", str(out), "--xi", "least-squares")
+    r = run("design", "--objective", "mismatch", "--out", str(out), "--xi", "least-squares")
     assert r.returncode == 0, r.stderr
     d = json.loads(out.read_text())
     assert d["blas"]["threads_limit"] == 1
     assert d["blas"]["libraries"] and all(b["num_threads"] == 1 for b in d["blas"]["libraries"])
     assert d["lisc"]["converged"] is True and d["lisc"]["rho"] == 1e-4
+    assert d["lisc_objective"] == "mismatch" and d["lisc_task"] is None
+    assert d["controllers"]["lisc_update"] == "lagged"
     assert d["cooperation"]["method"] == "least-squares"
     errs = d["cooperation"]["reconstruction_error"]
     assert errs["least-squares"] < errs["costate"] < errs["paper"]

@@ -48,12 +48,23 @@ def _fmt(a, nd=3) -> str:
 
 
 def cmd_design(args) -> int:
-    from controllers import run_design
+    from controllers import DesignError, run_design
+    from controllers.lisc_task import DesignCohort
     from app.versions import library_versions
     params = load_params(args.params, args.v)
+    try:
+        cohort = DesignCohort(size=args.cohort_size, seed=args.cohort_seed,
+                              duration_s=args.cohort_run_s)
+    except ValueError as exc:
+        raise CLIError(f"--cohort-*: {exc}") from None
     t0 = time.perf_counter()
-    design = run_design(params, xi_method=args.xi, lisc_rho=args.rho,
-                        progress=lambda s: print(f"[design] {s} …", file=sys.stderr))
+    try:
+        design = run_design(params, xi_method=args.xi, lisc_rho=args.rho,
+                            lisc_objective=args.objective, lisc_cohort=cohort,
+                            lisc_update=args.update,
+                            progress=lambda s: print(f"[design] {s} …", file=sys.stderr))
+    except DesignError as exc:
+        raise CLIError(f"design failed: {exc}") from None
     total = time.perf_counter() - t0
     d = design.to_dict()
     d["library_versions"] = library_versions()
@@ -76,8 +87,20 @@ def cmd_design(args) -> int:
              + ", ".join(f"{m} {e:.3f}" for m, e in design.xi_errors.items()), ""),
         ("4 LISC", f"K_LI = {_fmt(li.K_LI, 2)}  mismatch {li.mismatch:.3f} at 25 Hz "
                    f"({li.mismatch_continuous:.3f} continuous), rel.; ρ = {li.rho:g}, "
-                   f"{li.iterations} BFGS it, converged", f"{d['timings_s']['lisc']:.3f} s"),
+                   f"{li.iterations} BFGS it, converged"
+                   + ("" if design.lisc_task is None else " (reported; the task design runs)"),
+         f"{d['timings_s']['lisc']:.3f} s"),
     ]
+    t = design.lisc_task
+    if t is not None:
+        rows.append(("4 LISC (task)",
+                     f"K_LI = {_fmt(t.K_LI, 2)}  ({t.update} integrator, k_s {t.k_s:.1f}/s)  "
+                     f"design cohort ({t.cohort.size} LQ humans, seed {t.cohort.seed}): d_m RMSE "
+                     f"NC {t.rmse_dm['NC']:.4f} FISC {t.rmse_dm['FISC']:.4f} LISC "
+                     f"{t.rmse_dm['LISC']:.4f} m, share kept {t.share_design:.0%}, d_v "
+                     f"{t.dv_ratio:.2f} × FISC's, radius {t.radius_design_human:.4f} (design "
+                     f"human) / {t.radius_best_response:.4f} (best response); {t.iterations} "
+                     f"SLSQP it, converged", f"{d['timings_s']['lisc_task']:.3f} s"))
     w = max(len(r[0]) for r in rows)
     for name, val, tm in rows:
         print(f"{name:<{w}}  {val}  {tm}")
@@ -138,8 +161,22 @@ def register(sub) -> None:
                    help="how the cooperation state's Ξ is formed (default: paper, which "
                         "reproduces the printed Ξ; see docs/paper-errata.md erratum 10)")
     d.add_argument("--rho", type=positive_float, default=1e-4,
-                   help="LISC's gain regulariser ρ in mismatch² + ρ‖K_LI‖² (default 1e-4; "
-                        "smaller: larger gains, closer to FISC; docs/lisc-xi.md)")
+                   help="the mismatch objective's gain regulariser ρ in mismatch² + ρ‖K_LI‖² "
+                        "(default 1e-4; docs/lisc-xi.md)")
+    d.add_argument("--objective", choices=("task", "mismatch"), default="task",
+                   help="how LISC's gains are chosen: task (default, for studies: d_m RMSE "
+                        "on the study's courses over a design cohort of LQ humans, d_v no "
+                        "worse than FISC's) or mismatch (u_a of FISC, eq. optim_varga_k: to "
+                        "reproduce the paper); docs/lisc-xi.md")
+    d.add_argument("--update", choices=("lag-free", "lagged"), default="lag-free",
+                   help="the task design's sampled integrator, which the runtime then runs "
+                        "(default lag-free; the mismatch design is always lagged)")
+    d.add_argument("--cohort-size", type=at_least(1), default=4,
+                   help="LQ humans in the task design's cohort (default 4)")
+    d.add_argument("--cohort-seed", type=int, default=2026,
+                   help="the design cohort's seed (default 2026; the pilot's are 0, 1, 2)")
+    d.add_argument("--cohort-run-s", type=positive_float, default=100.0,
+                   help="length of each design run (s; default 100, the study's run_s)")
     d.set_defaults(fn=cmd_design)
 
     r = sub.add_parser("paper", help="every printed number of the paper beside ours")

@@ -22,7 +22,7 @@ def test_simulate_writes_csv_and_plot(tmp_path, capsys):
 
 def test_simulate_with_design_file(tmp_path, capsys):
     d = tmp_path / "d.json"
-    assert main(["design", "--out", str(d)]) == 0
+    assert main(["design", "--objective", "mismatch", "--out", str(d)]) == 0
     assert main(["simulate", "--condition", "FISC", "--trajectory", "step", "--duration", "5",
                  "--design", str(d)]) == 0
     assert "designed controllers" in capsys.readouterr().out
