@@ -173,7 +173,9 @@ class SessionManager:
             def record():
                 lr.study.protocol.complete_run(lr.run.id, rmse=lr.loop.rmse(),
                                                n_samples=n, quality=quality)
-        elif status in ("aborted", "interrupted", "invalid"):
+        elif status in ("aborted", "interrupted", "invalid", "restarted"):
+            # every ended attempt records its samples (a restarted one too: the protocol's
+            # restart then finds it ended and only logs the restart)
             rmse = lr.loop.rmse() if status == "invalid" else None
 
             def record():

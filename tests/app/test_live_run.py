@@ -195,3 +195,36 @@ def test_too_much_stale_input_makes_a_trial_run_invalid_and_repeated(env):
     assert s.step == trial[0].step
     run2, _ = study.protocol.start_run(subj.id)
     assert run2.attempt == 2 and run2.step == trial[0].step
+
+
+@pytest.mark.parametrize("kind", ["familiarisation", "trial"])
+@pytest.mark.parametrize("status", ["restarted", "aborted", "interrupted"])
+def test_every_ended_attempt_records_its_sample_count(env, status, kind):
+    """Issue 26 §1: an attempt cut midway (restart, abort, a crash) records how many samples
+    it has, and that count is the rows stored for it. A restarted attempt had NULL, so the
+    export said 0 and the replay 'no samples' while its rows were there."""
+    store, writer, make = env
+    study, subj = make(familiarisation_s=3.0 if kind == "familiarisation" else 0.4, run_s=3.0)
+
+    async def go():
+        m, lr, _ = await _start(store, writer, study, subj)
+        if kind == "trial":                       # the familiarisation first, in full
+            while not lr.task.done():
+                lr.feed((0.0, 0.0))
+                await asyncio.sleep(0.02)
+            run, step = study.protocol.start_run(subj.id)
+            lr = m.start(st.get_subject(store=store, subject_id=subj.id), run, step, study)
+        while lr.loop.k < 12 and not lr.loop.done:
+            lr.feed((0.3, 0.1))
+            await asyncio.sleep(0.02)
+        await m.stop_run(subj.id, status, "cut by the test")
+        if status == "restarted":                 # what the restart route does next
+            study.protocol.restart_run(subj.id, reason="cut by the test")
+        return lr.run.id
+    run_id = asyncio.run(go())
+    run = st.get_run(store=store, run_id=run_id)
+    rows = st.get_samples(store=store, run_id=run_id)
+    assert run.status == status
+    assert run.n_samples is not None and run.n_samples >= 12
+    assert run.n_samples == len(rows)
+    assert run.stale_samples is not None and run.paused_s is not None
