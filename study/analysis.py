@@ -13,12 +13,24 @@ from .protocol import steps
 from .service import load_study
 from .tables import runs_frame
 
-__all__ = ["collect", "analyze", "Analysis", "OutcomeResult", "FamilyResult", "AnalysisError",
+__all__ = ["collect", "exclusion_text", "analyze", "Analysis", "OutcomeResult", "FamilyResult", "AnalysisError",
            "data_quality"]
 
 
 class AnalysisError(ValueError):
     """The database has no study, or too few complete subjects to test."""
+
+
+def exclusion_text(entry: dict) -> str:
+    """Why a subject enters no test, in words: ``withdrawn at the run step: felt unwell`` or
+    ``missing NC runs, FISC answers (at the questionnaire step)``; ``entry`` has ``missing``
+    and, where known, ``at_step``."""
+    missing = list(entry["missing"])
+    at = entry.get("at_step")
+    if missing and missing[0].startswith("withdrawn ("):
+        reason = missing[0][len("withdrawn ("):-1]
+        return f"withdrawn{f' at the {at} step' if at else ''}: {reason}"
+    return f"missing {', '.join(missing)}" + (f" (at the {at} step)" if at else "")
 
 
 def collect(*, store: st.Store, study_id: int) -> dict:

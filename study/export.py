@@ -16,7 +16,7 @@ from pathlib import Path
 from . import store as st
 from .analysis import analyze
 from .protocol import steps
-from .tables import iso_utc, runs_frame
+from .tables import iso_utc, run_condition, runs_frame
 
 __all__ = ["export_csv", "EXPORT_FILES", "safe_cell", "CODEBOOK"]
 
@@ -60,8 +60,10 @@ CODEBOOK = {
         "run_id": ("integer", "", "the run attempt's id (samples.csv refers to it)", "≥ 1"),
         "subject": ("text", "", "subject code", ""),
         "kind": ("text", "", "practice or trial run", "familiarisation, trial"),
-        "condition": ("text", "", "the controller that ran (familiarisation: NC, free "
-                      "practice)", _COND),
+        "condition": ("text", "", "the run's condition (the familiarisation: practice)",
+                      _COND + ", practice"),
+        "controller": ("text", "", "the controller that ran (the familiarisation: NC, free "
+                       "practice)", _COND),
         "label": ("text", "", "the neutral label the subject saw", "Practice, Controller A/B/C"),
         "period": ("integer", "", "the condition's position in the subject's order "
                    "(0 = familiarisation)", "0–3"),
@@ -98,7 +100,9 @@ CODEBOOK = {
     "samples.csv": {
         "run_id": ("integer", "", "runs.csv run_id", "≥ 1"),
         "subject": ("text", "", "subject code", ""),
-        "condition": ("text", "", "the controller that ran", _COND),
+        "kind": ("text", "", "runs.csv kind", "familiarisation, trial"),
+        "condition": ("text", "", "runs.csv condition", _COND + ", practice"),
+        "controller": ("text", "", "the controller that ran", _COND),
         "trajectory": ("text", "", "the reference course", "step, v"),
         "attempt": ("integer", "", "runs.csv attempt", "≥ 1"),
         "status": ("text", "", "runs.csv status", ""),
@@ -138,13 +142,26 @@ CODEBOOK = {
 
 
 def _write(df, path: Path) -> Path:
-    """A table as CSV: text cells through :func:`safe_cell`, numbers as numbers."""
+    """A table as CSV: every text cell through :func:`safe_cell` whatever its dtype (pandas 3
+    gives text columns the ``str`` dtype, not ``object``), numbers as numbers, and ids and
+    counts with gaps (an event without a run) as whole numbers, not 1.0."""
+    import pandas as pd
     df = df.copy()
     for c in df.columns:
-        if df[c].dtype == object:
-            df[c] = df[c].map(safe_cell)
+        col = df[c]
+        if c in _INT_COLUMNS and pd.api.types.is_float_dtype(col) and \
+                (col.dropna() % 1 == 0).all():
+            df[c] = col.astype("Int64")
+        elif col.dtype == object or pd.api.types.is_string_dtype(col):
+            df[c] = col.map(safe_cell)
     df.to_csv(path, index=False)
     return path
+
+
+#: Columns that hold ids or counts (pandas makes them floats where one is missing).
+_INT_COLUMNS = {"run_id", "event_id", "age", "n_samples", "stale_samples", "missed_ticks",
+                "dropped_inputs", "attempt", "step", "idx", "sequence_index", "period",
+                "position"}
 
 
 def _codebook(tables: dict) -> list:
@@ -272,6 +289,11 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
                 else "; ".join(map(str, v)) if isinstance(v, list) else str(v)
         rows.append(row)
     ev = pd.DataFrame(rows)
+    for c in ev.columns:   # a detail that is always a whole number stays one (not 1.0)
+        vals = [r[c] for r in rows if r.get(c) is not None]
+        if c.startswith("detail_") and vals and all(
+                isinstance(v, int) and not isinstance(v, bool) for v in vals):
+            ev[c] = ev[c].astype("Int64")
     if ev.empty:
         ev = pd.DataFrame(columns=list(CODEBOOK["events.csv"]))
     fixed = list(CODEBOOK["events.csv"])
@@ -284,15 +306,18 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
     # samples: one run at a time (a study can hold millions of rows)
     cols = list(st.SAMPLE_COLUMNS)
     p = out / "samples.csv"
-    head = ["run_id", "subject", "condition", "trajectory", "attempt", "status", *cols]
+    head = ["run_id", "subject", "kind", "condition", "controller", "trajectory", "attempt",
+            "status", *cols]
     pd.DataFrame(columns=head).to_csv(p, index=False)
     for r in runs:
         df = st.samples_frame(store=store, run_id=r.id)
         if df.empty:
             continue
+        cond, ctrl = run_condition(r)
         for c, v in (("status", r.status), ("attempt", r.attempt),
-                     ("trajectory", r.trajectory), ("condition", r.condition or "NC"),
-                     ("subject", safe_cell(r.subject_code)), ("run_id", r.id)):
+                     ("trajectory", r.trajectory), ("controller", ctrl), ("condition", cond),
+                     ("kind", r.kind), ("subject", safe_cell(r.subject_code)),
+                     ("run_id", r.id)):
             df.insert(0, c, v)
         df[head].to_csv(p, mode="a", header=False, index=False, float_format="%.9g")
     tables["samples.csv"] = pd.DataFrame(columns=head)

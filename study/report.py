@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import datetime
 import functools
+import math
 import json
 
 import numpy as np
@@ -11,7 +12,7 @@ from controllers import PUBLISHED
 from controllers.references import TrackConfig, make_track
 
 from . import store as st
-from .analysis import analyze, collect
+from .analysis import analyze, collect, exclusion_text
 from .plots import paired_figure, run_figure, svg
 
 __all__ = ["build_report"]
@@ -31,8 +32,8 @@ text-align:center;padding:.35em;font-weight:700;z-index:9}body.synthetic{padding
 
 
 def _f(x, nd=3) -> str:
-    if x is None:
-        return "–"
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "–"     # a missing figure (an SD of one subject): never a raw nan
     if isinstance(x, float):
         if x != 0 and (abs(x) < 10 ** -nd or abs(x) >= 1e5):
             return f"{x:.2e}"
@@ -168,8 +169,7 @@ def _flow(res, subs) -> list:
             ["complete runs in every condition (RMSE tests)", rmse_ok, ""],
             ["every questionnaire (questionnaire tests)", q_ok, ""],
             ["complete", both, ""],
-            *[[f"excluded: {e['subject']}", "", f"missing {', '.join(e['missing'])} "
-               f"(at {e['at_step']})"] for e in res.excluded]]
+            *[[f"excluded: {e['subject']}", "", exclusion_text(e)] for e in res.excluded]]
 
 
 def _lateness_p99(store, run_ids) -> dict:
@@ -201,7 +201,7 @@ def _quality_rows(runs, p99, limit: int = 400) -> tuple:
     def num(v, nd):   # NULL in the database (runs recorded without quality figures): "–"
         return "–" if v is None or pd.isna(v) else _f(float(v), nd)
     rows = [[r.subject, r.condition, r.label, r.trajectory, r.attempt, r.status,
-             r.reason or "", r.n_samples, num(r.stale_fraction, 4), num(r.paused_s, 1),
+             "" if pd.isna(r.reason) else r.reason, r.n_samples, num(r.stale_fraction, 4), num(r.paused_s, 1),
              "–" if pd.isna(r.missed_ticks) else int(r.missed_ticks),
              num(None if p99.get(r.run_id) is None else 1000 * p99[r.run_id], 1),
              "yes" if r.counted else "no"]
@@ -286,7 +286,7 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
         [code, s["sequence_index"], " → ".join(s["order"]),
          ", ".join(f"{c}: {s['labels'][c]}" for c in conds),
          "; ".join(f"{c}: {'/'.join(s['trajectories'][c])}" for c in conds),
-         "complete" if not s["missing"] else "missing " + ", ".join(s["missing"])]
+         "complete" if not s["missing"] else exclusion_text(s)]
         for code, s in sorted(subs.items(), key=lambda kv: kv[1]["idx"])]
     pub = dict(zip(("NC", "FISC", "LISC"), PUBLISHED.rmse))
     d = res.descriptives
@@ -345,8 +345,7 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
         "position_rows": [[c, *v] for c, v in res.counterbalancing["positions"].items()],
         "course_rows": [[c, o, n] for c, v in res.counterbalancing.get("course_orders", {}).items()
                         for o, n in v.items()],
-        "excluded": ", ".join(f"{e['subject']} ({', '.join(e['missing'])})"
-                              for e in res.excluded),
+        "excluded": "; ".join(f"{e['subject']}: {exclusion_text(e)}" for e in res.excluded),
         "hypotheses": ("H1: LISC better than NC, one-tailed paired t-tests. H2: FISC and "
                        "LISC equivalent, paired TOST with the declared bounds RMSE "
                        f"[{cfg.tost_rmse[0]:g}, {cfg.tost_rmse[1]:g}] m and the items "

@@ -8,9 +8,20 @@ import numpy as np
 
 from . import store as st
 
-__all__ = ["runs_frame", "counted_runs", "iso_utc", "RUN_COLUMNS"]
+__all__ = ["runs_frame", "counted_runs", "iso_utc", "RUN_COLUMNS", "PRACTICE", "run_condition"]
 
-RUN_COLUMNS = ("run_id", "subject", "kind", "condition", "label", "period", "position",
+#: The condition column's value for the familiarisation (free practice; it runs NC).
+PRACTICE = "practice"
+
+
+def run_condition(run) -> tuple:
+    """``(condition, controller)`` of a run row as the tables write them: a familiarisation
+    is ``(practice, NC)``, a trial run ``(its condition, its condition)``."""
+    ctrl = run.condition or "NC"
+    return (PRACTICE if run.kind == "familiarisation" else ctrl), ctrl
+
+RUN_COLUMNS = ("run_id", "subject", "kind", "condition", "controller", "label", "period",
+               "position",
                "trajectory", "step", "attempt", "status", "counted", "reason", "n_samples",
                "stale_fraction", "rmse", "started_at", "ended_at", *st.RUN_QUALITY)
 
@@ -37,9 +48,11 @@ def counted_runs(runs) -> set:
 
 
 def runs_frame(*, store: st.Store, study_id: int):
-    """One row per run attempt (columns :data:`RUN_COLUMNS`). Familiarisation shows the
-    controller it ran (NC, free practice), the label "Practice" and period 0; ``period`` is
-    the condition's position in the subject's order, ``position`` the run's within it."""
+    """One row per run attempt (columns :data:`RUN_COLUMNS`). Familiarisation is condition
+    ``practice`` (so that ``condition == "NC"`` selects NC's trial runs only), with the
+    controller it ran in ``controller`` (NC, free practice), the label "Practice" and period 0;
+    ``period`` is the condition's position in the subject's order, ``position`` the run's
+    within it."""
     import pandas as pd
     subjects = {s.id: s for s in st.list_subjects(store=store, study_id=study_id)}
     runs = st.list_runs(store=store, study_id=study_id)
@@ -55,7 +68,8 @@ def runs_frame(*, store: st.Store, study_id: int):
         n = r.n_samples or 0
         rows.append({
             "run_id": r.id, "subject": r.subject_code, "kind": r.kind,
-            "condition": cond, "label": "Practice" if fam else labels.get(cond),
+            "condition": PRACTICE if fam else cond, "controller": cond,
+            "label": "Practice" if fam else labels.get(cond),
             "period": 0 if fam else order.index(cond) + 1,
             "position": 1 if fam else trajs.get(cond, []).index(r.trajectory) + 1,
             "trajectory": r.trajectory, "step": r.step, "attempt": r.attempt,

@@ -21,16 +21,23 @@ def cmd_study_init(args) -> int:
     return 0
 
 
+def _num(x, nd: int = 4) -> str:
+    """A figure as the dashboard shows it: "–" where there is none (an SD of one subject)."""
+    import math
+    return "–" if x is None or not math.isfinite(x) else f"{x:.{nd}f}"
+
+
 def _print_analysis(res) -> None:
     st_ = res.study
     print(f"study #{st_['id']} {st_['name']!r}: n = {res.n} complete of {res.n_enrolled} "
           f"({st_['controllers']} controllers, v = {st_['v']})")
     print(res.counterbalancing["note"])
+    from study.analysis import exclusion_text
     for e in res.excluded:
-        print(f"  excluded {e['subject']}: missing {', '.join(e['missing'])}")
+        print(f"  excluded {e['subject']}: {exclusion_text(e)}")
     print("\nRMSE of d_m, mean (SD) in m")
     for c, v in res.descriptives.items():
-        print(f"  {c:5} {v['mean']:.4f} ({v['sd']:.4f})")
+        print(f"  {c:5} {_num(v['mean'])} ({_num(v['sd'])})")
     if res.H1 is None and res.H2 is None:
         print(f"\n{res.tests_note or 'no test is declared for RMSE'}")
     for name, o in (("RMSE", res.rmse), *res.questionnaire.items()):

@@ -60,7 +60,8 @@ def test_export_files(pilot_db, tmp_path):
     trials = [r for r in runs if r["kind"] == "trial"]
     assert len(trials) == 36 and {r["condition"] for r in trials} == {"NC", "FISC", "LISC"}
     fam = [r for r in runs if r["kind"] == "familiarisation"]
-    assert {r["condition"] for r in fam} == {"NC"} and {r["label"] for r in fam} == {"Practice"}
+    assert {r["condition"] for r in fam} == {"practice"} and {r["label"] for r in fam} == {"Practice"}
+    assert {r["controller"] for r in fam} == {"NC"}
     subjects = list(csv.DictReader((out / "subjects.csv").open()))
     assert len(subjects) == 6 and all(s["label_NC"].startswith("Controller") for s in subjects)
     assert all(s["virtual"] == "True" for s in subjects)
