@@ -14,6 +14,7 @@ from controllers.references import TrackConfig, make_track
 from . import store as st
 from .analysis import analyze, collect, exclusion_text
 from .plots import paired_figure, run_figure, svg
+from .virtual_subject import COHORT_NOTE
 
 __all__ = ["build_report"]
 
@@ -331,7 +332,10 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
                   ["K_FI on x", _f(np.round(cs.K_FI, 3).tolist())],
                   ["Ξ_a", _f(np.round(cs.Xi_a, 3).ravel().tolist())],
                   ["Ξ_h", _f(np.round(cs.Xi_h, 3).tolist())],
-                  ["K_LI on [d_v, dθ, u_a, x_κ]", _f(np.round(cs.K_LI, 2).tolist())]],
+                  ["K_LI on [d_v, dθ, u_a, x_κ]", _f(np.round(cs.K_LI, 2).tolist())],
+                  ["how K_LI was made", cs.lisc_note or "not recorded (a design file before "
+                                                        "lisc 21: mismatch objective, lagged)"],
+                  ["LISC's integrator", cs.lisc_update]],
         "protocol": (f"Within-subject; familiarisation {cfg.familiarisation_s:g} s, then per "
                      f"condition one run per trajectory type ({', '.join(cfg.trajectories)}, "
                      f"{cfg.run_s:g} s each) and the questionnaire. Condition order: Williams "
@@ -384,7 +388,8 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
         "synthetic": (None if not n_virtual else
                       "synthetic subjects (lisc pilot): not evidence about people"
                       + ("" if n_virtual == len(subs) else
-                         f" ({n_virtual} of {len(subs)} subjects are synthetic)")),
+                         f" ({n_virtual} of {len(subs)} subjects are synthetic)")
+                      + "; " + COHORT_NOTE),
         "methods": _methods(res, study, cfg, runs),
         "flow_rows": _flow(res, subs),
         "quality_rows": quality_rows, "quality_note": quality_note,

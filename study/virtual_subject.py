@@ -16,7 +16,8 @@ from controllers import ControllerSet, HumanModel, PAPER_HUMAN, VMParams
 from controllers.human_input import InputMap
 from controllers.lq_human import NOISE_TAU_S, best_response_gain, draw_lq_humans, internal_model
 
-__all__ = ["SubjectTraits", "CohortModel", "COHORT", "draw_cohort", "draw_lq_cohort",
+__all__ = ["SubjectTraits", "CohortModel", "COHORT", "COHORT_NOTE", "draw_cohort",
+           "draw_lq_cohort",
            "VirtualSubject",
            "best_response_gain"]
 
@@ -102,6 +103,11 @@ class CohortModel:
 
 
 COHORT = CohortModel()
+
+#: What the pilot's cohort model was fitted on (the report and docs/virtual-subjects.md).
+COHORT_NOTE = ("the calibrated cohort: threshold and skill spread fitted on the paper's NC "
+               "mean and SD, the share of automation-blind subjects on FISC's mean; LISC held "
+               "out of every fit (its figures are a prediction)")
 
 
 def draw_cohort(n: int, rng: np.random.Generator, model: CohortModel = COHORT) -> list:

@@ -74,6 +74,10 @@ def test_no_raw_nan_in_the_report_or_analyze(small_study, tmp_path, capsys):
     html = (tmp_path / "r.html").read_text()
     assert ">nan<" not in html and "(nan)" not in html and " nan " not in html
     assert "missing withdrawn" not in html
+    # which objective made K_LI, and which cohort model the synthetic subjects came from
+    # (issue 21 §5): this pilot ran the published set
+    assert "how K_LI was made" in html and "printed K_LI, lagged integrator" in html
+    assert "LISC held out of every fit" in html
 
 
 def test_every_text_cell_is_neutralised_whatever_its_dtype(small_study):
