@@ -13,6 +13,9 @@ Scene nodes are named after what they show, never after the condition.
 """
 from __future__ import annotations
 
+import contextlib
+import io
+
 import dataclasses
 import math
 import secrets
@@ -289,8 +292,12 @@ class ViewerHub:
     def __init__(self, port: int, loop):
         self.loop = loop
         import viser
-        # Loopback only: clients reach it through the app's authenticated relay.
-        self.server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
+        # Loopback only: clients reach it through the app's authenticated relay. viser prints
+        # its own "HTTP http://127.0.0.1:<port>" panel whatever `verbose` says; that port is
+        # internal (a newcomer who opens it gets an unauthenticated, empty viewer), so the
+        # panel is kept out of the server's output.
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
         self.port = self.server.get_port()
         if self.port != port and port != 0:
             self.server.stop()

@@ -121,6 +121,8 @@ class SubjectStateOut(_Out):
     texts: SubjectTextsOut
     view_choice: bool
     items: list[ItemOut] | None = None
+    #: the experimenter withdrew the subject: the page ends the session in its own words
+    withdrawn: bool = False
 
 
 class OkOut(_Out):

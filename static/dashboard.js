@@ -68,7 +68,10 @@ async function refresh() {
     tr.querySelector(".copy").onclick = () => navigator.clipboard && navigator.clipboard.writeText(url);
     tr.querySelector(".w").onclick = () => { liveSubject = s.id; $("live-who").textContent = s.code; };
     const act = (what, needReason) => async () => {
-      const reason = needReason ? prompt(`Reason to ${what} the run of ${s.code}:`) : "";
+      // withdraw acts on the subject, the others on their current run
+      const reason = !needReason ? "" : prompt(what === "withdraw"
+        ? `Reason to withdraw ${s.code} from the study (their data stay, they enter no test):`
+        : `Reason to ${what} the run of ${s.code}:`);
       if (needReason && !reason) return;
       try { await j(`/api/x/subjects/${s.id}/${what}`, needReason ? {reason} : {}); } catch (e) { alert(e.message); }
       refresh();
@@ -87,6 +90,14 @@ async function refresh() {
   if (keep) sel.value = keep;
   $("replay-open").disabled = !sel.options.length;
 }
+
+// the browser's own "Please match the requested format" does not say which characters
+$("code").addEventListener("invalid", () => {
+  const v = $("code").value;
+  $("code").setCustomValidity(v && !/^[A-Za-z0-9_.\-]+$/.test(v)
+    ? "A subject ID may hold letters, digits and . _ - only (no spaces), e.g. P03." : "");
+});
+$("code").addEventListener("input", () => $("code").setCustomValidity(""));
 
 $("add").onsubmit = async (e) => {
   e.preventDefault();

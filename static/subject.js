@@ -9,6 +9,7 @@ function send(msg) { sock.postMessage({type: "send", msg}); }
 let view = null;            // last state from /api/s/<token>/state
 let live = null;            // last live state message
 let viewerKey = null, viewerLoadedAt = 0;
+let notice = "";            // why the last drive ended early (the server's neutral words)
 const keys = new Set();
 const STEER = {ArrowLeft: [0, -1], KeyA: [0, -1], ArrowRight: [0, 1], KeyD: [0, 1],
                ArrowUp: [1, 1], KeyW: [1, 1], ArrowDown: [1, -1], KeyS: [1, -1]};
@@ -47,7 +48,9 @@ async function refresh() {
   const s = view.step;
   paragraphs($("consent-text"), view.texts.consent);
   paragraphs($("instructions-text"), view.texts.instructions);
-  paragraphs($("done-text"), view.texts.done);
+  paragraphs($("done-text"), view.withdrawn ?
+    "Thank you for your time. The session has ended; you do not need to do anything else." :
+    view.texts.done);
   $("q-intro").textContent = view.texts.questionnaire;
   $("view-row").classList.toggle("hidden", !view.view_choice);
   $("hud-label").textContent = view.label || (s === "familiarisation" ? "Practice" : "Driving study");
@@ -62,7 +65,8 @@ async function refresh() {
       "Practice: try the controls freely; the input check above shows what the page receives." : "";
     if (view.viewer_key) setViewer(view.viewer_key);
     // A run may have started while this request was under way: live state wins.
-    if (!view.active && !running) overlay("Ready when you are.", "", true);
+    if (!view.active && !running) overlay(notice ? `${notice} Ready when you are.` :
+      "Ready when you are.", "", true);
   } else if (s === "questionnaire") { renderQuestionnaire(); show("questionnaire"); }
   else if (s === "final") show("final");
   else show("done");
@@ -116,9 +120,12 @@ function onState(m) {
   $("hud-label").textContent = m.label;
   $("hud-run").textContent = m.practice ? "" : `Drive ${m.run} of ${m.n_runs}`;
   if (m.phase === "countdown") overlay("Get ready", String(m.countdown), false);
-  else if (m.phase === "running") overlay("", "", false);
+  else if (m.phase === "running") { notice = ""; overlay("", "", false); }
   else if (m.phase === "paused") {
+    // the experimenter's pause outranks the view loading behind it (a reload while paused
+    // said "Loading the view…" until Resume)
     const why = m.paused_for.includes("socket") ? "Connection lost: reconnecting…" :
+      m.paused_for.includes("experimenter") ? "Paused by the experimenter." :
       m.paused_for.includes("viewer") ? "Loading the view…" :
       m.paused_for.includes("database") ? "Paused: please tell the experimenter." :
       m.paused_for.includes("input") ? "Paused: no input from this page. It resumes by itself." :
@@ -137,7 +144,9 @@ function connect() {
     const m = JSON.parse(e.data);
     if (m.type === "state") onState(m);
     else if (m.type === "viewer") setViewer(m.key);
-    else if (m.type === "step_changed") { live = null; hudIdle(); refresh(); }
+    else if (m.type === "step_changed") {
+      live = null; notice = m.notice || ""; hudIdle(); refresh();
+    }
     else if (m.type === "refused") {
       refused = true; hudIdle();
       $("hud-conn").classList.add("hidden");   // this tab is not connecting: say nothing about it

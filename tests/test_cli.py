@@ -138,3 +138,17 @@ def test_unknown_study_id_is_one_line(tmp_path, capsys, cmd):
     extra = [] if cmd == "analyze" else ["--out", str(tmp_path / "out")]
     assert main([cmd, "--db", str(db), "--study-id", "99", *extra]) == 2
     assert capsys.readouterr().err.strip() == "lisc: error: --study-id: no study 99"
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["serve", "--prot"], "unrecognized arguments: --prot (see `lisc serve --help`)"),
+    (["report", "--outt", "x"], "unrecognized arguments: --outt (see `lisc report --help`)"),
+    (["report", "--db", "x"], "required: --out (see `lisc report --help`)"),
+])
+def test_argument_errors_name_the_command_and_the_flag(args, needle):
+    """Issue 26 §8: an unknown flag was reported by `lisc` itself (see `lisc --help`), and
+    next to a missing required one only the missing one was named."""
+    r = run(*args)
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("lisc: error")]
+    assert len(lines) == 1 and needle in lines[0], r.stderr

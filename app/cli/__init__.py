@@ -19,15 +19,19 @@ __all__ = ["main", "build_parser"]
 def build_parser() -> Parser:
     p = Parser(prog="lisc", description="Limited information shared control: design, "
                "simulation and user studies.")
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     for family in (design, serve, analysis, simulate):
         family.register(sub)
+    p.commands = sub.choices
     return p
 
 
 def main(argv=None) -> int:
+    parser = build_parser()
     try:
-        args = build_parser().parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
+        if extra:   # named by the command they were given to, not by `lisc` itself
+            parser.commands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
     except SystemExit as exc:     # --help, or a bad argument (one line already printed)
         return exc.code
     from controllers import DesignError

@@ -14,9 +14,30 @@ __all__ = ["CLIError", "Parser", "positive_int", "positive_float", "at_least", "
 
 class Parser(argparse.ArgumentParser):
     """argparse with the CLI's one-line errors: ``lisc: error: argument --x: …`` and exit
-    code 2 (argparse's own prints its usage block first)."""
+    code 2 (argparse's own prints its usage block first). An unknown flag is named as such,
+    by the command it was given to (argparse reports a missing required option first:
+    ``--outt x`` said "--out is required")."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        self._given = list(sys.argv[1:] if args is None else args)
+        return super().parse_known_args(args, namespace)
+
+    def unknown_options(self) -> list:
+        """The flags given to this parser that none of its options starts with."""
+        known = list(self._option_string_actions)
+        out = []
+        for a in getattr(self, "_given", []):
+            flag = a.split("=", 1)[0]
+            if (flag.startswith("--") or (len(flag) == 2 and flag[0] == "-" and
+                                          flag[1].isalpha())) and \
+                    not any(k.startswith(flag) for k in known):
+                out.append(flag)
+        return out
 
     def error(self, message):
+        unknown = self.unknown_options()
+        if unknown and "required" in message:
+            message = f"unrecognized arguments: {' '.join(unknown)}"
         self.exit(2, f"lisc: error: {message} (see `{self.prog} --help`)\n")
 
 

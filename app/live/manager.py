@@ -22,7 +22,17 @@ from .channel import SubjectChannel
 from .run import LiveRun, RunContext
 from .ticks import TickGroups
 
-__all__ = ["SessionManager"]
+__all__ = ["SessionManager", "RUN_NOTICES", "REPEAT_NOTICE"]
+
+#: What the subject's page says when a drive ends early (neutral: no condition, no blame).
+RUN_NOTICES = {
+    "aborted": "The experimenter stopped this drive. It will be repeated.",
+    "restarted": "The experimenter stopped this drive. It will be repeated.",
+    "interrupted": "This drive was interrupted. It will be repeated.",
+    "invalid": "The page's input had too many gaps during this drive. It will be repeated.",
+}
+#: ... and when the experimenter asks for a drive that had ended to be driven again.
+REPEAT_NOTICE = "The experimenter asked to repeat the last drive."
 
 
 class SessionManager:
@@ -77,6 +87,13 @@ class SessionManager:
             old.task.cancel()
             self._release(old)
         lr = LiveRun(self.context, subject, run, step, study)
+        prev = self.last.get(subject.id)
+        if lr.view_choice and prev is not None and prev.view != lr.view:
+            # the subject's own choice of view holds for their session, not only the drive
+            # (audited like a switch, at the run's first sample)
+            lr.view = prev.view
+            self.writer.event("view_changed", subject_id=subject.id, run_id=run.id,
+                              detail={"view": lr.view, "k": 0, "kept": True})
         self.runs[subject.id] = lr
         self.last[subject.id] = lr
         if subject.id not in self.channels:
@@ -206,7 +223,10 @@ class SessionManager:
         self._release(lr)
         if self.runs.get(lr.subject_id) is lr:
             self.runs.pop(lr.subject_id, None)
-        self.push(lr.subject_id, {"type": "step_changed"})
+        msg = {"type": "step_changed"}
+        if status in RUN_NOTICES:   # the page says what happened, in neutral words
+            msg["notice"] = RUN_NOTICES[status]
+        self.push(lr.subject_id, msg)
 
     async def stop_run(self, subject_id: int, status: str, reason: str | None) -> bool:
         lr = self.runs.get(subject_id)

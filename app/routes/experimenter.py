@@ -21,6 +21,7 @@ from study.protocol import steps
 from study.report import build_report
 from study.service import create_study, enrol
 
+from ..live.manager import REPEAT_NOTICE, RUN_NOTICES
 from ..pages import STATIC
 from ..deps import (ExperimenterDep, ReplaysDep, RowId, SessionsDep, StateDep, StoreDep,
                     WriterDep, check_token)
@@ -50,7 +51,8 @@ async def login_page(request: Request, state: StateDep, token: str | None = None
             return _session(RedirectResponse("/dashboard", status_code=303), token, request)
         if wait > 0:
             await asyncio.sleep(wait)
-        return RedirectResponse("/login", status_code=303)
+        # the page says why it is back (the token itself stays out of the address)
+        return RedirectResponse("/login?failed=1", status_code=303)
     return FileResponse(STATIC / "login.html", media_type="text/html")
 
 
@@ -197,12 +199,14 @@ async def restart(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, state: 
                   store: StoreDep):
     # The database calls run in threads: this route runs on the loop every run ticks on.
     s = await asyncio.to_thread(st.get_subject, store=store, subject_id=subject_id)
-    await state.sessions.stop_run(subject_id, "restarted", body.reason)
+    stopped = await state.sessions.stop_run(subject_id, "restarted", body.reason)
 
     def protocol_restart():
         return state.study(s.study_id).protocol.restart_run(subject_id, reason=body.reason)
     step = await asyncio.to_thread(protocol_restart)
-    state.sessions.push(subject_id, {"type": "step_changed"})
+    # the page says why the drive is back (a live one stopped, or the last one asked again)
+    state.sessions.push(subject_id, {"type": "step_changed", "notice": RUN_NOTICES["restarted"]
+                                     if stopped else REPEAT_NOTICE})
     return {"ok": True, "step": step.kind}
 
 

@@ -40,6 +40,13 @@ def subject_of(token: str, store: StoreDep) -> st.SubjectRow:
 SubjectDep = Annotated[st.SubjectRow, Depends(subject_of)]
 
 
+@router.get("/s", include_in_schema=False)
+@router.get("/s/", include_in_schema=False)
+def subject_page_without_token():
+    """A subject link cut before its token: the same page as an unknown link, not JSON."""
+    return FileResponse(STATIC / "unknown-link.html", media_type="text/html", status_code=404)
+
+
 @router.get("/s/{token}", include_in_schema=False)
 def subject_page(token: str, store: StoreDep):
     s = st.get_subject_by_token(store=store, token=token) if len(token) < 100 else None
@@ -57,7 +64,8 @@ def subject_state(s: SubjectDep, state: StateDep):
     live = state.sessions.runs.get(s.id)
     out = {"step": "done" if s.withdrawn else cur.kind,
            "run": cur.index, "n_runs": n_runs(s),
-           "label": labels.get(cur.condition) if cur.condition else None,
+           "label": labels.get(cur.condition) if cur.condition and not s.withdrawn else None,
+           "withdrawn": s.withdrawn,
            "duration_s": (study.config.familiarisation_s if cur.kind == "familiarisation"
                           else study.config.run_s),
            "viewer_key": live.viewer_key if live else None,

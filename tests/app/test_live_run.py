@@ -228,3 +228,33 @@ def test_every_ended_attempt_records_its_sample_count(env, status, kind):
     assert run.n_samples is not None and run.n_samples >= 12
     assert run.n_samples == len(rows)
     assert run.stale_samples is not None and run.paused_s is not None
+
+
+def test_the_subjects_view_choice_holds_for_the_session(env):
+    """Issue 26 §4: with view = "subject-choice" every drive began at the top view again
+    while the page's box stayed ticked. The choice now carries to the next drive, recorded
+    in its samples and in the audit log at its first sample."""
+    store, writer, make = env
+    study, subj = make(familiarisation_s=0.4, run_s=0.4, view="subject-choice")
+
+    async def go():
+        m, lr, _ = await _start(store, writer, study, subj)
+        assert lr.view == "top" and lr.set_view("chase")
+        while not lr.task.done():
+            lr.feed((0.0, 0.0))
+            await asyncio.sleep(0.02)
+        run, step = study.protocol.start_run(subj.id)
+        lr2 = m.start(st.get_subject(store=store, subject_id=subj.id), run, step, study)
+        view = lr2.view
+        while not lr2.task.done():
+            lr2.feed((0.0, 0.0))
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.2)
+        return view, lr2.run.id
+    view, run_id = asyncio.run(go())
+    assert view == "chase"
+    samples = st.get_samples(store=store, run_id=run_id)
+    assert len(samples) == 10 and (samples[:, -1] == 1).all()      # the view column: chase
+    ev = [e for e in st.list_events(store=store, subject_id=subj.id) if e.kind == "view_changed"]
+    assert [(e.run_id == run_id, e.detail["view"], e.detail["k"]) for e in ev][-1] == \
+        (True, "chase", 0)

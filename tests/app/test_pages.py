@@ -460,3 +460,53 @@ def test_dashboard_withdraw_gives_the_slot_to_the_next_subject(server, browser):
                    method="POST", data=b'{"reason": "twice"}', token=TOKEN)
     assert code == 409
     ctx.close()
+
+
+def test_the_subject_is_told_when_a_drive_is_stopped_and_when_withdrawn(server, browser):
+    """Issue 26 §2: after Abort or Restart the drive used to vanish and 'Ready when you are'
+    came back unexplained; after Withdraw the done page sat under the condition's label."""
+    ctx, page, s = _subject_page(browser, server, "N01")
+    page.click("#btn-consent")
+    page.click("#btn-instructions")
+    for action in ("abort", "restart"):
+        page.wait_for_selector("#run.on")
+        wait_js(page, "!document.getElementById('btn-start').disabled", timeout=60000)
+        page.click("#btn-start")
+        wait_js(page, "live && ['countdown', 'running'].includes(live.phase)", timeout=60000)
+        api(server.url, f"/api/x/subjects/{s['id']}/{action}", {"reason": "test"})
+        wait_js(page, "live === null", timeout=30000)
+        wait_js(page, "document.getElementById('ov-text').textContent.includes('repeated')")
+        text = page.inner_text("#ov-text")
+        assert text == "The experimenter stopped this drive. It will be repeated. " \
+                       "Ready when you are.", text
+        assert page.is_visible("#btn-start")
+        for word in ("NC", "FISC", "LISC", "FI ", "LI "):
+            assert word not in text
+    api(server.url, f"/api/x/subjects/{s['id']}/withdraw", {"reason": "test"})
+    page.reload()
+    page.wait_for_selector("#done.on")
+    assert page.inner_text("#hud-label") == "Driving study"
+    assert "session has ended" in page.inner_text("#done-text")
+    ctx.close()
+
+
+def test_a_reload_while_the_experimenter_pauses_says_so(server, browser):
+    """Issue 26 §5: a reload during the experimenter's pause showed "Loading the view…"
+    (the viewer's reason) until Resume."""
+    ctx, page, s = _subject_page(browser, server, "PZ1")
+    page.click("#btn-consent")
+    page.click("#btn-instructions")
+    page.wait_for_selector("#run.on")
+    wait_js(page, "!document.getElementById('btn-start').disabled", timeout=60000)
+    page.click("#btn-start")
+    wait_js(page, "live && live.phase === 'running'", timeout=60000)
+    api(server.url, f"/api/x/subjects/{s['id']}/pause", {"reason": "test"})
+    wait_js(page, "document.getElementById('ov-text').textContent === 'Paused by the experimenter.'")
+    page.reload()
+    wait_js(page, "live && live.phase === 'paused'", timeout=15000)
+    page.wait_for_timeout(1000)
+    assert page.inner_text("#ov-text") == "Paused by the experimenter."
+    api(server.url, f"/api/x/subjects/{s['id']}/resume", {})
+    wait_js(page, "live && ['countdown', 'running'].includes(live.phase)", timeout=30000)
+    api(server.url, f"/api/x/subjects/{s['id']}/abort", {"reason": "end of test"})
+    ctx.close()
