@@ -131,11 +131,13 @@ class Protocol:
                         n_samples=n_samples, quality=quality)
         return steps(s)[s.step + 1]
 
-    def restart_run(self, subject_id: int, *, reason: str) -> Step:
+    def restart_run(self, subject_id: int, *, reason: str, ended=None) -> Step:
         """Repeat the current run, or the one just completed (if nothing came after it).
 
-        The current run if it has an attempt (a running one is marked 'restarted'); else the
-        run just completed, if the step right before is a run: it keeps its data, is marked
+        The current run if it has an attempt (a running one is marked 'restarted', with the
+        sample count and quality figures of ``ended``: an object with ``run_id``,
+        ``n_samples`` and ``quality``, from the live run that was stopped); else the run just
+        completed, if the step right before is a run: it keeps its data, is marked
         'restarted' and the subject goes back to it. Either way a new attempt follows.
         """
         if not reason or not reason.strip():
@@ -149,8 +151,10 @@ class Protocol:
         if cur.kind in ("run", "familiarisation") and (started_here or not prev_is_run):
             for r in runs:
                 if r.step == s.step and r.status == "running":
+                    mine = ended is not None and ended.run_id == r.id
                     st.finish_run(store=self.store, run_id=r.id, status="restarted",
-                                  reason=reason)
+                                  reason=reason, n_samples=ended.n_samples if mine else None,
+                                  quality=ended.quality if mine else None)
             st.log_event(store=self.store, kind="run_restart", study_id=s.study_id,
                          subject_id=subject_id, detail={"step": s.step, "reason": reason})
             return cur

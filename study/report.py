@@ -388,8 +388,8 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
         "synthetic": (None if not n_virtual else
                       "synthetic subjects (lisc pilot): not evidence about people"
                       + ("" if n_virtual == len(subs) else
-                         f" ({n_virtual} of {len(subs)} subjects are synthetic)")
-                      + "; " + COHORT_NOTE),
+                         f" ({n_virtual} of {len(subs)} subjects are synthetic)")),
+        "cohort_note": COHORT_NOTE if n_virtual else None,
         "methods": _methods(res, study, cfg, runs),
         "flow_rows": _flow(res, subs),
         "quality_rows": quality_rows, "quality_note": quality_note,

@@ -11,6 +11,7 @@ stale samples, time paused, missed ticks and dropped (out-of-order) input messag
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import sqlite3
 import threading
 
@@ -22,7 +23,16 @@ from .channel import SubjectChannel
 from .run import LiveRun, RunContext
 from .ticks import TickGroups
 
-__all__ = ["SessionManager", "RUN_NOTICES", "REPEAT_NOTICE"]
+__all__ = ["SessionManager", "RunEnd", "RUN_NOTICES", "REPEAT_NOTICE"]
+
+
+@dataclasses.dataclass(frozen=True)
+class RunEnd:
+    """What a stopped run had: its samples and quality figures (for the record of its end)."""
+
+    run_id: int
+    n_samples: int
+    quality: dict
 
 #: What the subject's page says when a drive ends early (neutral: no condition, no blame).
 RUN_NOTICES = {
@@ -190,15 +200,16 @@ class SessionManager:
             def record():
                 lr.study.protocol.complete_run(lr.run.id, rmse=lr.loop.rmse(),
                                                n_samples=n, quality=quality)
-        elif status in ("aborted", "interrupted", "invalid", "restarted"):
-            # every ended attempt records its samples (a restarted one too: the protocol's
-            # restart then finds it ended and only logs the restart)
+        elif status in ("aborted", "interrupted", "invalid"):
             rmse = lr.loop.rmse() if status == "invalid" else None
 
             def record():
                 st.finish_run(store=self.store, run_id=lr.run.id, status=status, rmse=rmse,
                               n_samples=n, reason=reason, quality=quality)
         else:
+            # "restarted": the protocol's restart records it, with this run's sample count
+            # and quality (RunEnd), in the one transaction that also logs the restart; the
+            # route must not wait here for a locked database (it answers 503 instead)
             record = None
         if deadline is not None:
             # Shutting down: one bounded attempt, and only once the samples are in (the
@@ -228,14 +239,15 @@ class SessionManager:
             msg["notice"] = RUN_NOTICES[status]
         self.push(lr.subject_id, msg)
 
-    async def stop_run(self, subject_id: int, status: str, reason: str | None) -> bool:
+    async def stop_run(self, subject_id: int, status: str, reason: str | None) -> RunEnd | None:
+        """End the subject's live run as ``status``; what it had (None: no live run)."""
         lr = self.runs.get(subject_id)
         if lr is None:
-            return False
+            return None
         if lr.task is not None:
             lr.task.cancel()
         await self.finish(lr, status, reason)
-        return True
+        return RunEnd(run_id=lr.run.id, n_samples=lr.loop.k, quality=lr.quality())
 
     def database_lost(self, message: str) -> None:
         """The writer found the database file removed or replaced (it saved everything to a

@@ -202,7 +202,8 @@ async def restart(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, state: 
     stopped = await state.sessions.stop_run(subject_id, "restarted", body.reason)
 
     def protocol_restart():
-        return state.study(s.study_id).protocol.restart_run(subject_id, reason=body.reason)
+        return state.study(s.study_id).protocol.restart_run(subject_id, reason=body.reason,
+                                                            ended=stopped)
     step = await asyncio.to_thread(protocol_restart)
     # the page says why the drive is back (a live one stopped, or the last one asked again)
     state.sessions.push(subject_id, {"type": "step_changed", "notice": RUN_NOTICES["restarted"]

@@ -217,9 +217,9 @@ def test_every_ended_attempt_records_its_sample_count(env, status, kind):
         while lr.loop.k < 12 and not lr.loop.done:
             lr.feed((0.3, 0.1))
             await asyncio.sleep(0.02)
-        await m.stop_run(subj.id, status, "cut by the test")
+        ended = await m.stop_run(subj.id, status, "cut by the test")
         if status == "restarted":                 # what the restart route does next
-            study.protocol.restart_run(subj.id, reason="cut by the test")
+            study.protocol.restart_run(subj.id, reason="cut by the test", ended=ended)
         return lr.run.id
     run_id = asyncio.run(go())
     run = st.get_run(store=store, run_id=run_id)

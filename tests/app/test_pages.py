@@ -482,6 +482,18 @@ def test_the_subject_is_told_when_a_drive_is_stopped_and_when_withdrawn(server, 
         assert page.is_visible("#btn-start")
         for word in ("NC", "FISC", "LISC", "FI ", "LI "):
             assert word not in text
+    # through the real route: the restarted attempt records its samples (issue 26 §1)
+    from .conftest import wait_written
+    wait_written(server.url)
+    store = _store(server)
+    try:
+        runs = st.list_runs(store=store, subject_id=s["id"])
+        done = {r.status: r for r in runs}
+        for status in ("aborted", "restarted"):
+            r = done[status]
+            assert r.n_samples == len(st.get_samples(store=store, run_id=r.id)), r
+    finally:
+        store.close()
     api(server.url, f"/api/x/subjects/{s['id']}/withdraw", {"reason": "test"})
     page.reload()
     page.wait_for_selector("#done.on")
