@@ -17,7 +17,12 @@ __all__ = ["SecurityHeaders", "RedactTokens", "CSP_PAGES", "CSP_VIEWER"]
 CSP_PAGES = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
              "connect-src 'self'; frame-src 'self'; frame-ancestors 'self'; base-uri 'none'; "
              "form-action 'self'; object-src 'none'")
-CSP_VIEWER = ("default-src 'self'; script-src 'self' 'unsafe-inline' 'wasm-unsafe-eval' blob:; "
+# viser's client (a compressed single-file bundle, unpacked into a blob: script) evaluates a
+# string once at every load, and without 'unsafe-eval' that throws a CSP error in the page
+# (issue 26 §10). Its frame already needs 'unsafe-inline' for its loader, so 'unsafe-eval'
+# here widens little; the subject's own page keeps CSP_PAGES, with neither.
+CSP_VIEWER = ("default-src 'self'; script-src 'self' 'unsafe-inline' 'unsafe-eval' "
+              "'wasm-unsafe-eval' blob:; "
               "worker-src 'self' blob:; style-src 'self' 'unsafe-inline'; "
               "img-src 'self' data: blob:; font-src 'self' data:; "
               "connect-src 'self' data: blob:; frame-ancestors 'self'; base-uri 'none'; "

@@ -110,14 +110,17 @@ $("add").onsubmit = async (e) => {
   catch (err) { $("add-err").textContent = err.message; }
 };
 
-// The live plot: d_m on top, the inputs below, each panel scaled to what it shows, with its
-// unit; time ticks every 5 s.
+// The live plot: d_m on top, the automation's steering u_a, the human's arm rates; each
+// panel scaled to what it shows, with its unit (u_a is a few mrad under NC: on the arm
+// rates' axis it looked absent); time ticks every 5 s.
 const SERIES = [
   ["d_m", "d_m: the tip off the red line", "m", "#1f6feb", 0],
   ["u_a", "u_a: steering angle", "rad", "#222222", 1],
-  ["uh_a", "ȧ: arm in/out rate", "m/s", "#e67e22", 1],
-  ["uh_alpha", "α̇: arm swing rate", "rad/s", "#27ae60", 1],
+  ["uh_a", "ȧ: arm in/out rate", "m/s", "#e67e22", 2],
+  ["uh_alpha", "α̇: arm swing rate", "rad/s", "#27ae60", 2],
 ];
+const PANELS = [{unit: "m", empty: 0.05}, {unit: "rad", empty: 0.01},
+                {unit: "m/s, rad/s", empty: 0.1}];
 $("legend").replaceChildren(...SERIES.map(([, label, unit, col]) => {
   const span = el("span", ` ${label} (${unit})`), sw = document.createElement("i");
   sw.style.background = col; span.prepend(sw); return span;
@@ -134,18 +137,17 @@ function drawPlot(d) {
   const t = d.t || [];
   const tEnd = Math.max(20, t.length ? t[t.length - 1] : 0), t0 = tEnd - 20, t1 = tEnd;
   const x = (tt) => left + (tt - t0) / 20 * (W - left - right);   // a fixed 20 s window
-  const panelH = (H - bottom) / 2;
-  for (const panel of [0, 1]) {
+  const panelH = (H - bottom) / PANELS.length;
+  PANELS.forEach(({unit, empty}, panel) => {
     const top = panel * panelH, mid = top + panelH / 2;
     const names = SERIES.filter((sr) => sr[4] === panel);
     let r = 0;
     for (const [name] of names) for (const v of d[name] || []) r = Math.max(r, Math.abs(v));
-    r = r > 0 ? r * 1.15 : (panel ? 0.1 : 0.05);   // nothing clipped: the panel fits its data
+    r = r > 0 ? r * 1.15 : empty;   // nothing clipped: the panel fits its data
     const y = (v) => mid - v / r * (panelH / 2 - 6);
     g.strokeStyle = "#d6dadc"; g.fillStyle = "#5c666b"; g.lineWidth = 1;
     g.beginPath(); g.moveTo(left, mid); g.lineTo(W - right, mid); g.stroke();
     g.strokeRect(left, top + 2, W - left - right, panelH - 4);
-    const unit = panel ? "rad, m/s, rad/s" : "m";
     g.textAlign = "right";
     for (const v of [r, 0, -r]) g.fillText(v.toPrecision(2), left - 4, y(v) + 4);
     g.save(); g.translate(12, mid); g.rotate(-Math.PI / 2); g.textAlign = "center";
@@ -156,7 +158,7 @@ function drawPlot(d) {
       vs.forEach((v, i) => { const px = x(t[i]), py = y(v); i ? g.lineTo(px, py) : g.moveTo(px, py); });
       g.stroke();
     }
-  }
+  });
   g.fillStyle = "#5c666b"; g.textAlign = "center";
   for (let tt = Math.ceil(t0 / 5) * 5; tt <= t1 + 1e-9; tt += 5) {
     g.fillText(`${tt} s`, x(tt), H - 6);
@@ -173,7 +175,7 @@ $("analyze").onclick = async () => {
   try { const a = await j(`/api/x/studies/${studyId}/analysis`);
     const d = a.descriptives;
     $("analysis").textContent = `n = ${a.n} (${a.counterbalancing.note})\n` +
-      Object.entries(d).map(([c, v]) => `${c}: RMSE ${v.mean.toFixed(4)} (${v.sd == null ? "–" : v.sd.toFixed(4)}) m`).join("\n") +
+      Object.entries(d).map(([c, v]) => `${c}: RMSE ${v.mean == null ? "–" : v.mean.toFixed(4)} (${v.sd == null ? "–" : v.sd.toFixed(4)}) m`).join("\n") +
       (a.H1 === null ? `\n${a.tests_note || "no H1 test declared for RMSE"}` :
       `\nH1 LISC better than NC: p = ${a.H1.p.toPrecision(3)}, adjusted ${a.H1.p_adjusted.toPrecision(3)} at α = ${a.H1.family_alpha} (${a.H1.family}) → ${a.H1.decision}`) +
       (a.H2 === null ? "" :

@@ -106,7 +106,9 @@ $("viewer").addEventListener("load", () => { frames = 0; countFrames(); });
 setInterval(() => {
   fps = frames / 2; frames = 0;
   const driving = live && live.phase === "running" && $("run").classList.contains("on");
-  $("slow").classList.toggle("hidden", !(driving && fps < 20));
+  // its line is always there (visibility only): a notice that came and went moved the
+  // view switch below it every two seconds
+  $("slow").classList.toggle("invisible", !(driving && fps < 20));
 }, 2000);
 
 function onState(m) {
@@ -140,7 +142,18 @@ function connect() {
   sock.onmessage = (ev) => {
     const e = ev.data;
     if (e.type === "open") { wsOpen = true; conn(true); refresh(); return; }
-    if (e.type === "close") { wsOpen = false; conn(false); return; }
+    if (e.type === "close") {
+      wsOpen = false; conn(false);
+      // A drive under way stops with the server: say so over the view at once (the scene
+      // freezes and its time would read "0:13 left" until the server is back)
+      if (live && ["countdown", "running", "paused"].includes(live.phase) &&
+          $("run").classList.contains("on")) {
+        live = {...live, phase: "paused", paused_for: ["socket"]};
+        hudIdle();
+        overlay("Connection lost: reconnecting… The drive is paused.", "", false);
+      }
+      return;
+    }
     const m = JSON.parse(e.data);
     if (m.type === "state") onState(m);
     else if (m.type === "viewer") setViewer(m.key);

@@ -9,7 +9,11 @@ from typing import Callable
 from ..scheduler import FixedRateScheduler
 from .run import LiveRun
 
-__all__ = ["TickGroups"]
+__all__ = ["TickGroups", "DRAIN_TURNS"]
+
+#: Loop turns a late tick group yields before it ticks (socket → websocket reader → the
+#: subject's receive loop is three turns).
+DRAIN_TURNS = 4
 
 
 class TickGroups:
@@ -60,12 +64,23 @@ class TickGroups:
         members, wake = self.members[g], self._wake[g]
         sched = FixedRateScheduler(self.dt)
         sched.start(self._anchor(g))
+        last = time.perf_counter()
         while True:
             if not members:
                 wake.clear()
                 await wake.wait()
                 sched.start(self._anchor(g))
             info = await sched.wait_async()
+            now = time.perf_counter()
+            stalled = now - last > 2 * self.dt    # (after a long stall the scheduler
+            last = now                            # re-anchors: the deadline reads "now")
+            if stalled:
+                # The loop was stalled past a tick: what the pages sent meanwhile is waiting
+                # unread in their sockets. A few loop turns let the readers take it before
+                # the ticks judge the input's age; otherwise a stall on the server reads as
+                # silent pages (stale samples, and an input pause with its countdown).
+                for _ in range(DRAIN_TURNS):
+                    await asyncio.sleep(0)
             ticked = []
             for lr in list(members.values()):
                 if lr.pause_reasons or lr.ended or lr.group != g:

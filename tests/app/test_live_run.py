@@ -4,6 +4,7 @@ figures. Deterministic: the tick groups run on a virtual clock where they need t
 import asyncio
 import json
 
+import numpy as np
 import pytest
 
 from app.config import Settings
@@ -258,3 +259,59 @@ def test_the_subjects_view_choice_holds_for_the_session(env):
     ev = [e for e in st.list_events(store=store, subject_id=subj.id) if e.kind == "view_changed"]
     assert [(e.run_id == run_id, e.detail["view"], e.detail["k"]) for e in ev][-1] == \
         (True, "chase", 0)
+
+
+def test_a_stalled_server_loop_does_not_read_as_silent_input(env):
+    """Issue 26 §10: under load the server's own loop stalls; the page's input keeps
+    arriving but waits unread in the socket, and the catch-up ticks judged its age by the
+    wall clock: stale samples and an input pause with its countdown, the page not at fault.
+    Here a thread plays the network (input handed to the loop at 30 Hz, as socket data is)
+    while the loop is blocked for 0.7 s, longer than the 0.5 s input timeout."""
+    import threading
+    import time as _time
+    store, writer, make = env
+    study, subj = make(familiarisation_s=3.0, run_s=3.0, input_timeout_s=0.5)
+
+    async def go():
+        m, lr, _ = await _start(store, writer, study, subj)
+        loop = asyncio.get_running_loop()
+        q: asyncio.Queue = asyncio.Queue()
+        stop = threading.Event()
+
+        # socket readable → the websocket protocol's reader → its message queue → the
+        # app's receive(): one loop turn each, as for a real frame
+        def deliver(x, turns=2):
+            if turns:
+                loop.call_soon(deliver, x, turns - 1)
+            else:
+                q.put_nowait(x)
+
+        def network():
+            while not stop.is_set():
+                loop.call_soon_threadsafe(deliver, (0.4, 0.0))
+                _time.sleep(1 / 30)
+
+        async def reader():          # the subject's receive loop
+            while True:
+                lr.feed(await q.get())
+        t = threading.Thread(target=network, daemon=True)
+        t.start()
+        rd = loop.create_task(reader())
+        await asyncio.sleep(0.6)
+        k0 = lr.loop.k
+        _time.sleep(0.7)             # the loop stalls (a long GC, a starved core)
+        await asyncio.sleep(0.5)
+        reasons = [e.detail["reason"] for e in st.list_events(store=store, subject_id=subj.id)
+                   if e.kind == "run_paused"] + sorted(lr.pause_reasons)
+        k1 = lr.loop.k
+        stop.set()
+        rd.cancel()
+        await m.stop_run(subj.id, "aborted", "end of test")
+        return k0, k1, reasons, lr.run.id
+    k0, k1, reasons, run_id = asyncio.run(go())
+    writer.flush(5.0)
+    samples = st.get_samples(store=store, run_id=run_id)
+    stale = samples[:, 14]
+    assert "input" not in reasons, reasons
+    assert k1 > k0
+    assert stale[k0:k1].sum() == 0, (k0, k1, np.flatnonzero(stale))

@@ -17,7 +17,7 @@ pytestmark = pytest.mark.e2e   # a real server process or a real browser
 STUDY = """
 name = "pages test"
 seed = 5
-familiarisation_s = 14.0
+familiarisation_s = 30.0   # room for the screenshots of the view tests, retried under load
 run_s = 3.0
 trajectories = ["step"]
 view = "subject-choice"
@@ -47,10 +47,11 @@ def _subject_page(browser, server, code, *, viewport=(1280, 900), init=None):
 
 
 def _view_shot(page, path):
-    """The view alone: the page's own overlays (countdown, notices) are hidden for it."""
-    page.evaluate("for (const id of ['overlay', 'slow']) document.getElementById(id).style.display = 'none'")
+    """The view alone: the page's overlay (countdown, pauses) is hidden for it; the slow-view
+    notice sits below the view (hiding it would resize the view)."""
+    page.evaluate("for (const id of ['overlay']) document.getElementById(id).style.display = 'none'")
     page.locator("#viewer").screenshot(path=str(path))
-    page.evaluate("for (const id of ['overlay', 'slow']) document.getElementById(id).style.display = ''")
+    page.evaluate("for (const id of ['overlay']) document.getElementById(id).style.display = ''")
     return pixels.load(path)
 
 
@@ -94,7 +95,7 @@ def test_both_views_show_the_scene_and_every_switch_is_recorded(server, browser,
     # the page's own notice stands for viser's toast: shown exactly when the measured frame
     # rate is under 20 fps (it is measured every 2 s)
     page.wait_for_timeout(2100)
-    fps, slow = page.evaluate("[fps, !document.getElementById('slow').classList.contains('hidden')]")
+    fps, slow = page.evaluate("[fps, !document.getElementById('slow').classList.contains('invisible')]")
     assert fps is not None and slow == (fps < 20), (fps, slow)
     top, _ = _scene_shot(page, tmp_path / "top.png")
     page.click("#chase")
@@ -521,4 +522,106 @@ def test_a_reload_while_the_experimenter_pauses_says_so(server, browser):
     api(server.url, f"/api/x/subjects/{s['id']}/resume", {})
     wait_js(page, "live && ['countdown', 'running'].includes(live.phase)", timeout=30000)
     api(server.url, f"/api/x/subjects/{s['id']}/abort", {"reason": "end of test"})
+    ctx.close()
+
+
+def test_the_dashboard_fits_its_window_and_plots_u_a_on_its_own_axis(server, browser, tmp_path):
+    """Issue 26 §7: the analysis card's first line made the page scroll sideways (1,365 px
+    in 1,280); the live plot drew u_a (a few mrad under NC) on the arm rates' ±0.8 axis, so
+    the automation's steering looked absent."""
+    ctx, dash = _dashboard(browser, server)
+    wait_js(dash, "!document.getElementById('analyze').disabled")
+    dash.click("#analyze")
+    wait_js(dash, "document.getElementById('analysis').textContent.length > 0")
+    dash.evaluate("document.getElementById('analysis').textContent += ' ' + 'x'.repeat(400)")
+    assert dash.evaluate("document.documentElement.scrollWidth <= window.innerWidth")
+    # a synthetic 20 s: u_a of ±5 mrad beside arm rates of ±0.8, read back from the canvas
+    # in the same call (the dashboard's own timer redraws the plot)
+    url = dash.evaluate("""(() => { const t = [], d_m = [], u_a = [], uh_a = [], uh_alpha = [];
+      for (let i = 0; i <= 500; i++) { const s = i * 0.04; t.push(s);
+        d_m.push(0.3 * Math.sin(s)); u_a.push(0.005 * Math.sin(2 * s));
+        uh_a.push(0.8 * Math.sin(3 * s)); uh_alpha.push(0.4 * Math.cos(3 * s)); }
+      drawPlot({t, d_m, u_a, uh_a, uh_alpha});
+      return document.getElementById('plot').toDataURL('image/png'); })()""")
+    import base64
+    png = tmp_path / "plot.png"
+    png.write_bytes(base64.b64decode(url.split(",", 1)[1]))
+    from PIL import Image
+    img = np.asarray(Image.open(png).convert("RGBA"), dtype=int)
+    r, g, b, a = (img[..., i] for i in range(4))
+    h, w = img.shape[:2]
+    # the u_a curve (#222), drawn (the canvas is transparent where nothing is)
+    dark = (r < 100) & (g < 100) & (b < 100) & (a > 128)
+    dark[int(0.93 * h):, :] = False                      # not the time labels
+    rows = np.flatnonzero(dark[:, int(0.07 * w):int(0.97 * w)].any(axis=1))
+    assert rows.size, "no u_a curve drawn"
+    spread = (rows.max() - rows.min()) / h
+    print("u_a curve spans", rows.min(), "to", rows.max(), "of", h, "px")
+    # on its own axis it fills most of its third of the plot (before: a flat line)
+    assert spread > 0.18, spread
+    ctx.close()
+
+
+def test_the_slow_view_notice_hides_nothing_of_the_view(server, browser):
+    """Issue 26 §10: the notice sat over the view's bottom-left corner in every drive."""
+    ctx, page, _ = _subject_page(browser, server, "SV1")
+    page.click("#btn-consent")
+    page.click("#btn-instructions")
+    page.wait_for_selector("#run.on")
+    page.evaluate("document.getElementById('slow').classList.remove('invisible')")
+    a, b = page.locator("#slow").bounding_box(), page.locator("#viewwrap").bounding_box()
+    assert a["height"] > 0
+    overlap_x = min(a["x"] + a["width"], b["x"] + b["width"]) - max(a["x"], b["x"])
+    overlap_y = min(a["y"] + a["height"], b["y"] + b["height"]) - max(a["y"], b["y"])
+    assert overlap_x <= 0 or overlap_y <= 0, (a, b)
+    ctx.close()
+
+
+def test_a_server_that_stops_mid_drive_shows_a_pause_at_once(tmp_path, browser):
+    """Issue 26 §3: the scene froze with "0:13 left" and only the header badge said
+    "reconnecting…"."""
+    srv = Server(tmp_path, study_text="familiarisation_s = 30.0\nrun_s = 3.0\n")
+    try:
+        ctx, page, _ = _subject_page(browser, srv, "K01")
+        page.click("#btn-consent")
+        page.click("#btn-instructions")
+        page.wait_for_selector("#run.on")
+        wait_js(page, "!document.getElementById('btn-start').disabled", timeout=60000)
+        page.click("#btn-start")
+        wait_js(page, "live && live.phase === 'running'", timeout=60000)
+    finally:
+        srv.stop()
+    t0 = time.time()
+    wait_js(page, "document.getElementById('ov-text').textContent.startsWith('Connection lost')",
+            timeout=5000)
+    print(f"overlay after {time.time() - t0:.2f} s")
+    assert time.time() - t0 < 2.0
+    assert page.is_visible("#overlay") and page.inner_text("#hud-time") == ""
+    ctx.close()
+
+
+def test_the_view_loads_without_a_content_security_error(server, browser):
+    """Issue 26 §10: viser's client threw "Evaluating a string as JavaScript violates the
+    following Content Security Policy directive … 'unsafe-eval'" at every load of the view.
+    The view's frame allows it; the subject's own page still does not."""
+    errors = []
+    ctx, page, subj = _subject_page(browser, server, "CSP1")
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" and
+            "Content Security" in m.text else None)
+    page.click("#btn-consent")
+    page.click("#btn-instructions")
+    page.wait_for_selector("#run.on")
+    wait_js(page, "!document.getElementById('btn-start').disabled", timeout=60000)
+    page.click("#btn-start")
+    wait_js(page, "live && live.phase === 'running'", timeout=60000)
+    page.wait_for_timeout(2000)
+    assert not [e for e in errors if "Content Security" in e or "unsafe-eval" in e], errors
+    code, _ = http(server.url + "/static/subject.js")
+    assert code == 200
+    import urllib.request
+    with urllib.request.urlopen(page.url, timeout=10) as r:
+        csp = r.headers["Content-Security-Policy"]
+    assert "unsafe-eval" not in csp.replace("wasm-unsafe-eval", "")
+    api(server.url, f"/api/x/subjects/{subj['id']}/abort", {"reason": "end of test"})
     ctx.close()

@@ -271,7 +271,7 @@ def test_run_page_shows_the_scene(long_server, browser, tmp_path):
     page.click("#btn-start")
     wait_js(page, "live && live.phase === 'running' && live.t > 0.5", timeout=60000)
     # The HUD overlay is translucent; the property here is what the view itself renders.
-    page.evaluate("for (const id of ['overlay', 'slow']) document.getElementById(id).style.display = 'none'")
+    page.evaluate("for (const id of ['overlay']) document.getElementById(id).style.display = 'none'")
     from .test_pages import _scene_shot
     _scene_shot(page, tmp_path / "run.png")
     ctx.close()
