@@ -75,6 +75,18 @@ def _shot(locator, path):
     return pixels.load(path)
 
 
+def _to_the_drive(page, *, start=True):
+    """Consent, instructions, the run page; with ``start``, press Start and wait until the
+    drive runs."""
+    page.click("#btn-consent")
+    page.click("#btn-instructions")
+    page.wait_for_selector("#run.on")
+    if start:
+        wait_js(page, "!document.getElementById('btn-start').disabled", timeout=60000)
+        page.click("#btn-start")
+        wait_js(page, "live && live.phase === 'running'", timeout=60000)
+
+
 def _store(server):
     return st.open_store(str(server.db))
 
@@ -507,12 +519,7 @@ def test_a_reload_while_the_experimenter_pauses_says_so(server, browser):
     """Issue 26 §5: a reload during the experimenter's pause showed "Loading the view…"
     (the viewer's reason) until Resume."""
     ctx, page, s = _subject_page(browser, server, "PZ1")
-    page.click("#btn-consent")
-    page.click("#btn-instructions")
-    page.wait_for_selector("#run.on")
-    wait_js(page, "!document.getElementById('btn-start').disabled", timeout=60000)
-    page.click("#btn-start")
-    wait_js(page, "live && live.phase === 'running'", timeout=60000)
+    _to_the_drive(page)
     api(server.url, f"/api/x/subjects/{s['id']}/pause", {"reason": "test"})
     wait_js(page, "document.getElementById('ov-text').textContent === 'Paused by the experimenter.'")
     page.reload()
@@ -565,9 +572,7 @@ def test_the_dashboard_fits_its_window_and_plots_u_a_on_its_own_axis(server, bro
 def test_the_slow_view_notice_hides_nothing_of_the_view(server, browser):
     """Issue 26 §10: the notice sat over the view's bottom-left corner in every drive."""
     ctx, page, _ = _subject_page(browser, server, "SV1")
-    page.click("#btn-consent")
-    page.click("#btn-instructions")
-    page.wait_for_selector("#run.on")
+    _to_the_drive(page, start=False)
     page.evaluate("document.getElementById('slow').classList.remove('invisible')")
     a, b = page.locator("#slow").bounding_box(), page.locator("#viewwrap").bounding_box()
     assert a["height"] > 0
@@ -583,12 +588,7 @@ def test_a_server_that_stops_mid_drive_shows_a_pause_at_once(tmp_path, browser):
     srv = Server(tmp_path, study_text="familiarisation_s = 30.0\nrun_s = 3.0\n")
     try:
         ctx, page, _ = _subject_page(browser, srv, "K01")
-        page.click("#btn-consent")
-        page.click("#btn-instructions")
-        page.wait_for_selector("#run.on")
-        wait_js(page, "!document.getElementById('btn-start').disabled", timeout=60000)
-        page.click("#btn-start")
-        wait_js(page, "live && live.phase === 'running'", timeout=60000)
+        _to_the_drive(page)
     finally:
         srv.stop()
     t0 = time.time()
@@ -609,12 +609,7 @@ def test_the_view_loads_without_a_content_security_error(server, browser):
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.on("console", lambda m: errors.append(m.text) if m.type == "error" and
             "Content Security" in m.text else None)
-    page.click("#btn-consent")
-    page.click("#btn-instructions")
-    page.wait_for_selector("#run.on")
-    wait_js(page, "!document.getElementById('btn-start').disabled", timeout=60000)
-    page.click("#btn-start")
-    wait_js(page, "live && live.phase === 'running'", timeout=60000)
+    _to_the_drive(page)
     page.wait_for_timeout(2000)
     assert not [e for e in errors if "Content Security" in e or "unsafe-eval" in e], errors
     code, _ = http(server.url + "/static/subject.js")
