@@ -6,7 +6,7 @@ import os
 import secrets
 from pathlib import Path
 
-__all__ = ["Settings", "experimenter_token"]
+__all__ = ["Settings", "experimenter_token", "token_file"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,20 +24,32 @@ class Settings:
                                       # page sends 30 input messages a second
     max_body: int = 1 << 20           # bytes of one HTTP request body (413 beyond)
     body_timeout_s: float = 10.0      # a body must arrive within this (408 beyond)
+    session_hours: float = 12.0       # an experimenter's login lasts this long
 
 
-def experimenter_token(settings: Settings) -> str:
+def token_file(db: str) -> Path:
+    """Where the experimenter token of a SQLite database is kept (beside it)."""
+    return Path(db).with_name("lisc-token.txt")
+
+
+def experimenter_token(settings: Settings, *, rotate: bool = False) -> str:
     """The experimenter token: settings, else ``LISC_TOKEN``, else a file beside the database
-    (created with a fresh 32-byte random token, mode 0600, at first start)."""
+    (created with a fresh 32-byte random token, mode 0600, at first start; replaced by a
+    fresh one with ``rotate``)."""
     if settings.token:
+        if rotate:
+            raise ValueError("--rotate-token: the token is given in the settings")
         return settings.token
     env = os.environ.get("LISC_TOKEN")
     if env:
+        if rotate:
+            raise ValueError("--rotate-token: the token comes from LISC_TOKEN; set a new "
+                             "value there instead")
         if len(env) < 16:
             raise ValueError("LISC_TOKEN: expected at least 16 characters")
         return env
-    path = Path(settings.db).with_name("lisc-token.txt")
-    if path.is_file():
+    path = token_file(settings.db)
+    if path.is_file() and not rotate:
         tok = path.read_text().strip()
         if len(tok) >= 16:
             return tok

@@ -14,6 +14,7 @@ from starlette.requests import HTTPConnection
 from study.store import Store
 from study.writer import SampleWriter
 
+from .auth import SESSION_COOKIE
 from .config import Settings
 from .live import SessionManager
 from .replay import Replays
@@ -21,7 +22,7 @@ from .state import AppState
 
 __all__ = ["get_state", "StateDep", "StoreDep", "SettingsDep", "WriterDep", "SessionsDep",
            "ReplaysDep", "RowId", "require_experimenter", "ExperimenterDep", "AuthLimiter",
-           "check_token", "session_token"]
+           "check_token", "bearer_token", "has_session"]
 
 
 def get_state(conn: HTTPConnection) -> AppState:
@@ -108,16 +109,24 @@ def check_token(state, request: Request, given: str | None) -> float | None:
     return state.limiter.fail(addr)
 
 
-def session_token(request: Request) -> str | None:
-    """The experimenter token from ``Authorization: Bearer …`` or the session cookie."""
+def bearer_token(request: Request) -> str | None:
+    """The experimenter token from ``Authorization: Bearer …`` (API clients)."""
     auth = request.headers.get("authorization", "")
-    return auth[7:] if auth.lower().startswith("bearer ") else request.cookies.get("lisc_token")
+    return auth[7:] if auth.lower().startswith("bearer ") else None
+
+
+def has_session(state, request: Request) -> bool:
+    """Whether the request carries the cookie of an open experimenter session."""
+    return state.logins.valid(request.cookies.get(SESSION_COOKIE))
 
 
 async def require_experimenter(request: Request, state: StateDep) -> None:
-    """The experimenter token (header or session cookie); a wrong one waits out its
-    backoff on the loop (no thread is held) and gets 401."""
-    wait = check_token(state, request, session_token(request))
+    """An open session's cookie, or the experimenter token as a bearer header; a wrong
+    token waits out its backoff on the loop (no thread is held) and gets 401."""
+    given = bearer_token(request)
+    if given is None and has_session(state, request):
+        return
+    wait = check_token(state, request, given)
     if wait is not None:
         if wait > 0:
             await asyncio.sleep(wait)

@@ -19,6 +19,7 @@ from study.protocol import ProtocolError
 from study.service import create_study
 from study.writer import SampleWriter
 
+from .auth import ExperimenterSessions, SameOrigin
 from .config import Settings, experimenter_token
 from .deps import AuthLimiter, ExperimenterDep, SessionsDep, WriterDep
 from .limits import BodyLimit
@@ -54,7 +55,8 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
         writer.on_fatal = lambda msg: sessions.call_soon(sessions.database_lost, msg)
         state = AppState(settings=settings, store=store, writer=writer, sessions=sessions,
                          viewer=hub, token=experimenter_token(settings), limiter=AuthLimiter(),
-                         replays=None)
+                         replays=None,
+                         logins=ExperimenterSessions(settings.session_hours * 3600.0))
         if hub is not None:
             state.replays = Replays(store, hub, state.study)
         app.state.lisc = state
@@ -81,9 +83,12 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
     # No /docs, /redoc or /openapi.json: the API's map is not for the network.
     app = FastAPI(title="lisc", lifespan=lifespan, docs_url=None, redoc_url=None,
                   openapi_url=None)
-    # The one added last is outermost: the body limit acts before anything reads a body.
-    app.add_middleware(SecurityHeaders)
+    # The one added last is outermost: the body limit acts before anything reads a body,
+    # a cross-site state change is refused before any route runs, and every reply, the
+    # middlewares' own 403/408/413 too, gets the security headers.
+    app.add_middleware(SameOrigin)
     app.add_middleware(BodyLimit, max_body=settings.max_body, body_timeout=settings.body_timeout_s)
+    app.add_middleware(SecurityHeaders)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError):

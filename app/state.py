@@ -9,6 +9,7 @@ from study import store as st
 from study.service import LoadedStudy, load_study
 from study.writer import SampleWriter
 
+from .auth import ExperimenterSessions
 from .config import Settings
 from .live import SessionManager
 from .replay import Replays
@@ -29,6 +30,7 @@ class AppState:
     replays: Replays | None
     token: str
     limiter: object
+    logins: ExperimenterSessions = dataclasses.field(default_factory=ExperimenterSessions)
     _studies: dict = dataclasses.field(default_factory=dict)
     _lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)
 

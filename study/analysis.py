@@ -232,9 +232,6 @@ def analyze(*, store: st.Store, study_id: int | None = None) -> Analysis:
     excluded = tuple({"subject": c, "missing": s["missing"], "at_step": s["at_step"]}
                      for c, s in subs.items() if s["missing"])
     n = len(rmse_ok)
-    if n == 0:
-        raise AnalysisError(f"no complete subject yet ({len(subs)} enrolled; incomplete: "
-                            f"{', '.join(e['subject'] for e in excluded) or 'none'})")
     desc = {c: stt.descriptives([v[c] for v in rmse_ok.values()]) for c in cfg.conditions}
     raw = {}   # (hypothesis, outcome) -> (provisional test, data, bounds, alternative)
     outcomes = {"rmse": (rmse_ok, "less", cfg.tost_rmse, "m")}
@@ -267,8 +264,18 @@ def analyze(*, store: st.Store, study_id: int | None = None) -> Analysis:
         config=cfg, rmse=rmse, questionnaire=q, families=fam_results,
         data_quality=data_quality(store=store, study_id=study_id,
                                   max_stale_fraction=cfg.max_stale_fraction),
-        tests_note=None if n >= 3 else (
-            f"n = {n} complete subject(s): the tests need at least 3; descriptives only"))
+        tests_note=None if n >= 3 else _not_yet(n, len(subs), excluded))
+
+
+def _not_yet(n: int, enrolled: int, excluded) -> str:
+    """What a study that cannot be tested yet lacks, in words (a study on its first day is
+    analysed, reported and exported like any other: issue 22 §11)."""
+    if n == 0:
+        who = ", ".join(e["subject"] for e in excluded[:20]) + (" …" if len(excluded) > 20
+                                                                 else "")
+        return (f"no complete subject yet ({enrolled} enrolled"
+                + (f"; incomplete: {who}" if excluded else "") + "): nothing to test")
+    return f"n = {n} complete subject(s): the tests need at least 3; descriptives only"
 
 
 def _counterbalancing(cfg, analysed) -> dict:
@@ -276,7 +283,9 @@ def _counterbalancing(cfg, analysed) -> dict:
     from .allocation import balance
     b = balance([s["order"] for s in analysed], cfg.conditions,
                 [s["trajectories"] for s in analysed])
-    if b["balanced"]:
+    if not analysed:
+        note = "no subject analysed yet"
+    elif b["balanced"]:
         note = (f"balanced: in the {b['n']} analysed subjects every condition is equally often "
                 "in each period, every ordered pair equally often as carry-over, and each "
                 "course order equally often within each condition")

@@ -154,8 +154,14 @@ def _write(df, path: Path) -> Path:
             df[c] = col.astype("Int64")
         elif col.dtype == object or pd.api.types.is_string_dtype(col):
             df[c] = col.map(safe_cell)
-    df.to_csv(path, index=False)
+    df.to_csv(path, index=False, **CSV_FORMAT)
     return path
+
+
+#: RFC 4180's line ends. The csv writer quotes a field holding any character of the line
+#: terminator; with pandas' default "\n" a bare CR in a note went out unquoted, and readers
+#: split the row there (66 rows of questionnaires.csv read back instead of 63).
+CSV_FORMAT = {"lineterminator": "\r\n"}
 
 
 #: Columns that hold ids or counts (pandas makes them floats where one is missing).
@@ -308,7 +314,7 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
     p = out / "samples.csv"
     head = ["run_id", "subject", "kind", "condition", "controller", "trajectory", "attempt",
             "status", *cols]
-    pd.DataFrame(columns=head).to_csv(p, index=False)
+    pd.DataFrame(columns=head).to_csv(p, index=False, **CSV_FORMAT)
     for r in runs:
         df = st.samples_frame(store=store, run_id=r.id)
         if df.empty:
@@ -319,7 +325,8 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
                      ("kind", r.kind), ("subject", safe_cell(r.subject_code)),
                      ("run_id", r.id)):
             df.insert(0, c, v)
-        df[head].to_csv(p, mode="a", header=False, index=False, float_format="%.9g")
+        df[head].to_csv(p, mode="a", header=False, index=False, float_format="%.9g",
+                        **CSV_FORMAT)
     tables["samples.csv"] = pd.DataFrame(columns=head)
     paths.append(p)
 

@@ -368,7 +368,7 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
         "tests_rows": _tests_rows(res) if res.H1 is not None else None,
         "rmse_figs": [Markup(svg(paired_figure(
             rm, conds, ylabel="RMSE of d_m / m",
-            title="RMSE per subject (lines pair a subject's conditions)")))],
+            title="RMSE per subject (lines pair a subject's conditions)")))] if rm else [],
         "q_header": ["item", *[f"{c} mean (SD)" for c in conds], "paper means", "H1 p",
                      "H2 p (lower, upper)"],
         "q_rows": q_rows, "q_figs": q_figs,

@@ -288,7 +288,10 @@ def effect_size_dz(d, *, level: float = 0.95, sided: str = "two") -> EffectSize:
     if sided not in ("two", "lower"):
         raise ValueError("sided: expected 'two' or 'lower'")
     sd = d.std(ddof=1)
-    dz = float(d.mean() / sd) if sd > 0 else float("inf") * np.sign(d.mean())
+    if sd > 0:
+        dz = float(d.mean() / sd)
+    else:   # identical differences: ±inf, or undefined when they are all 0
+        dz = math.copysign(math.inf, d.mean()) if d.mean() != 0 else math.nan
     if not math.isfinite(dz):
         return EffectSize(dz, Interval(dz, dz, level, sided), "degenerate (sd = 0)")
     t_obs = dz * math.sqrt(n)

@@ -77,4 +77,7 @@ def runs_frame(*, store: st.Store, study_id: int):
             "n_samples": n, "stale_fraction": (r.stale_samples or 0) / n if n else None,
             "rmse": r.rmse, "started_at": iso_utc(r.started_at),
             "ended_at": iso_utc(r.ended_at), **r.quality()})
-    return pd.DataFrame(rows, columns=list(RUN_COLUMNS))
+    df = pd.DataFrame(rows, columns=list(RUN_COLUMNS))
+    # On a study without runs the columns have no type; an untyped empty "counted" made
+    # ``runs[runs["counted"]]`` select columns, not rows (issue 22 §11).
+    return df.astype({"counted": bool})

@@ -6,7 +6,7 @@ from __future__ import annotations
 import signal
 from pathlib import Path
 
-from .common import CLIError, positive_int
+from .common import CLIError, positive_float, positive_int
 
 __all__ = ["register", "tune_process"]
 
@@ -52,9 +52,9 @@ def cmd_serve(args) -> int:
     settings = Settings(host=args.host, port=args.port, db=args.db, study=args.study,
                         viewer=not args.no_viewer, viewer_port=args.viewer_port,
                         countdown_s=args.countdown, state_every=args.state_every,
-                        max_body=args.max_body)
+                        max_body=args.max_body, session_hours=args.session_hours)
     try:
-        token = experimenter_token(settings)
+        token = experimenter_token(settings, rotate=args.rotate_token)
     except (ValueError, OSError) as exc:
         raise CLIError(str(exc)) from None
     shown = "localhost" if args.host in ("127.0.0.1", "0.0.0.0", "::") else args.host
@@ -161,6 +161,11 @@ def register(sub) -> None:
                     help="trust X-Forwarded-* only from these proxy addresses (default: none)")
     sv.add_argument("--tls-cert", default=None, help="serve HTTPS with this certificate (PEM)")
     sv.add_argument("--tls-key", default=None, help="… and this private key (PEM)")
+    sv.add_argument("--session-hours", type=positive_float, default=12.0, metavar="H",
+                    help="an experimenter's login lasts this long (default 12)")
+    sv.add_argument("--rotate-token", action="store_true",
+                    help="replace the experimenter token (in lisc-token.txt) by a new one; "
+                         "old links stop working (sessions end with every restart)")
     sv.add_argument("--no-viewer", action="store_true", help="no 3D view (state only)")
     sv.add_argument("--countdown", type=float, default=3.0, help="seconds before each run")
     sv.add_argument("--state-every", type=positive_int, default=5, metavar="N",

@@ -24,7 +24,8 @@ from study.service import create_study, enrol
 from ..live.manager import REPEAT_NOTICE, RUN_NOTICES
 from ..pages import STATIC
 from ..deps import (ExperimenterDep, ReplaysDep, RowId, SessionsDep, StateDep, StoreDep,
-                    WriterDep, check_token)
+                    WriterDep, check_token, has_session)
+from ..auth import SESSION_COOKIE
 from ..schemas import LoginIn, ReasonIn, SeekIn, StudyCreate, SubjectCreate
 
 router = APIRouter()
@@ -35,9 +36,11 @@ def root():
     return RedirectResponse("/dashboard")
 
 
-def _session(resp: Response, token: str, request: Request) -> Response:
-    resp.set_cookie("lisc_token", token, httponly=True, samesite="strict",
-                    secure=request.url.scheme == "https")
+def _session(resp: Response, state, request: Request) -> Response:
+    """Open a session; its random id (never the token) goes into the cookie."""
+    resp.set_cookie(SESSION_COOKIE, state.logins.open(), httponly=True, samesite="strict",
+                    secure=request.url.scheme == "https",
+                    max_age=int(state.logins.ttl_s))
     return resp
 
 
@@ -48,7 +51,7 @@ async def login_page(request: Request, state: StateDep, token: str | None = None
     if token is not None:
         wait = check_token(state, request, token[:256])
         if wait is None:
-            return _session(RedirectResponse("/dashboard", status_code=303), token, request)
+            return _session(RedirectResponse("/dashboard", status_code=303), state, request)
         if wait > 0:
             await asyncio.sleep(wait)
         # the page says why it is back (the token itself stays out of the address)
@@ -64,19 +67,21 @@ async def login(body: LoginIn, request: Request, state: StateDep):
             await asyncio.sleep(wait)
         raise HTTPException(401, "wrong token")
     return _session(Response(json.dumps({"ok": True}), media_type="application/json"),
-                    body.token, request)
+                    state, request)
 
 
 @router.post("/logout")
-def logout():
+async def logout(request: Request, state: StateDep):
+    """Ends this browser's session on the server: the cookie's value no longer works."""
+    state.logins.close(request.cookies.get(SESSION_COOKIE))
     resp = Response(json.dumps({"ok": True}), media_type="application/json")
-    resp.delete_cookie("lisc_token")
+    resp.delete_cookie(SESSION_COOKIE)
     return resp
 
 
 @router.get("/dashboard", include_in_schema=False)
-def dashboard(request: Request, state: StateDep):
-    if check_token(state, request, request.cookies.get("lisc_token")) is not None:
+async def dashboard(request: Request, state: StateDep):
+    if not has_session(state, request):
         return RedirectResponse("/login")
     return FileResponse(STATIC / "dashboard.html", media_type="text/html")
 

@@ -274,7 +274,8 @@ def test_login_link_sets_a_session_and_drops_the_token(srv):
     except urllib.error.HTTPError as exc:
         assert exc.code == 303 and exc.headers["Location"] == "/dashboard"
         cookie = exc.headers["Set-Cookie"]
-    assert "lisc_token=" in cookie and "HttpOnly" in cookie and "SameSite=strict" in cookie
+    assert "lisc_session=" in cookie and "HttpOnly" in cookie and "SameSite=strict" in cookie
+    assert TOKEN not in cookie          # a session id, never the token (issue 22 §4)
     for path in ("/docs", "/openapi.json", "/redoc"):
         assert http(srv.url + path)[0] == 404
         count("API documentation routes off")
@@ -331,8 +332,8 @@ def test_stored_scripts_do_not_run_in_any_page(srv, browser):
         api(srv.url, f"/api/s/{tok}/{step}", {}, token="")
     dialogs = []
     ctx = browser.new_context()
-    ctx.add_cookies([{"name": "lisc_token", "value": TOKEN, "url": srv.url}])
     page = ctx.new_page()
+    page.goto(f"{srv.url}/login?token={TOKEN}")
     page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
     page.goto(srv.url + "/dashboard")
     page.wait_for_selector("#subjects tbody tr", timeout=15000)

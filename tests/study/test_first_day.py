@@ -1,0 +1,67 @@
+"""A study on its first day (issue 22 §11): analyze, report and export work at every stage
+and say what is not there yet. Before issue 22 each command ended in a traceback
+(``KeyError: 'subject'``) as soon as a study had no run."""
+import csv
+
+import pandas as pd
+import pytest
+
+from app.cli import main
+from study import store as st
+from study.config import StudyConfig
+from study.service import create_study, enrol, load_study
+
+STAGES = ("no subjects", "subjects without runs", "only practice", "one condition done")
+
+
+def _study_at(db: str, stage: str) -> None:
+    store = st.open_store(db)
+    sid = create_study(store=store, config=StudyConfig(name="first day"))
+    study = load_study(store=store, study_id=sid)
+    proto = study.protocol
+    if stage != "no subjects":
+        subs = [enrol(store=store, study=study, code=c) for c in ("A1", "A2")]
+        for s in subs if stage != "subjects without runs" else ():
+            proto.consent(s.id)
+            proto.instructions_done(s.id)
+            run, _ = proto.start_run(s.id)           # the familiarisation
+            proto.complete_run(run.id, rmse=0.2, n_samples=0)
+            if stage == "one condition done":
+                while proto.current(s.id).kind == "run":
+                    run, _ = proto.start_run(s.id)
+                    proto.complete_run(run.id, rmse=0.1, n_samples=0)
+                proto.submit_questionnaire(s.id, {"Q1": 5, "Q2": 5, "Q3": 5}, notes="ok")
+    store.close()
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_every_data_command_works_at_any_stage(tmp_path, capsys, stage):
+    db = str(tmp_path / "lisc.db")
+    _study_at(db, stage)
+    assert main(["analyze", "--db", db]) == 0
+    out = capsys.readouterr().out
+    assert "no complete subject yet" in out and "Traceback" not in out
+    assert main(["analyze", "--db", db, "--json"]) == 0
+    capsys.readouterr()
+    report = tmp_path / "r.html"
+    assert main(["report", "--db", db, "--out", str(report)]) == 0
+    html = report.read_text()
+    assert "no complete subject yet" in html
+    assert main(["export", "--db", db, "--out", str(tmp_path / "ex")]) == 0
+    capsys.readouterr()
+    n_subjects = 0 if stage == "no subjects" else 2
+    runs_expected = {"no subjects": 0, "subjects without runs": 0, "only practice": 2,
+                     "one condition done": 2 * 3}[stage]
+    for name, cols in (("subjects.csv", "subject"), ("runs.csv", "run_id"),
+                       ("questionnaires.csv", "condition"), ("samples.csv", "run_id"),
+                       ("events.csv", "kind")):
+        path = tmp_path / "ex" / name
+        frame = pd.read_csv(path)
+        assert cols in frame.columns, (name, list(frame.columns))   # the header is there
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+        assert rows and cols in rows[0]
+        if name == "subjects.csv":
+            assert len(frame) == n_subjects
+        if name == "runs.csv":
+            assert len(frame) == runs_expected, stage
