@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import re
 
-__all__ = ["SecurityHeaders", "RedactTokens", "CSP_PAGES", "CSP_VIEWER"]
+__all__ = ["SecurityHeaders", "RedactTokens", "CSP_PAGES", "CSP_VIEWER", "log_config"]
 
 CSP_PAGES = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
              "connect-src 'self'; frame-src 'self'; frame-ancestors 'self'; base-uri 'none'; "
@@ -56,19 +56,52 @@ class SecurityHeaders:
 
 _TOKEN_IN_PATH = re.compile(r"(/(?:s|ws/s|api/s|v)/)[A-Za-z0-9_\-]{8,}")
 _TOKEN_IN_QUERY = re.compile(r"(token=)[^&\s\"']+")
+# websockets' debug log shows frames: the viewer key travels as {"type":"viewer","key":…}
+_TOKEN_IN_JSON = re.compile(r"(\"(?:key|token|viewer_key)\"\s*:\s*\")[^\"]+")
 
 
 def redact(text: str) -> str:
     """A log line with subject tokens, viewer keys and ``token=`` values replaced."""
-    return _TOKEN_IN_QUERY.sub(r"\1<redacted>", _TOKEN_IN_PATH.sub(r"\1<redacted>", text))
+    text = _TOKEN_IN_PATH.sub(r"\1<redacted>", text)
+    text = _TOKEN_IN_JSON.sub(r"\1<redacted>", text)
+    return _TOKEN_IN_QUERY.sub(r"\1<redacted>", text)
 
 
 class RedactTokens(logging.Filter):
     """For uvicorn's access log (and any other): tokens never reach a log."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        if record.args:
+        if record.name == "uvicorn.access" and isinstance(record.args, tuple):
+            # its formatter reads the arguments themselves (client, method, path …)
             record.args = tuple(redact(a) if isinstance(a, str) else a for a in record.args)
-        if isinstance(record.msg, str):
-            record.msg = redact(record.msg)
+            return True
+        # Everything else is redacted as the line it makes: websockets' debug lines format
+        # frame objects, whose text (a viewer key in a JSON message) is no string argument.
+        try:
+            text = record.getMessage()
+        except Exception:   # a record that cannot format: its template, redacted
+            text = str(record.msg)
+        record.msg, record.args = redact(text), ()
         return True
+
+
+def log_config(level: str = "warning") -> dict:
+    """uvicorn's logging config with :class:`RedactTokens` on every handler it installs.
+
+    A filter on the access logger alone left ``uvicorn.error``'s lines (``WebSocket
+    /ws/s/<subject token>``, ``/v/<viewer key>`` at level info) unredacted (issue 22 §5);
+    a filter on a handler sees every record that handler writes, whichever logger made it.
+    The ``lisc`` and ``websockets`` loggers write through the same redacting handler.
+    """
+    import copy
+    from uvicorn.config import LOGGING_CONFIG
+    cfg = copy.deepcopy(LOGGING_CONFIG)
+    cfg["filters"] = {"redact": {"()": "app.security.RedactTokens"}}
+    for h in cfg["handlers"].values():
+        h["filters"] = ["redact"]
+    lvl = level.upper()
+    for name in ("uvicorn", "uvicorn.error", "uvicorn.access"):
+        cfg["loggers"].setdefault(name, {})["level"] = lvl
+    for name in ("lisc", "websockets"):
+        cfg["loggers"][name] = {"handlers": ["default"], "level": lvl, "propagate": False}
+    return cfg

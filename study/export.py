@@ -18,11 +18,13 @@ from .analysis import analyze
 from .protocol import steps
 from .tables import iso_utc, run_condition, runs_frame
 
-__all__ = ["export_csv", "EXPORT_FILES", "safe_cell", "CODEBOOK"]
+__all__ = ["export_csv", "EXPORT_FILES", "BUNDLE_FILES", "ExportTargetError", "safe_cell", "CODEBOOK"]
 
 EXPORT_FILES = ("README.md", "codebook.csv", "subjects.csv", "runs.csv", "questionnaires.csv",
                 "samples.csv", "events.csv", "results.csv", "study.json", "design.json",
                 "manifest.sha256")
+#: every name the bundle may write (study.toml when the study was made from one)
+BUNDLE_FILES = (*EXPORT_FILES, "study.toml")
 
 
 #: A text cell starting with one of these is read as a formula by spreadsheet programs.
@@ -237,8 +239,35 @@ def _flatten(prefix, o, out):
         out.append((prefix, o))
 
 
-def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list:
-    """Write the bundle into ``out_dir``; return the paths of its files."""
+class ExportTargetError(ValueError):
+    """The folder given for the bundle cannot take it as it is."""
+
+
+def _prepare_folder(out: Path, *, force: bool) -> None:
+    """An empty folder for the bundle, or (``force``) one whose files of the bundle's names
+    are removed first: a file is never written through a symlink someone left there (a
+    ``runs.csv`` linking to ``~/.bashrc`` would have been overwritten)."""
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise ExportTargetError(f"{out} is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    present = sorted(p.name for p in out.iterdir())
+    if present and not force:
+        raise ExportTargetError(
+            f"folder {out} is not empty ({len(present)} entries, e.g. {present[0]!r}); "
+            "give an empty or new folder, or --force to write the bundle into it")
+    for name in BUNDLE_FILES:
+        p = out / name
+        if p.is_symlink() or p.is_file():
+            p.unlink()
+        elif p.exists():
+            raise ExportTargetError(f"{p} is in the way (not a file)")
+
+
+def export_csv(*, store: st.Store, out_dir, study_id: int | None = None,
+               force: bool = False) -> list:
+    """Write the bundle into ``out_dir`` (a new or empty folder; with ``force`` an existing
+    one, whose files named as the bundle's are replaced, never written through a link);
+    return the paths of its files."""
     import pandas as pd
     from importlib.metadata import PackageNotFoundError, version
     studies = st.list_studies(store=store)
@@ -248,7 +277,7 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None) -> list
     study = st.get_study(store=store, study_id=sid)
     cfg = study.config
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    _prepare_folder(out, force=force)
     subjects = st.list_subjects(store=store, study_id=sid)
     by_id = {s.id: s for s in subjects}
     runs = st.list_runs(store=store, study_id=sid)

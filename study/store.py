@@ -26,7 +26,7 @@ __all__ = ["Store", "open_store", "StoreError", "NotFound", "SCHEMA_VERSION", "S
            "finish_run", "get_run", "list_runs", "interrupt_running_runs", "save_questionnaire",
            "list_questionnaires", "log_event", "append_event", "list_events", "insert_samples", "get_samples",
            "samples_frame",
-           "set_final_notes", "DEFAULT_DB", "complete_run", "RUN_QUALITY", "DatabaseInUse", "lock_database",
+           "set_final_notes", "DEFAULT_DB", "complete_run", "RUN_QUALITY", "DatabaseInUse", "lock_database", "lisc_database_problem",
            "file_identity", "StudyRow", "SubjectRow", "RunRow", "QuestionnaireRow", "EventRow"]
 
 DEFAULT_DB = "data/lisc.db"
@@ -236,23 +236,49 @@ class DatabaseInUse(StoreError):
 
 
 class DatabaseLock:
-    """An exclusive OS lock on ``<db>.lock``, held while this object lives (the kernel drops
-    it when the process dies, kill -9 included, so a crash never blocks the restart)."""
+    """Exclusive OS locks on ``<db>.lock`` and on the database file itself, held while this
+    object lives (the kernel drops them when the process dies, kill -9 included, so a crash
+    never blocks the restart)."""
 
-    def __init__(self, fd: int, path: Path):
-        self.fd, self.path = fd, path
+    def __init__(self, fd: int, path: Path, db_fd: int | None = None):
+        self.fd, self.path, self.db_fd = fd, path, db_fd
 
     def release(self) -> None:
-        if self.fd is not None:
-            os.close(self.fd)
-            self.fd = None
+        for name in ("db_fd", "fd"):
+            fd = getattr(self, name)
+            if fd is not None:
+                os.close(fd)
+                setattr(self, name, None)
+
+
+def _flock_holder(fd: int) -> str:
+    """The pid holding a flock on the file open at ``fd`` (from ``/proc/locks``), or "?"."""
+    s_ = os.fstat(fd)
+    want = f"{os.major(s_.st_dev):02x}:{os.minor(s_.st_dev):02x}:{s_.st_ino}"
+    try:
+        with open("/proc/locks") as f:
+            for line in f:
+                parts = line.split()
+                if len(parts) > 5 and parts[1] == "FLOCK" and parts[5] == want:
+                    return parts[4]
+    except OSError:
+        pass
+    return "?"
 
 
 def lock_database(path: str) -> DatabaseLock:
     """Take the database for this process, or raise :class:`DatabaseInUse` naming the pid
-    of the process that has it."""
+    of the process that has it.
+
+    The lock follows the file, not the name it was given (issue 22 §7): the lock file sits
+    beside the database's resolved path (a symlink leads to the same one), and the database
+    file itself is locked too, so a hard link (another name for the same inode, with its
+    own WAL: a second server there would corrupt the study) is refused as well. flock is
+    independent of the POSIX locks SQLite takes on the same file; this fd stays open until
+    the server ends, so its close cannot drop SQLite's locks under it.
+    """
     import fcntl
-    db = Path(path)
+    db = Path(path).resolve()
     db.parent.mkdir(parents=True, exist_ok=True)
     lock = db.with_name(db.name + ".lock")
     fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o600)
@@ -263,9 +289,22 @@ def lock_database(path: str) -> DatabaseLock:
         os.close(fd)
         raise DatabaseInUse(f"database {path} is in use by another lisc server "
                             f"(pid {pid})") from None
+    try:
+        db_fd = os.open(db, os.O_RDWR | os.O_CREAT, 0o600)
+    except OSError:
+        os.close(fd)
+        raise
+    try:
+        fcntl.flock(db_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        pid = _flock_holder(db_fd)
+        os.close(db_fd)
+        os.close(fd)
+        raise DatabaseInUse(f"database {path} is in use by another lisc server under "
+                            f"another name of the same file (pid {pid})") from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-    return DatabaseLock(fd, lock)
+    return DatabaseLock(fd, lock, db_fd)
 
 
 def file_identity(path: str):
@@ -317,6 +356,30 @@ def migrate(conn: sqlite3.Connection) -> int:
     finally:
         conn.execute("PRAGMA foreign_keys=ON")
     return SCHEMA_VERSION
+
+
+def lisc_database_problem(path: str) -> str | None:
+    """Why the file at ``path`` is not an existing lisc database, or None if it is one.
+    Read-only: nothing is created or written (``lisc analyze`` on an empty file used to
+    write a schema into it)."""
+    p = Path(path)
+    if not p.is_file():
+        return f"no such database: {path}"
+    if p.stat().st_size == 0:
+        return f"no lisc database: {path} is an empty file"
+    try:
+        conn = sqlite3.connect(f"{p.resolve().as_uri()}?mode=ro", uri=True)
+        try:
+            version = conn.execute("PRAGMA user_version").fetchone()[0]
+            has = conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' "
+                               "AND name = 'studies'").fetchone()
+        finally:
+            conn.close()
+    except sqlite3.DatabaseError as exc:
+        return f"no lisc database: {path} ({exc})"
+    if not version or has is None:
+        return f"no lisc database: {path} is an SQLite file without lisc's tables"
+    return None
 
 
 def open_store(path: str = DEFAULT_DB) -> Store:

@@ -101,10 +101,14 @@ def cmd_report(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from study.export import export_csv
+    from study.export import ExportTargetError, export_csv
     store = existing_store(args.db)
     with _study_errors(out=args.out):
-        paths = export_csv(store=store, out_dir=args.out, study_id=args.study_id)
+        try:
+            paths = export_csv(store=store, out_dir=args.out, study_id=args.study_id,
+                               force=args.force)
+        except ExportTargetError as exc:
+            raise CLIError(f"--out: {exc}") from None
     for p in paths:
         print(f"wrote {p}")
     return 0
@@ -124,7 +128,10 @@ def cmd_plan(args) -> int:
         if not Path(args.source).is_file():
             raise CLIError(f"--from: expected 'paper' or a pilot database, no such file: "
                              f"{args.source}")
-        from study.store import StoreError, open_store
+        from study.store import StoreError, lisc_database_problem, open_store
+        problem = lisc_database_problem(args.source)
+        if problem is not None:
+            raise CLIError(f"--from: {problem}")
         try:
             store = open_store(args.source)
         except StoreError as exc:
@@ -176,6 +183,10 @@ def register(sub) -> None:
             a.add_argument("--json", action="store_true")
         else:
             a.add_argument("--out", required=True)
+        if name == "export":
+            a.add_argument("--force", action="store_true",
+                           help="write into a folder that is not empty (the bundle's own "
+                                "files there are replaced; links are never followed)")
         a.set_defaults(fn=fn)
 
     pl = sub.add_parser("plan", help="subjects needed for H1 and H2, before the study")

@@ -93,9 +93,10 @@ def write_text(path, text: str, option: str) -> Path:
 
 def existing_store(path, option: str = "--db"):
     """An existing study database (never creates one at a mistyped path)."""
-    from study.store import StoreError, open_store
-    if not Path(path).is_file():
-        raise CLIError(f"{option}: no such database: {path}")
+    from study.store import StoreError, lisc_database_problem, open_store
+    problem = lisc_database_problem(path)
+    if problem is not None:
+        raise CLIError(f"{option}: {problem}")
     try:
         return open_store(path)
     except StoreError as exc:

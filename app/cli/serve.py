@@ -68,16 +68,15 @@ def cmd_serve(args) -> int:
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     # A SIGTERM waits at most 0.5 s for open connections before the app's own bounded
     # shutdown (the viewer's and subjects' sockets would otherwise hold it for seconds).
-    import logging
-    from app.security import RedactTokens
-    logging.getLogger("uvicorn.access").addFilter(RedactTokens())
+    from app.security import log_config
     # Forwarded headers (X-Forwarded-For, -Proto) only from the named proxy: trusting them
     # from anyone let a client pick the address the login backoff counts against.
     proxy = {"proxy_headers": bool(args.forwarded_allow_ips),
              "forwarded_allow_ips": args.forwarded_allow_ips or None}
     tls = {"ssl_certfile": args.tls_cert, "ssl_keyfile": args.tls_key} if args.tls_cert else {}
     from app.limits import header_timeout_protocol
-    uvicorn.run(create_app(settings, on_ready=tune_process), host=args.host, port=args.port, log_level="warning",
+    uvicorn.run(create_app(settings, on_ready=tune_process), host=args.host, port=args.port,
+                log_config=log_config(args.log_level), log_level=args.log_level,
                 ws_max_size=65536, ws_per_message_deflate=False, timeout_graceful_shutdown=0.5,
                 timeout_keep_alive=5, http=header_timeout_protocol(10.0), **proxy, **tls)
     db_lock.release()
@@ -166,6 +165,10 @@ def register(sub) -> None:
     sv.add_argument("--rotate-token", action="store_true",
                     help="replace the experimenter token (in lisc-token.txt) by a new one; "
                          "old links stop working (sessions end with every restart)")
+    sv.add_argument("--log-level", default="warning",
+                    choices=("critical", "error", "warning", "info", "debug"),
+                    help="the server log's level (default warning; tokens are redacted at "
+                         "every level)")
     sv.add_argument("--no-viewer", action="store_true", help="no 3D view (state only)")
     sv.add_argument("--countdown", type=float, default=3.0, help="seconds before each run")
     sv.add_argument("--state-every", type=positive_int, default=5, metavar="N",

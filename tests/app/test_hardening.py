@@ -110,3 +110,28 @@ def test_sessions_expire():
     assert s.close_all() == 2 and not s.valid(b) and not s.valid(c)
     with pytest.raises(ValueError):
         ExperimenterSessions(ttl_s=0)
+
+
+def test_every_log_line_is_redacted_whatever_its_arguments():
+    """At level debug websockets logs frames as objects (``"> %s", frame``): the filter
+    redacts the line they make, not only string arguments; uvicorn's access lines keep
+    their arguments for its formatter."""
+    import logging
+    from app.security import RedactTokens
+
+    class Frame:
+        def __str__(self):
+            return 'TEXT \'{"type":"viewer","key":"Secr3tViewerKey0123"}\' [50 bytes]'
+    rec = logging.LogRecord("websockets.server", logging.DEBUG, __file__, 1, "> %s",
+                            (Frame(),), None)
+    assert RedactTokens().filter(rec) and "Secr3tViewerKey0123" not in rec.getMessage()
+    rec = logging.LogRecord("uvicorn.error", logging.INFO, __file__, 1,
+                            '%s - "WebSocket %s" [accepted]',
+                            ("127.0.0.1:5", "/ws/s/AbCdEfGhIjKlMnOp"), None)
+    RedactTokens().filter(rec)
+    assert "AbCdEfGhIjKlMnOp" not in rec.getMessage()
+    rec = logging.LogRecord("uvicorn.access", logging.INFO, __file__, 1,
+                            '%s - "%s %s HTTP/%s" %d',
+                            ("127.0.0.1:5", "GET", "/s/AbCdEfGhIjKlMnOp", "1.1", 200), None)
+    RedactTokens().filter(rec)
+    assert isinstance(rec.args, tuple) and rec.args[2] == "/s/<redacted>"

@@ -29,7 +29,8 @@ def count(what, n=1):
 
 @pytest.fixture(scope="module")
 def srv(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("sec"), viewer=True, extra_args=["--host", "0.0.0.0"],
+    s = Server(tmp_path_factory.mktemp("sec"), viewer=True,
+               extra_args=["--host", "0.0.0.0", "--log-level", "info"],
                study_text='name = "sec"\nfamiliarisation_s = 60.0\nrun_s = 60.0\n')
     yield s
     s.stop()
@@ -64,13 +65,19 @@ def test_viser_listens_on_loopback_only(srv):
     count("listening sockets checked", len(addrs))
 
 
+SECRETS: list = []   # every subject token and viewer key this module used (for the log test)
+
+
 def _viewer_key(srv, tok):
+    SECRETS.append(tok)
+
     async def go():
         async with SubjectSocket(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
             await ws.send('{"type": "start"}')
             while True:
                 m = json.loads(await asyncio.wait_for(ws.recv(), 15))
                 if m["type"] == "viewer":
+                    SECRETS.append(m["key"])
                     return m["key"]
     return asyncio.run(go())
 
@@ -430,3 +437,21 @@ def test_subject_responses_are_blinded_by_type():
     for bad in ("LISC", "NC", "Controller A (FISC)", "full information"):
         with pytest.raises(ValidationError):
             SubjectStateOut(**base, label=bad)
+
+
+def test_no_token_or_key_in_the_servers_log(srv):
+    """The module's server runs at log level info; whatever ran before this test (subject
+    pages, sockets, viewer relays, logins) and what this test does, no subject token, viewer
+    key or experimenter token is anywhere in its log (issue 22 §5: ``uvicorn.error`` wrote
+    ``WebSocket /ws/s/<token>`` unredacted)."""
+    _, tok = new_subject(srv.url, "LOG1")
+    key = _viewer_key(srv, tok)
+    urllib.request.urlopen(f"{srv.url}/s/{tok}", timeout=10).read()
+    assert len(SECRETS) >= 2
+    # the start line with the dashboard's link is for the experimenter, on purpose
+    log = "\n".join(ln for ln in (srv.tmp / "server.log").read_text().splitlines()
+                    if not ln.startswith("lisc: dashboard "))
+    assert "WebSocket" in log and "<redacted>" in log    # the lines are there, redacted
+    for secret in [*SECRETS, key, TOKEN]:
+        assert secret not in log, secret[:6]
+    count("tokens and keys absent from a debug-level log", len(SECRETS) + 1)

@@ -65,3 +65,48 @@ def test_every_data_command_works_at_any_stage(tmp_path, capsys, stage):
             assert len(frame) == n_subjects
         if name == "runs.csv":
             assert len(frame) == runs_expected, stage
+
+
+@pytest.mark.parametrize("content", [b"", b"not a database at all\n"])
+@pytest.mark.parametrize("command", ["analyze", "report", "export", "plan"])
+def test_data_commands_refuse_a_file_that_is_no_lisc_database(tmp_path, capsys, content,
+                                                               command):
+    """Issue 22 §10: `lisc analyze --db` on an empty file wrote a schema into it."""
+    f = tmp_path / "x.db"
+    f.write_bytes(content)
+    args = {"analyze": ["analyze", "--db", str(f)],
+            "report": ["report", "--db", str(f), "--out", str(tmp_path / "r.html")],
+            "export": ["export", "--db", str(f), "--out", str(tmp_path / "ex")],
+            "plan": ["plan", "--from", str(f)]}[command]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "no lisc database" in err and "Traceback" not in err, err
+    assert f.read_bytes() == content                     # untouched
+    assert not (tmp_path / "ex").exists() and not (tmp_path / "r.html").exists()
+    # and a missing file is named as such (nothing is created at its path)
+    missing = tmp_path / "missing.db"
+    assert main([a if a != str(f) else str(missing) for a in args]) == 2
+    assert not missing.exists()
+    capsys.readouterr()
+
+
+def test_export_refuses_a_non_empty_folder_and_never_follows_a_link(tmp_path, capsys):
+    """Issue 22 §10: the export kept unrelated files and wrote through a symlink named
+    runs.csv."""
+    db = str(tmp_path / "lisc.db")
+    _study_at(db, "only practice")
+    out = tmp_path / "out"
+    out.mkdir()
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    (out / "runs.csv").symlink_to(victim)
+    (out / "mine.txt").write_text("unrelated\n")
+    assert main(["export", "--db", db, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("lisc: error: --out: folder ") and "--force" in err
+    assert victim.read_text() == "precious\n"
+    assert main(["export", "--db", db, "--out", str(out), "--force"]) == 0
+    capsys.readouterr()
+    assert victim.read_text() == "precious\n"               # the link was replaced, not followed
+    assert not (out / "runs.csv").is_symlink() and "run_id" in (out / "runs.csv").read_text()
+    assert (out / "mine.txt").read_text() == "unrelated\n"  # --force keeps what is not ours

@@ -71,6 +71,33 @@ def test_one_process_per_database(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
 
 
+def test_the_lock_follows_the_file_not_its_name(tmp_path):
+    """A symlink and a hard link to a locked database are refused (issue 22 §7: a second
+    server on a symlink marked the first one's live run interrupted; on a hard link it
+    wrote its own WAL)."""
+    db = tmp_path / "a.db"
+    st.open_store(str(db)).close()
+    (tmp_path / "sym.db").symlink_to(db)
+    os.link(db, tmp_path / "hard.db")
+    other = tmp_path / "sub"
+    other.mkdir()
+    os.link(db, other / "a.db")      # the same name in another folder: its .lock is elsewhere
+    lock = st.lock_database(str(db))
+    try:
+        for alias in ("sym.db", "hard.db", "sub/a.db"):
+            p = str(tmp_path / alias)
+            code = ("import sys\nfrom study import store as st\n"
+                    f"try:\n    st.lock_database({p!r})\nexcept st.DatabaseInUse as e:\n"
+                    "    print(e)\n    sys.exit(3)\n")
+            r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+            assert r.returncode == 3, (alias, r.stdout, r.stderr)
+            assert r.stdout.startswith(f"database {p} is in use by another lisc server")
+            assert f"pid {os.getpid()}" in r.stdout, r.stdout
+    finally:
+        lock.release()
+    st.lock_database(str(tmp_path / "hard.db")).release()   # free again once released
+
+
 def test_writer_notices_a_removed_file_and_saves_everything(tmp_path):
     db = str(tmp_path / "w.db")
     store = st.open_store(db)
