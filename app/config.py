@@ -22,6 +22,8 @@ class Settings:
     state_every: int = 5              # the HUD state every n ticks (5 Hz: a clock and a bar)
     max_messages_per_s: int = 250     # a subject socket sending more is closed (1008); the
                                       # page sends 30 input messages a second
+    max_viewer_messages_per_s: int = 100  # a view's socket sending more is closed (1008);
+                                          # viser's client sends its camera at most 50/s
     max_body: int = 1 << 20           # bytes of one HTTP request body (413 beyond)
     body_timeout_s: float = 10.0      # a body must arrive within this (408 beyond)
     session_hours: float = 12.0       # an experimenter's login lasts this long

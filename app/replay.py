@@ -63,7 +63,7 @@ class Replays:
         subject = st.get_subject(store=self._store, subject_id=run.subject_id)
         study = self._study_for(subject.study_id)
         r = _Replay(samples, course(run.kind, run.trajectory, study.config, study.params.v))
-        key = self._hub.new_key(r.connected, r.gone)
+        key = self._hub.new_key(r.connected, r.gone, subject_id=run.subject_id, run_id=run.id)
         with self._lock:
             self._open[key] = r
             oldest = list(self._open)[:-MAX_OPEN]

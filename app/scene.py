@@ -308,38 +308,83 @@ class ViewerHub:
         self._pending: dict = {}     # key -> callback(client) when its client connects
         self._clients: dict = {}     # key -> ClientHandle
         self._gone: dict = {}        # key -> callback() when its client disconnects
+        self._owner: dict = {}       # key -> {"subject_id", "run_id"} for the audit log
+        self._closers: dict = {}     # key -> callback() closing its relay connection
+        self._cooldown: dict = {}    # key -> time.monotonic() until which it is refused
+        self._floods: dict = {}      # key -> message floods so far
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
 
     def stop(self) -> None:
         self.server.stop()
 
-    def new_key(self, on_connect, on_disconnect) -> str:
+    def new_key(self, on_connect, on_disconnect, *, subject_id: int | None = None,
+                run_id: int | None = None) -> str:
+        """A fresh viewer key; the subject and run it shows go into its audit rows."""
         key = secrets.token_urlsafe(18)
         with self._lock:
             self._pending[key] = on_connect
             self._gone[key] = on_disconnect
+            self._owner[key] = {"subject_id": subject_id, "run_id": run_id}
         return key
 
     def drop_key(self, key: str) -> None:
+        """The key ends (its run finished, its replay closed): its relay connection, and so
+        viser's client, is closed too (a finished run's view stayed connected for good)."""
         with self._lock:
             self._pending.pop(key, None)
             self._gone.pop(key, None)
             self._clients.pop(key, None)
+            self._owner.pop(key, None)
+            self._cooldown.pop(key, None)
+            self._floods.pop(key, None)
+            closer = self._closers.pop(key, None)
+        if closer is not None:
+            self._schedule(closer)
 
-    def claim(self, key: str) -> str | None:
-        """Reserve ``key`` for one relay connection: None when reserved, else the reason."""
+    def owner(self, key: str) -> dict:
+        with self._lock:
+            return dict(self._owner.get(key) or {"subject_id": None, "run_id": None})
+
+    def claim(self, key: str, closer=None) -> str | None:
+        """Reserve ``key`` for one relay connection (``closer()`` closes it, on the loop):
+        None when reserved, else the reason."""
+        import time
         with self._lock:
             if key not in self._pending:
                 return "unknown viewer key"
             if key in self._relayed:
                 return "this view is already open elsewhere"
+            if self._cooldown.get(key, 0.0) > time.monotonic():
+                return "too many messages from this view: wait a few seconds"
             self._relayed.add(key)
+            if closer is not None:
+                self._closers[key] = closer
         return None
+
+    def cool_down(self, key: str, seconds: float, cap: float = 60.0) -> float:
+        """Refuse the key's reconnections for ``seconds`` after its first message flood,
+        twice as long after each further one (up to ``cap``): every reconnection costs a
+        new viser client and its scene. Returns the wait set."""
+        import time
+        with self._lock:
+            if key not in self._pending:
+                return 0.0
+            n = self._floods.get(key, 0)
+            self._floods[key] = n + 1
+            wait = min(seconds * 2 ** n, cap)
+            self._cooldown[key] = time.monotonic() + wait
+            return wait
 
     def release(self, key: str) -> None:
         with self._lock:
             self._relayed.discard(key)
+            self._closers.pop(key, None)
+
+    def relayed(self) -> int:
+        """Open relay connections."""
+        with self._lock:
+            return len(self._relayed)
 
     def _key_of(self, client) -> str | None:
         # viser 1.1.1: the websocket path the client connected with (pinned version).

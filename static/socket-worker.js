@@ -16,10 +16,17 @@ function open() {
     while (outbox.length) ws.send(outbox.shift());
     postMessage({type: "open"});
   };
-  ws.onmessage = (ev) => postMessage({type: "frame", data: ev.data});
+  ws.onmessage = (ev) => {
+    // The server asks whether this page is still there when another connection of the
+    // same link arrives (a reconnect after a dead network path, or a second tab): the
+    // worker answers at once, whatever the page's main thread is doing.
+    if (ev.data === '{"type":"probe"}') { ws.send('{"type":"ping"}'); return; }
+    postMessage({type: "frame", data: ev.data});
+  };
   ws.onclose = (ev) => {
     postMessage({type: "close", code: ev.code});
-    if (stop || ev.code === 4409 || ev.code === 4404) return;  // refused or unknown link
+    // refused (a second tab), unknown link, or replaced by a newer connection of this link
+    if (stop || ev.code === 4409 || ev.code === 4404 || ev.code === 4000) return;
     setTimeout(open, backoff);
     backoff = Math.min(backoff * 2, 4000);
   };

@@ -142,6 +142,14 @@ function connect() {
   sock.onmessage = (ev) => {
     const e = ev.data;
     if (e.type === "open") { wsOpen = true; conn(true); refresh(); return; }
+    if (e.type === "close" && e.code === 4000) {   // a newer connection of this link took over
+      refused = true; hudIdle();
+      $("hud-conn").classList.add("hidden");
+      $("refused-text").textContent = "This session went on in another tab or window. " +
+        "Close this one and continue there.";
+      show("refused");
+      return;
+    }
     if (e.type === "close") {
       wsOpen = false; conn(false);
       // A drive under way stops with the server: say so over the view at once (the scene

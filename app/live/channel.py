@@ -16,6 +16,29 @@ class SubjectChannel:
         self.queue: asyncio.Queue = asyncio.Queue(maxsize=maxsize)
         self.task: asyncio.Task | None = None
         self.dropped = 0
+        #: a newer connection of the same page took this one's place
+        self.replaced = False
+        #: loop time of the last message received from the page (its reader sets it)
+        self.last_rx = asyncio.get_running_loop().time()
+        self._heard = asyncio.Event()
+
+    def heard(self) -> None:
+        """The page sent something: it is alive."""
+        self.last_rx = asyncio.get_running_loop().time()
+        self._heard.set()
+
+    async def alive(self, timeout: float) -> bool:
+        """Whether the page behind this socket answers a probe within ``timeout`` s (its
+        socket worker replies to ``{"type": "probe"}`` at once, whatever the page does).
+        A socket whose network path died without FIN or RST still looks open; only an
+        answer tells it apart from a live second tab."""
+        self._heard.clear()
+        self.send({"type": "probe"})
+        try:
+            await asyncio.wait_for(self._heard.wait(), timeout)
+            return True
+        except asyncio.TimeoutError:
+            return False
 
     def send(self, msg: dict) -> None:
         if self.queue.full():

@@ -256,9 +256,23 @@ class SessionManager:
         for lr in list(self.runs.values()):
             lr.set_pause("database")
 
-    def attach(self, subject_id: int, channel: SubjectChannel) -> bool:
-        """Register the subject's socket; False if another one is open (a second tab)."""
-        if subject_id in self.channels:
+    async def attach(self, subject_id: int, channel: SubjectChannel) -> bool:
+        """Register the subject's socket; False if another one is open and alive (a second
+        tab). A socket that does not answer a probe within :attr:`PROBE_S` is dead (its
+        network path died silently: the server would notice only ~40 s later) and the new
+        connection takes its place at once (issue 22 §2)."""
+        old = self.channels.get(subject_id)
+        if old is not None:
+            if await old.alive(self.PROBE_S):
+                return False
+            if self.channels.get(subject_id) is old:
+                del self.channels[subject_id]
+            old.replaced = True
+            asyncio.get_running_loop().create_task(_close_quietly(old))
+            self.writer.event("socket_replaced", subject_id=subject_id,
+                              detail={"silent_s": round(asyncio.get_running_loop().time()
+                                                        - old.last_rx, 3)})
+        if subject_id in self.channels:   # another connection won the race meanwhile
             return False
         self.channels[subject_id] = channel
         lr = self.runs.get(subject_id)
@@ -266,6 +280,9 @@ class SessionManager:
             lr.new_connection()
             lr.clear_pause("socket")
         return True
+
+    #: seconds a connected page has to answer before a newer connection replaces it
+    PROBE_S = 1.0
 
     def detach(self, subject_id: int, channel: SubjectChannel) -> None:
         if self.channels.get(subject_id) is channel:
@@ -287,3 +304,13 @@ class SessionManager:
                                            deadline=deadline) for lr in runs),
                              return_exceptions=True)
         self.gc.close()
+
+
+async def _close_quietly(ch: SubjectChannel) -> None:
+    """Close a replaced socket (4000: the page says its session went on elsewhere and does
+    not reconnect); a dead path may make the close itself hang or fail."""
+    try:
+        await asyncio.wait_for(ch.ws.close(code=4000, reason="replaced by a newer "
+                                                             "connection"), 2.0)
+    except Exception:
+        pass

@@ -105,7 +105,8 @@ class LiveRun:
         self.n_runs = n_runs(subject)
         if ctx.viewer is not None:
             # The hub calls these on the event loop (it schedules them from viser's thread).
-            self.viewer_key = ctx.viewer.new_key(self._viewer_connected, self._viewer_gone)
+            self.viewer_key = ctx.viewer.new_key(self._viewer_connected, self._viewer_gone,
+                                                 subject_id=subject.id, run_id=run.id)
 
     def _viewer_connected(self, client) -> None:
         self.viewer_client = client

@@ -115,7 +115,9 @@ async def subject_socket(websocket: WebSocket, token: str, state: StateDep):
         return
     await websocket.accept()
     ch = SubjectChannel(websocket)
-    if not state.sessions.attach(s.id, ch):
+    # The probe of an older socket needs this one's reader running: it is not (yet); the
+    # old socket's reader is, and marks it heard.
+    if not await state.sessions.attach(s.id, ch):
         await websocket.send_text(json.dumps({
             "type": "refused", "message": "This session is already open in another tab or "
                                           "window. Close this one and continue there."}))
@@ -141,6 +143,7 @@ async def subject_socket(websocket: WebSocket, token: str, state: StateDep):
             raw = await websocket.receive()
             if raw.get("type") == "websocket.disconnect":
                 break
+            ch.heard()
             now = time.monotonic()
             if now - win_t >= 1.0:
                 win_t, win_n = now, 0

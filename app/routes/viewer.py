@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import hashlib
+import math
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -72,6 +73,43 @@ def _same_origin(websocket: WebSocket) -> bool:
     return bool(origin and host) and urlsplit(origin).netloc == host
 
 
+class _Camera:
+    """The one client message relayed, validated field by field (a malformed one passed the
+    type check and made viser log a traceback) and sent on re-encoded, so nothing but these
+    fields ever reaches viser."""
+
+    @staticmethod
+    def clean(raw: bytes) -> bytes | None:
+        import msgspec
+        try:
+            m = msgspec.msgpack.decode(raw, type=_camera_type())
+        except (msgspec.DecodeError, msgspec.ValidationError, ValueError):
+            return None
+        nums = [*m.wxyz, *m.position, m.fov, m.near, m.far, *m.look_at, *m.up_direction]
+        if not all(math.isfinite(x) for x in nums) or not (0 < m.fov < math.pi) \
+                or not (0 < m.near < m.far) or not (1 <= m.image_width <= 16384) \
+                or not (1 <= m.image_height <= 16384):
+            return None
+        return msgspec.msgpack.encode(m)
+
+
+@functools.cache
+def _camera_type():
+    import msgspec
+
+    class ViewerCameraMessage(msgspec.Struct, tag_field="type", tag="ViewerCameraMessage"):
+        wxyz: tuple[float, float, float, float]
+        position: tuple[float, float, float]
+        fov: float
+        near: float
+        far: float
+        image_height: int
+        image_width: int
+        look_at: tuple[float, float, float]
+        up_direction: tuple[float, float, float]
+    return ViewerCameraMessage
+
+
 def message_type(raw: bytes) -> str | None:
     """The ``type`` of one viser client message (msgpack), or None if it has none."""
     import msgspec
@@ -89,12 +127,13 @@ async def viewer_socket(websocket: WebSocket, key: str, state: StateDep):
     if hub is None or len(key) > 64 or not _same_origin(websocket):
         await websocket.close(code=1008)     # before the upgrade: an HTTP 403
         return
-    why = hub.claim(key)
+    closing = asyncio.Event()
+    why = hub.claim(key, closing.set)
     if why is not None:
         await websocket.close(code=1008, reason=why)
         return
     try:
-        await _relay(state, hub, websocket, key)
+        await _relay(state, hub, websocket, key, closing)
     finally:
         hub.release(key)
 
@@ -115,7 +154,17 @@ async def subject_viewer_socket(websocket: WebSocket, token: str, state: StateDe
     await viewer_socket(websocket, live.viewer_key, state)
 
 
-async def _relay(state, hub, websocket: WebSocket, key: str) -> None:
+#: a flooded view's key is refused for this long (doubling with each further flood)
+FLOOD_COOLDOWN_S = 5.0
+#: the closest two camera messages reach viser (its client throttles them to 20 ms)
+CAMERA_SPACING_S = 0.015
+
+
+async def _relay(state, hub, websocket: WebSocket, key: str, closing: asyncio.Event) -> None:
+    """Relay one view; ends when either side closes, when the key ends (``closing``), or
+    when the browser sends more than ``max_viewer_messages_per_s`` (then 1008, as the
+    subject socket: a flood of camera messages from one view made two bystander runs miss
+    213–286 ticks in 10 s)."""
     import websockets
     wanted = [p for p in websocket.scope.get("subprotocols", []) if p.startswith("viser-v")]
     try:
@@ -127,6 +176,9 @@ async def _relay(state, hub, websocket: WebSocket, key: str) -> None:
         return
     await websocket.accept(subprotocol=upstream.subprotocol)
     dropped = 0
+    owner = hub.owner(key)
+    limit = state.settings.max_viewer_messages_per_s
+    win_t, win_n = asyncio.get_running_loop().time(), 0
 
     async def down():   # viser → browser, as it comes
         async for msg in upstream:
@@ -136,21 +188,47 @@ async def _relay(state, hub, websocket: WebSocket, key: str) -> None:
                 await websocket.send_text(msg)
 
     async def up():     # browser → viser, filtered
-        nonlocal dropped
+        nonlocal dropped, win_t, win_n
+        loop = asyncio.get_running_loop()
+        last_cam = -1.0
         while True:
             msg = await websocket.receive()
             if msg["type"] == "websocket.disconnect":
                 return
+            now = loop.time()
+            if now - win_t >= 1.0:
+                win_t, win_n = now, 0
+            win_n += 1
+            if win_n > limit:
+                wait = hub.cool_down(key, FLOOD_COOLDOWN_S)
+                state.writer.event("viewer_flood", subject_id=owner["subject_id"],
+                                   run_id=owner["run_id"],
+                                   detail={"limit_per_s": limit, "refused_for_s": wait})
+                await websocket.close(code=1008, reason=f"too many messages (over {limit} "
+                                                        "a second)")
+                return
             raw = msg.get("bytes")
             t = message_type(raw) if raw is not None else None
-            if t in ALLOWED_CLIENT_MESSAGES:
-                await upstream.send(raw)
+            clean = _Camera.clean(raw) if t in ALLOWED_CLIENT_MESSAGES else None
+            if clean is not None:
+                # viser's client sends its camera at most every 20 ms; a burst closer than
+                # that is coalesced (the next one carries the newest pose), so a flood of
+                # valid camera messages never reaches viser's thread faster than a view
+                if now - last_cam >= CAMERA_SPACING_S:
+                    last_cam = now
+                    await upstream.send(clean)
                 continue
             dropped += 1
             if dropped <= 5 or dropped % 100 == 0:
-                state.writer.event("viewer_message_dropped",
-                                   detail={"type": t, "count": dropped})
-    tasks = [asyncio.create_task(down()), asyncio.create_task(up())]
+                state.writer.event("viewer_message_dropped", subject_id=owner["subject_id"],
+                                   run_id=owner["run_id"],
+                                   detail={"type": t, "count": dropped,
+                                           "malformed": t in ALLOWED_CLIENT_MESSAGES})
+
+    async def ended():
+        await closing.wait()
+    tasks = [asyncio.create_task(down()), asyncio.create_task(up()),
+             asyncio.create_task(ended())]
     try:
         await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
     except (WebSocketDisconnect, websockets.exceptions.ConnectionClosed):

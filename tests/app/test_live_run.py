@@ -48,7 +48,7 @@ async def _start(store, writer, study, subj, *, settings=Settings(viewer=False, 
     m.bind(asyncio.get_running_loop())
     ws = FakeSocket()
     ch = sess.SubjectChannel(ws)
-    m.attach(subj.id, ch)
+    assert await m.attach(subj.id, ch)
     ch.task = asyncio.get_running_loop().create_task(ch.pump())
     run, step = study.protocol.start_run(subj.id)
     lr = m.start(st.get_subject(store=store, subject_id=subj.id), run, step, study)

@@ -168,7 +168,42 @@ def test_a_rejected_message_is_counted_and_the_socket_stays_open(client):
 
 
 def test_a_second_tab_is_refused(client):
+    """A page that answers the server's probe keeps its session: the second tab is
+    refused (the page's socket worker answers; here the test does)."""
     _, tok = _subject(client)
-    with client.websocket_connect(f"/ws/s/{tok}"):
+    with client.websocket_connect(f"/ws/s/{tok}") as first:
         with client.websocket_connect(f"/ws/s/{tok}") as second:
+            assert json.loads(first.receive_text()) == {"type": "probe"}
+            first.send_text('{"type": "ping"}')
             assert json.loads(second.receive_text())["type"] == "refused"
+        assert json.loads(first.receive_text()) == {"type": "pong"}   # still connected
+
+
+def test_a_reconnect_replaces_a_silently_dead_socket(client):
+    """Issue 22 §2: a socket whose network path died without FIN or RST looks open; the
+    page reconnected at once, got 'already open in another tab' and stayed there. A socket
+    that does not answer the probe within a second is replaced by the newer connection."""
+    from starlette.websockets import WebSocketDisconnect
+    row, tok = _subject(client)
+    for step in ("consent", "instructions"):
+        client.post(f"/api/s/{tok}/{step}", json={})
+    with client.websocket_connect(f"/ws/s/{tok}") as dead:     # never answers again
+        t0 = time.monotonic()
+        with client.websocket_connect(f"/ws/s/{tok}") as fresh:
+            fresh.send_text('{"type": "ping"}')
+            assert json.loads(fresh.receive_text()) == {"type": "pong"}
+            took = time.monotonic() - t0
+            assert took < 2.0, took
+            fresh.send_text('{"type": "start"}')
+            kinds = set()
+            while "viewer" not in kinds and "state" not in kinds:
+                kinds.add(json.loads(fresh.receive_text())["type"])
+        assert json.loads(dead.receive_text()) == {"type": "probe"}
+        with pytest.raises(WebSocketDisconnect) as exc:
+            while True:
+                dead.receive_text()
+        assert exc.value.code == 4000
+    client.app.state.lisc.writer.flush()
+    kinds = [e.kind for e in st.list_events(store=client.app.state.lisc.store,
+                                             subject_id=row["id"])]
+    assert "socket_replaced" in kinds

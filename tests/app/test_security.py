@@ -455,3 +455,89 @@ def test_no_token_or_key_in_the_servers_log(srv):
     for secret in [*SECRETS, key, TOKEN]:
         assert secret not in log, secret[:6]
     count("tokens and keys absent from a debug-level log", len(SECRETS) + 1)
+
+
+def test_a_viewer_flood_is_cut_off_and_costs_bystanders_nothing(srv):
+    """Issue 22 §1: one relay connection flooding camera messages (12–16k/s) or a dropped
+    type made two bystander runs miss 213–286 ticks in 10 s. The relay now has the subject
+    socket's rule: over ``max_viewer_messages_per_s`` it closes with 1008 and refuses the key
+    for a few seconds. Measured beside the attack, in one run: the bystanders' missed ticks
+    (runs table) and the server's (``/api/x/ticks``), ≤ 2 per 10 s."""
+    import msgspec
+    from .attacks import Bystanders, camera_message, missed_between, relay_flood, ticks
+    from .attacks import viewer_key as key_of
+    _, tok = new_subject(srv.url, "FLOOD1")
+    att = key_of(srv, tok)
+    by = Bystanders(srv, 2, prefix="BF")
+    try:
+        time.sleep(2.0)                     # past their countdowns and views' first frames
+        tc = ticks(srv)
+        time.sleep(10.0)                    # the control window: no attack
+        t0 = ticks(srv)
+        cam = asyncio.run(relay_flood(srv, att["key"], 10.0, camera_message()))
+        t1 = ticks(srv)
+        other = asyncio.run(relay_flood(srv, att["key"], 10.0,
+                                        msgspec.msgpack.encode({"type": "GuiUpdateMessage"})))
+        t2 = ticks(srv)
+    finally:
+        missed = by.stop()
+        att["close"]()
+    COUNTS["viewer flood: control window (10 s), server missed"] = missed_between(tc, t0)
+    COUNTS["viewer flood (camera, 10 s)"] = {**cam, "server_missed": missed_between(t0, t1)}
+    COUNTS["viewer flood (dropped type, 10 s)"] = {**other,
+                                                   "server_missed": missed_between(t1, t2)}
+    COUNTS["viewer flood: bystanders' missed ticks (20 s)"] = missed
+    assert cam["closed_1008"] >= 1 and other["closed_1008"] >= 1
+    assert cam["refused"] >= 1               # the key waits out its cool-down
+    # ≤ 2 per bystander and 10 s of attack (their runs also had the 10 s control window)
+    assert all(m <= 4 for m in missed), missed
+    wait_written(srv.url)
+    store = st.open_store(str(srv.db))
+    floods = [e for e in st.list_events(store=store) if e.kind == "viewer_flood"]
+    store.close()
+    assert floods and all(e.subject_id is not None and e.run_id is not None for e in floods)
+
+
+def test_a_finished_runs_view_and_a_malformed_camera_are_closed_and_dropped(srv):
+    """Issue 22 §10: a finished run's relay connection (and viser client) stayed open; a
+    malformed ViewerCameraMessage passed the filter and made viser log a traceback; relay
+    audit rows carried no subject or run id."""
+    import msgspec
+    from .attacks import viewer_key as key_of
+    sid, tok = new_subject(srv.url, "DONE1")
+    att = key_of(srv, tok)
+
+    async def go():
+        async with _viser_connect(srv, att["key"]) as vw:
+            await vw.send(_viser_hello())
+            await asyncio.wait_for(vw.recv(), 10)
+            await vw.send(msgspec.msgpack.encode({"type": "ViewerCameraMessage",
+                                                  "wxyz": "not numbers"}))
+            bad = msgspec.msgpack.decode(_viser_hello())
+            bad["fov"] = float("nan")
+            await vw.send(msgspec.msgpack.encode(bad))
+            # the experimenter aborts the run: its view is closed by the server
+            await asyncio.to_thread(api, srv.url, f"/api/x/subjects/{sid}/abort",
+                                    {"reason": "done"})
+            t0 = time.monotonic()
+            try:
+                while True:
+                    await asyncio.wait_for(vw.recv(), 5)
+            except websockets.ConnectionClosed:
+                return time.monotonic() - t0
+            except asyncio.TimeoutError:
+                return None
+    took = asyncio.run(go())
+    att["close"]()
+    assert took is not None and took < 2.0, took
+    count("finished run's view closed by the server")
+    wait_written(srv.url)
+    store = st.open_store(str(srv.db))
+    dropped = [e for e in st.list_events(store=store, subject_id=sid)
+               if e.kind == "viewer_message_dropped"]
+    store.close()
+    assert len(dropped) == 2 and all(d.detail["malformed"] for d in dropped), dropped
+    assert all(d.run_id is not None for d in dropped)
+    log = (srv.tmp / "server.log").read_text()
+    assert "Traceback" not in log
+    count("malformed camera messages dropped", len(dropped))
