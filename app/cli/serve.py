@@ -74,11 +74,26 @@ def cmd_serve(args) -> int:
     proxy = {"proxy_headers": bool(args.forwarded_allow_ips),
              "forwarded_allow_ips": args.forwarded_allow_ips or None}
     tls = {"ssl_certfile": args.tls_cert, "ssl_keyfile": args.tls_key} if args.tls_cert else {}
-    from app.limits import header_timeout_protocol
+    from app.limits import ConnectionBook, guarded_protocol, raise_open_file_limit
+    from app.security import CSP_PAGES
+    before, after = raise_open_file_limit()
+    # the database, viser, the sample writer and the subjects' websockets need descriptors
+    # beside the HTTP connections the book keeps
+    total = max(64, after - 256)
+    print(f"lisc: open-file limit {after}" + (f" (raised from {before})" if after > before
+                                               else "") +
+          f"; at most {args.max_connections_per_client} HTTP connections per client address, "
+          f"{total} in all (the oldest idle one makes room)", flush=True)
+    book = ConnectionBook(per_client=args.max_connections_per_client, total=total)
+    protocol = guarded_protocol(
+        header_timeout=10.0, max_header=args.max_header, book=book,
+        extra_headers=((b"content-security-policy", CSP_PAGES.encode()),
+                       (b"x-content-type-options", b"nosniff"),
+                       (b"referrer-policy", b"no-referrer")))
     uvicorn.run(create_app(settings, on_ready=tune_process), host=args.host, port=args.port,
                 log_config=log_config(args.log_level), log_level=args.log_level,
                 ws_max_size=65536, ws_per_message_deflate=False, timeout_graceful_shutdown=0.5,
-                timeout_keep_alive=5, http=header_timeout_protocol(10.0), **proxy, **tls)
+                timeout_keep_alive=5, http=protocol, **proxy, **tls)
     db_lock.release()
     return 0
 
@@ -156,6 +171,12 @@ def register(sub) -> None:
                     help="the 3D view's internal port, on 127.0.0.1 only (the app relays it)")
     sv.add_argument("--max-body", type=positive_int, default=1 << 20, metavar="BYTES",
                     help="largest HTTP request body (413 beyond; default 1 MiB)")
+    sv.add_argument("--max-header", type=positive_int, default=64 * 1024, metavar="BYTES",
+                    help="largest request line plus headers (431 beyond; default 64 KiB)")
+    sv.add_argument("--max-connections-per-client", type=positive_int, default=256,
+                    metavar="N", help="open HTTP connections per client address before its "
+                                      "oldest idle one is closed (default 256; websockets "
+                                      "do not count)")
     sv.add_argument("--forwarded-allow-ips", default=None, metavar="IPS",
                     help="trust X-Forwarded-* only from these proxy addresses (default: none)")
     sv.add_argument("--tls-cert", default=None, help="serve HTTPS with this certificate (PEM)")

@@ -95,7 +95,7 @@ def server_priority():
 
 class Server:
     def __init__(self, tmp: Path, *, viewer=True, study_text=SHORT_STUDY, extra_args=(),
-                 db: Path | None = None):
+                 db: Path | None = None, nofile: tuple | None = None):
         self.tmp = tmp
         self.port = free_port()
         self.viewer_port = free_port()
@@ -110,8 +110,13 @@ class Server:
         args += list(extra_args)
         env = {**os.environ, "LISC_TOKEN": TOKEN}
         self.log = open(tmp / "server.log", "a")
+        def start():
+            server_priority()
+            if nofile is not None:   # (soft, hard) limit on open files, as some systems set
+                import resource
+                resource.setrlimit(resource.RLIMIT_NOFILE, nofile)
         self.proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=self.log,
-                                     stderr=subprocess.STDOUT, preexec_fn=server_priority)
+                                     stderr=subprocess.STDOUT, preexec_fn=start)
         self.url = f"http://127.0.0.1:{self.port}"
         deadline = time.time() + 30
         while time.time() < deadline:
