@@ -12,7 +12,7 @@ import urllib.request
 import pytest
 
 from .attacks import Bystanders, header_flood, missed_between, ticks
-from .conftest import TOKEN, Server, api, http
+from .conftest import TOKEN, Server, http
 
 pytestmark = pytest.mark.e2e   # a real server process
 
