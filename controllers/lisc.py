@@ -37,7 +37,7 @@ from .riccati import lqr
 
 __all__ = ["LISCDesign", "LISCTarget", "extended_system", "lisc_closed_loop", "lisc_mismatch",
            "lisc_mismatch_sampled", "design_lisc", "LISCController", "MEASURED_STATES",
-           "LISC_STARTS", "LISC_UPDATES", "lisc_sampled", "integrator_zoh"]
+           "LISC_STARTS", "LISC_UPDATES", "lisc_sampled", "sampled_loops", "integrator_zoh"]
 
 #: Indices of the states LISC may measure: d_v, dθ.
 MEASURED_STATES = (2, 3)
@@ -207,7 +207,7 @@ def lisc_sampled(disc, K_LI, Xi_a, Xi_h, dt: float, *, update: str = "lagged") -
     return M, N
 
 
-def _sampled_loops(sys: SystemMatrices, K_LI, target: LISCTarget, dt: float, disc=None,
+def sampled_loops(sys: SystemMatrices, K_LI, target: LISCTarget, dt: float, disc=None,
                    update: str = "lagged"):
     """The FISC and LISC loops as the runtime runs them at ``dt``: ``(F, M)``, (4, 4), (5, 5).
 
@@ -234,11 +234,11 @@ def lisc_mismatch_sampled(sys: SystemMatrices, K_LI, target: LISCTarget, *,
             \big(u_a^{FI}[k] - u_a^{LI}[k]\big)^2\,dt,\quad
         \text{relative} = \text{absolute}\big/\big(\mathbb{E}\textstyle\sum (u_a^{FI}[k])^2 dt\big)^{1/2}
 
-    with both sampled loops of :func:`_sampled_loops` from x0 ~ N(0, I), LISC from
+    with both sampled loops of :func:`sampled_loops` from x0 ~ N(0, I), LISC from
     u_a[0] = 0 (discrete Lyapunov equations). The continuous figure is :func:`lisc_mismatch`.
     Returns ``(inf, inf)`` when the sampled LISC loop is not stable.
     """
-    F, M = _sampled_loops(sys, K_LI, target, dt)
+    F, M = sampled_loops(sys, K_LI, target, dt)
     if np.abs(np.linalg.eigvals(M)).max() >= 1:
         return float("inf"), float("inf")
     return _sampled_error(F, M, target.K_FI, dt, _sampled_reference(F, target.K_FI, dt))
@@ -318,7 +318,7 @@ def _objective(sys, target: LISCTarget, *, rho, dt):
     A_c, B_c = A_e[:3, :3], B_e[:3]
     R = np.eye(1)
     disc = discretize(sys.A, sys.B, dt)   # once: the objective runs thousands of times
-    F, _ = _sampled_loops(sys, np.zeros((1, 5)), target, dt, disc)
+    F, _ = sampled_loops(sys, np.zeros((1, 5)), target, dt, disc)
     ref2 = _sampled_reference(F, K_FI, dt)
 
     def gains(p):
@@ -333,7 +333,7 @@ def _objective(sys, target: LISCTarget, *, rho, dt):
         except DesignError:
             return 1e6
         K_LI = _assemble(K_c, K_z, Xi_a)
-        _, M = _sampled_loops(sys, K_LI, target, dt, disc)
+        _, M = sampled_loops(sys, K_LI, target, dt, disc)
         if np.abs(np.linalg.eigvals(M)).max() >= 1:
             return 1e6
         rel, _ = _sampled_error(F, M, K_FI, dt, ref2)
@@ -397,7 +397,7 @@ def design_lisc(sys: SystemMatrices, target: LISCTarget, *, rho: float = 1e-4,
     rel, ab = lisc_mismatch_sampled(sys, K_LI, target, dt=dt)
     rel_c, _ = lisc_mismatch(sys, K_LI, target)
     eigs = np.linalg.eigvals(lisc_closed_loop(sys, K_LI, K_h, Xi_a, Xi_h))
-    _, M = _sampled_loops(sys, K_LI, target, dt)
+    _, M = sampled_loops(sys, K_LI, target, dt)
     s_eigs = np.log(np.linalg.eigvals(M).astype(complex)) / dt
     return LISCDesign(K_LI=K_LI, Q_LI=np.diag(np.exp(best.x[:3])), R_LI=R, K_c=K_c, K_z=K_z,
                       mismatch=rel, mismatch_abs=ab, mismatch_continuous=rel_c,

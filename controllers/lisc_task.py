@@ -49,7 +49,7 @@ import scipy.optimize
 from ._validation import DesignError
 from .game import PAPER_HUMAN, HumanModel
 from .human_input import InputMap
-from .lisc import LISC_UPDATES, LISCTarget, _sampled_loops
+from .lisc import LISC_UPDATES, LISCTarget, sampled_loops
 from .lq_human import LQCohort, best_response_gain, draw_lq_humans, internal_model
 from .model import VMParams, discretize, system_matrices
 from .references import TRAJECTORY_TYPES, TrackConfig, make_track
@@ -144,7 +144,7 @@ def stability_radii(cs, params: VMParams, *, dt: float, human: HumanModel = PAPE
     best response to this LISC (on [x, u_a])."""
     sys = system_matrices(params)
     target = LISCTarget(K_FI=cs.K_FI, K_h=cs.K_h, Xi_a=cs.Xi_a, Xi_h=cs.Xi_h)
-    _, M = _sampled_loops(sys, cs.K_LI, target, dt, update=cs.lisc_update)
+    _, M = sampled_loops(sys, cs.K_LI, target, dt, update=cs.lisc_update)
     r_design = float(np.abs(np.linalg.eigvals(M)).max())
     try:
         K_br = best_response_gain("LISC", cs, params, human)
@@ -218,6 +218,7 @@ class _TaskProblem:
         self.ref_dm, self.ref_dv, self.step = ref_dm, ref_dv, step
         self.evaluations = 0
         self._key, self._val = None, None
+        self._radii: dict = {}   # SLSQP asks for the margin and its Jacobian at one point
 
     def controller_set(self, p):
         K = static_to_K_LI(float(np.exp(p[0])), p[1:3], p[3:5], self.base.Xi_a, self.base.Xi_h)
@@ -258,8 +259,14 @@ class _TaskProblem:
         return -self._grad(self._batch(p)[1])
 
     def radii(self, p) -> np.ndarray:
-        return np.asarray(stability_radii(self.controller_set(p), self.params, dt=self.dt,
-                                          human=self.human))
+        key = np.asarray(p, dtype=float).tobytes()
+        r = self._radii.get(key)
+        if r is None:
+            if len(self._radii) > 256:
+                self._radii.clear()
+            r = self._radii[key] = np.asarray(stability_radii(
+                self.controller_set(p), self.params, dt=self.dt, human=self.human))
+        return r
 
     def radius_margin(self, p):
         return MAX_RADIUS - np.minimum(self.radii(p), 2.0)
@@ -326,10 +333,8 @@ def design_lisc_task(params: VMParams, base, *, cohort: DesignCohort = DesignCoh
         raise DesignError("LISC (task): SLSQP did not converge to a feasible design from any "
                           "start (" + "; ".join(f"{r.message} at J = {r.fun:.4g}"
                                                 for r in results) + ")")
-    ok = feasible
-    best = min(ok, key=lambda r: r.fun)
-    obj = prob
-    cs = obj.controller_set(best.x)
+    best = min(feasible, key=lambda r: r.fun)
+    cs = prob.controller_set(best.x)
     run = lq.run("LISC", [cs])
     rmse_dm["LISC"] = float(run.rmse("d_m").mean())
     rmse_dv["LISC"] = float(run.rmse("d_v").mean())
@@ -340,7 +345,7 @@ def design_lisc_task(params: VMParams, base, *, cohort: DesignCohort = DesignCoh
                           f"{max(r_d, r_b):.4f} > {MAX_RADIUS}")
     if dv_ratio > 1.01:
         raise DesignError(f"LISC (task): the optimum's d_v RMSE is {dv_ratio:.3f} × FISC's "
-                          f"(bound 1, 1 % slack for the penalty)")
+                          f"(bound 1, within SLSQP's 1 % feasibility tolerance)")
     gap = rmse_dm["NC"] - rmse_dm["FISC"]
     k_s, g_v, g_h = float(np.exp(best.x[0])), best.x[1:3].copy(), best.x[3:5].copy()
     return LISCTaskDesign(
@@ -349,5 +354,5 @@ def design_lisc_task(params: VMParams, base, *, cohort: DesignCohort = DesignCoh
         share_design=float((rmse_dm["NC"] - rmse_dm["LISC"]) / gap) if gap > 0 else float("nan"),
         dv_ratio=float(dv_ratio), radius_design_human=r_d, radius_best_response=r_b,
         objective=float(best.fun), iterations=int(sum(r.nit for r in results)),
-        evaluations=int(obj.evaluations), optimizer_message=str(best.message), converged=True,
-        starts=tuple(float(r.fun) for r in ok), elapsed_s=time.perf_counter() - t0)
+        evaluations=int(prob.evaluations), optimizer_message=str(best.message), converged=True,
+        starts=tuple(float(r.fun) for r in feasible), elapsed_s=time.perf_counter() - t0)

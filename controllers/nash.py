@@ -138,7 +138,16 @@ def best_response_gain(A, B, Q, R, K, i, *, balanced: bool = True):
     seen), so the result is checked: finite, ``A_i − B_i K_i`` Hurwitz, relative CARE
     residual below 1e-6. ``balanced=False`` skips scipy's balancing (faster).
     """
-    return _best_response(A, B, Q, R, K, i, balanced=balanced, check=True)
+    try:
+        return _best_response(A, B, Q, R, K, i, balanced=balanced, check=True)
+    except DesignError:
+        if not balanced:
+            raise
+        # scipy's balancing can wreck an ill-posed pair (a player whose B_i is 0: the CARE
+        # is then a Lyapunov equation; the balanced solve had residual > 1e-6 where the
+        # plain one is exact, found by test_property_random_games). The same equation,
+        # solved without it, is checked the same way.
+        return _best_response(A, B, Q, R, K, i, balanced=False, check=True)
 
 
 def _best_response(A, B, Q, R, K, i, *, balanced: bool, check: bool):

@@ -143,16 +143,17 @@ CODEBOOK = {
 }
 
 
-def _write(df, path: Path) -> Path:
+def _write(df, path: Path, whole=frozenset()) -> Path:
     """A table as CSV: every text cell through :func:`safe_cell` whatever its dtype (pandas 3
     gives text columns the ``str`` dtype, not ``object``), numbers as numbers, and ids and
-    counts with gaps (an event without a run) as whole numbers, not 1.0."""
+    counts with gaps (an event without a run) as whole numbers, not 1.0: the columns of
+    :data:`_INT_COLUMNS` and those named in ``whole`` (audit details recorded as integers)."""
     import pandas as pd
     df = df.copy()
     for c in df.columns:
         col = df[c]
-        if c in _INT_COLUMNS and pd.api.types.is_float_dtype(col) and \
-                (col.dropna() % 1 == 0).all():
+        if (c in _INT_COLUMNS or c in whole) and (
+                pd.api.types.is_float_dtype(col) or col.dtype == object) and _all_whole(col):
             df[c] = col.astype("Int64")
         elif col.dtype == object or pd.api.types.is_string_dtype(col):
             df[c] = col.map(safe_cell)
@@ -164,6 +165,15 @@ def _write(df, path: Path) -> Path:
 #: terminator; with pandas' default "\n" a bare CR in a note went out unquoted, and readers
 #: split the row there (66 rows of questionnaires.csv read back instead of 63).
 CSV_FORMAT = {"lineterminator": "\r\n"}
+
+
+def _all_whole(col) -> bool:
+    """Whether every value present is a whole number (no text, no fraction, no bool)."""
+    try:
+        return all(not isinstance(v, (bool, str)) and float(v).is_integer()
+                   for v in col.dropna())
+    except (TypeError, ValueError):
+        return False
 
 
 #: Columns that hold ids or counts (pandas makes them floats where one is missing).
@@ -324,11 +334,11 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None,
                 else "; ".join(map(str, v)) if isinstance(v, list) else str(v)
         rows.append(row)
     ev = pd.DataFrame(rows)
-    for c in ev.columns:   # a detail that is always a whole number stays one (not 1.0)
-        vals = [r[c] for r in rows if r.get(c) is not None]
-        if c.startswith("detail_") and vals and all(
-                isinstance(v, int) and not isinstance(v, bool) for v in vals):
-            ev[c] = ev[c].astype("Int64")
+    # a detail recorded as a whole number every time stays one (not 1.0)
+    whole_details = frozenset(
+        c for c in ev.columns if c.startswith("detail_") and
+        (vals := [r[c] for r in rows if r.get(c) is not None]) and
+        all(isinstance(v, int) and not isinstance(v, bool) for v in vals))
     if ev.empty:
         ev = pd.DataFrame(columns=list(CODEBOOK["events.csv"]))
     fixed = list(CODEBOOK["events.csv"])
@@ -336,7 +346,8 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None,
 
     paths = []
     for name in ("subjects.csv", "runs.csv", "questionnaires.csv", "events.csv"):
-        paths.append(_write(tables[name], out / name))
+        paths.append(_write(tables[name], out / name,
+                            whole_details if name == "events.csv" else frozenset()))
 
     # samples: one run at a time (a study can hold millions of rows)
     cols = list(st.SAMPLE_COLUMNS)

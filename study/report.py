@@ -148,15 +148,31 @@ def _git_commit() -> str | None:
 def _db_sha256(store) -> str:
     """SHA-256 of the database file, after folding its write-ahead log in when nothing
     else holds it (a live server may keep writing: the hash is of this moment)."""
-    import hashlib
     import sqlite3
     try:
         with store.lock:
             store.conn.execute("PRAGMA wal_checkpoint(PASSIVE)")
     except sqlite3.Error:
         pass
-    with open(store.path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
+    return file_sha256(store.path)
+
+
+def file_sha256(path: str) -> str:
+    """SHA-256 of a database file, read by a child process.
+
+    Never by this one: closing any descriptor of a file releases every POSIX lock this
+    process holds on it, SQLite's own included. A live server that hashed its database for
+    a report lost its locks; the next program to open and close the database then took
+    itself for the last user, folded the WAL in and deleted it under the server, whose
+    later commits went to the deleted file (seen in issue 22's tests: a subject added after
+    a report never reached the database)."""
+    import subprocess
+    import sys
+    code = ("import hashlib, sys\nwith open(sys.argv[1], 'rb') as f:\n"
+            "    print(hashlib.file_digest(f, 'sha256').hexdigest())")
+    out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True,
+                         text=True, timeout=600, check=True)
+    return out.stdout.strip()
 
 
 def _flow(res, subs) -> list:

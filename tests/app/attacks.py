@@ -21,6 +21,24 @@ from study import store as st
 from .conftest import Server, SubjectSocket, api, new_subject, wait_written
 
 
+def run_async(coro):
+    """``asyncio.run(coro)`` in a thread of its own: after Playwright's sync API has run in a
+    module, the main thread has an event loop running and ``asyncio.run`` refuses."""
+    box: dict = {}
+
+    def target():
+        try:
+            box["value"] = asyncio.run(coro)
+        except BaseException as exc:   # re-raised in the caller's thread
+            box["error"] = exc
+    t = threading.Thread(target=target)
+    t.start()
+    t.join()
+    if "error" in box:
+        raise box["error"]
+    return box.get("value")
+
+
 class Bystanders:
     """``n`` subjects driving their practice runs in a thread of their own, until
     :meth:`stop` aborts the runs and returns each run's ``missed_ticks``."""

@@ -126,34 +126,67 @@ def test_replays_are_refused_without_a_viewer_and_reach_the_registry_with_one(cl
         client.app.dependency_overrides.clear()
 
 
-def test_a_familiarisation_run_over_the_socket(client):
-    """The live run in-process: start over the websocket, hold an input, and the run ends
-    complete with all its samples, the step moves on, and no message names a condition."""
-    row, tok = _subject(client)
+def _drive_one(ws, frames: list, seq: list) -> None:
+    """Start the current run over the socket, hold an input, collect every frame until the
+    step moves on."""
+    ws.send_text(json.dumps({"type": "start"}))
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        seq[0] += 1
+        ws.send_text(json.dumps({"type": "input", "axes": [0.5, 0.0], "seq": seq[0]}))
+        msg = ws.receive_text()
+        frames.append(msg)
+        if json.loads(msg)["type"] == "step_changed":
+            return
+    pytest.fail(f"the run did not end: {frames[-3:]}")
+
+
+def condition_names_in(frames) -> list:
+    """Every condition name (as a word) in what the subject's socket received."""
+    import re
+    pat = re.compile(r"\b(" + "|".join(CONDITION_NAMES) + r")\b")
+    return sorted({m for f in frames for m in pat.findall(f)})
+
+
+def _practice_and_first_trial(client, tok) -> list:
     for step in ("consent", "instructions"):
         client.post(f"/api/s/{tok}/{step}", json={})
-    frames = []
+    frames, seq = [], [0]
     with client.websocket_connect(f"/ws/s/{tok}") as ws:
-        ws.send_text(json.dumps({"type": "start"}))
-        deadline = time.monotonic() + 20
-        seq = 0
-        while time.monotonic() < deadline:
-            seq += 1
-            ws.send_text(json.dumps({"type": "input", "axes": [0.5, 0.0], "seq": seq}))
-            msg = ws.receive_text()
-            frames.append(msg)
-            if json.loads(msg)["type"] == "step_changed":
-                break
-        else:
-            pytest.fail(f"the run did not end: {frames[-3:]}")
+        _drive_one(ws, frames, seq)          # the familiarisation (condition None)
+        _drive_one(ws, frames, seq)          # the first trial run: a real condition
+    return frames
+
+
+def test_a_familiarisation_and_a_trial_run_over_the_socket(client):
+    """The live run in-process: start over the websocket, hold an input, and the run ends
+    complete with all its samples, the step moves on; through the practice and the first
+    trial run (whose condition is NC, FISC or LISC) no frame names a condition."""
+    row, tok = _subject(client)
+    frames = _practice_and_first_trial(client, tok)
     store = client.app.state.lisc.store
-    run = st.list_runs(store=store, subject_id=row["id"])[0]
-    assert (run.kind, run.status, run.n_samples) == ("familiarisation", "complete", 25)
-    x = st.get_samples(store=store, run_id=run.id)
+    runs = st.list_runs(store=store, subject_id=row["id"])
+    assert [(r.kind, r.status, r.n_samples) for r in runs] == [
+        ("familiarisation", "complete", 25), ("trial", "complete", 25)]
+    assert runs[1].condition in ("NC", "FISC", "LISC")
+    x = st.get_samples(store=store, run_id=runs[0].id)
     assert len(x) == 25 and (x[1:, st.SAMPLE_COLUMNS.index("axis_0")] == 0.5).all()
-    assert client.get(f"/api/s/{tok}/state").json()["step"] == "run"
-    text = "\n".join(frames)
-    assert not any(f'"{c}"' in text for c in CONDITION_NAMES), text[:500]
+    assert sum('"phase":"running"' in f.replace(" ", "") for f in frames) >= 40
+    assert condition_names_in(frames) == [], condition_names_in(frames)
+
+
+def test_the_blinding_check_catches_a_planted_leak(client, monkeypatch):
+    """The check above can fail: with a state message that carries the run's condition
+    (the defect planted here), it finds the name."""
+    from app.live.run import LiveRun
+    honest = LiveRun.public_state
+
+    def leaky(self):
+        return {**honest(self), "mode": self.step.condition}
+    monkeypatch.setattr(LiveRun, "public_state", leaky)
+    _, tok = _subject(client)
+    found = condition_names_in(_practice_and_first_trial(client, tok))
+    assert len(found) == 1 and found[0] in ("NC", "FISC", "LISC"), found
 
 
 def test_a_rejected_message_is_counted_and_the_socket_stays_open(client):

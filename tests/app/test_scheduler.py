@@ -1,14 +1,13 @@
-"""The fixed-rate scheduler: drift, lateness, the miss policy, and real-time vs headless."""
+"""The fixed-rate scheduler: drift, lateness, the miss policy; a live run against a headless
+replay of its inputs."""
 import time
 
 import numpy as np
 import pytest
 
 from app.scheduler import FixedRateScheduler, MonotonicClock, VirtualClock
-from controllers import PAPER_PARAMS, published_controller_set
 from controllers.loop import COLUMNS, ClosedLoop
 from controllers.plant import Plant
-from controllers.references import TrackConfig, make_track
 from controllers.runtime import make_controller
 from study.virtual_subject import SubjectTraits, VirtualSubject
 
@@ -66,6 +65,7 @@ def test_pause_resume_is_not_a_miss():
 
 
 @pytest.mark.slow
+@pytest.mark.e2e   # 30 s of real time: the whole suite runs it, not the fast layer
 def test_real_time_drift_over_30_s():
     """30 s at 25 Hz on the monotonic clock: no drift, lateness recorded (generous bound)."""
     s = FixedRateScheduler(0.04, MonotonicClock())
@@ -81,30 +81,61 @@ def test_real_time_drift_over_30_s():
     assert np.median(late) < 5e-3 and s.skipped == 0
 
 
-def _drive(clock, n, traits, replay=None):
-    cs = published_controller_set()
-    track = make_track(TrackConfig(kind="step", duration=n * 0.04))
-    loop = ClosedLoop(track, make_controller("LISC", cs), Plant.make())
-    vs = VirtualSubject(traits, "LISC", cs, PAPER_PARAMS)
-    s = FixedRateScheduler(0.04, clock)
-    s.start()
-    axes_log = []
-    while not loop.done:
-        info = s.wait()
-        axes = vs.act(loop.x, loop.u_a) if replay is None else replay[info.k]
-        axes_log.append(axes)
-        loop.tick(axes, lateness=info.lateness)
-    return loop.samples, axes_log
+def test_a_live_run_and_a_headless_replay_give_identical_samples(tmp_path):
+    """The server's live run (the real app in-process: websocket, input gate, tick groups,
+    sample writer) driven in real time by a virtual subject reading the state it is sent,
+    against a headless ClosedLoop fed the inputs the server recorded: every column but the
+    tick's lateness is identical. (Before issue 22's review this test drove ClosedLoop on
+    both sides; the live-run code never ran.)"""
+    import json
 
+    from fastapi.testclient import TestClient
 
-def test_real_time_and_headless_give_identical_samples():
-    """5 s live (monotonic clock) vs a headless replay of the recorded inputs."""
-    traits = SubjectTraits(seed=4)
-    live, axes = _drive(MonotonicClock(), 125, traits)
-    headless, _ = _drive(VirtualClock(), 125, traits, replay=axes)
-    keep = [i for i, n in enumerate(COLUMNS) if n != "lateness"]
-    np.testing.assert_array_equal(live[:, keep], headless[:, keep])
-    assert live[:, COLUMNS.index("lateness")].max() > 0  # lateness was really recorded
+    from app.config import Settings
+    from app.main import create_app
+    from study import store as st
+    from study.protocol import course
+    token = "scheduler-token-0123456789"
+    study = tmp_path / "study.toml"
+    study.write_text('name = "rt"\nseed = 4\nfamiliarisation_s = 3.0\nrun_s = 1.0\n')
+    app = create_app(Settings(db=str(tmp_path / "lisc.db"), study=str(study), viewer=False,
+                              token=token, countdown_s=0.0, state_every=1))
+    with TestClient(app) as client:
+        r = client.post("/api/x/studies/1/subjects", json={"code": "RT1"},
+                        headers={"Authorization": f"Bearer {token}"})
+        tok = r.json()["link"].split("/")[-1]
+        for step in ("consent", "instructions"):
+            client.post(f"/api/s/{tok}/{step}", json={})
+        state = app.state.lisc
+        loaded = state.study(1)
+        vs = VirtualSubject(SubjectTraits(seed=4), "NC", loaded.controllers, loaded.params)
+        with client.websocket_connect(f"/ws/s/{tok}") as ws:
+            ws.send_text('{"type": "start"}')
+            seq, u_a = 0, 0.0
+            while True:
+                m = json.loads(ws.receive_text())
+                if m["type"] == "step_changed":
+                    break
+                if m["type"] == "state" and m["phase"] in ("running", "countdown"):
+                    seq += 1
+                    axes = vs.act(np.array(m["x"]), u_a)
+                    ws.send_text(json.dumps({"type": "input", "axes": list(axes), "seq": seq}))
+        state.writer.flush()
+        run = st.list_runs(store=state.store, subject_id=r.json()["id"])[0]
+        live = st.get_samples(store=state.store, run_id=run.id)
+        track = course("familiarisation", None, loaded.config, loaded.params.v)
+        loop = ClosedLoop(track, make_controller("NC", loaded.controllers),
+                          Plant.make(loaded.params))
+    col = {n: i for i, n in enumerate(COLUMNS)}
+    assert run.status == "complete" and len(live) == track.n_ticks == 75
+    moved = live[:, col["axis_0"]] != 0
+    assert moved.sum() > 30                    # the subject really steered
+    for row in live:
+        loop.tick((row[col["axis_0"]], row[col["axis_1"]]), stale=bool(row[col["stale"]]),
+                  paused=bool(row[col["paused"]]), lateness=row[col["lateness"]],
+                  view=int(row[col["view"]]))
+    keep = [i for n, i in col.items() if n != "lateness"]
+    np.testing.assert_array_equal(live[:, keep], loop.samples[:, keep])
 
 
 def test_tick_stats_histogram_and_percentiles():

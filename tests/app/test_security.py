@@ -15,6 +15,7 @@ import websockets
 from study import store as st
 from study.export import safe_cell
 
+from .attacks import run_async
 from .conftest import TOKEN, Server, SubjectSocket, api, http, new_subject, wait_written
 
 
@@ -79,7 +80,7 @@ def _viewer_key(srv, tok):
                 if m["type"] == "viewer":
                     SECRETS.append(m["key"])
                     return m["key"]
-    return asyncio.run(go())
+    return run_async(go())
 
 
 def _viser_hello():
@@ -115,7 +116,7 @@ def test_viewer_relay_refuses_bad_keys_and_foreign_origins(srv):
             return exc.rcvd.code if exc.rcvd else "closed"
     for k, origin in [("", "self"), ("nope", "self"), (key[:-1], "self"),
                       (key, "http://evil.invalid"), (key, None), ("x" * 100, "self")]:
-        assert asyncio.run(try_(k or "x", origin)) in (403, 404, 1008), (k, origin)
+        assert run_async(try_(k or "x", origin)) in (403, 404, 1008), (k, origin)
         count("viewer connections refused (bad key / foreign or missing Origin)")
 
 
@@ -150,7 +151,7 @@ def test_second_viewer_is_refused_and_share_url_is_dropped(srv):
                 except asyncio.TimeoutError:
                     pass
             return second_result, frames
-    second_result, frames = asyncio.run(go())
+    second_result, frames = run_async(go())
     assert second_result in (403, 1008), second_result
     assert frames > 0
     count("second viewer clients refused")
@@ -364,14 +365,43 @@ def test_stored_scripts_do_not_run_in_any_page(srv, browser):
     assert radios and set(radios) == {"Q<b>1</b>"}          # the id as a name, not markup
     assert sp.query_selector("#q-form b, #q-form i, #q-form svg, #q-form script") is None
     assert "<script>alert(2)</script>text" in sp.inner_text("#q-form")
+    # hostile notes, submitted through the page
+    sp.check("#q-form input[type=radio] >> nth=3")
+    sp.fill("#q-notes", PAYLOAD)
+    sp.click("#btn-q")
+    sp.wait_for_selector("#questionnaire.on", state="hidden", timeout=10000)
+    # hostile reasons: the subject's next drive aborted (its attempt is in the report's
+    # data-quality table), a second subject withdrawn (shown on the dashboard)
+    sp.wait_for_selector("#run.on", timeout=10000)
+    deadline = time.time() + 60
+    while not sp.evaluate("typeof live !== 'undefined' && live !== null && "
+                          "live.phase === 'running'"):
+        assert time.time() < deadline, "the next drive did not start"
+        btn = sp.query_selector("#btn-start:not([disabled])")
+        if btn is not None and btn.is_visible():
+            btn.click()
+        sp.wait_for_timeout(200)
+    api(srv.url, f"/api/x/subjects/{s['id']}/abort", {"reason": PAYLOAD})
+    s3 = api(srv.url, f"/api/x/studies/{study}/subjects", {"code": "X3"})
+    api(srv.url, f"/api/x/subjects/{s3['id']}/withdraw", {"reason": PAYLOAD})
+    page.reload()
+    page.wait_for_selector("#subjects tbody tr", timeout=15000)
+    page.select_option("#study", str(study))
+    page.wait_for_timeout(2500)
+    assert PAYLOAD in page.inner_text("#subjects")                 # the reason, as text
+    assert page.query_selector("#subjects img") is None
+    count("hostile reasons and notes sent", 3)
     # the report with the hostile study
     rep = ctx.new_page()
     rep.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
     code, body = http(f"{srv.url}/api/x/studies/{study}/report", token=TOKEN)
-    if code == 200:
-        rep.set_content(body.decode())
-        rep.wait_for_timeout(500)
-        assert rep.query_selector("img[src=x]") is None and rep.query_selector("svg[onload]") is None
+    # a study with no complete subject has a report too (issue 22 §11): it is always checked
+    assert code == 200, body[:200]
+    rep.set_content(body.decode())
+    rep.wait_for_timeout(500)
+    assert rep.query_selector("img[src=x]") is None and rep.query_selector("svg[onload]") is None
+    assert PAYLOAD.replace('"', "'") in rep.inner_text("body")      # the name, as text
+    assert PAYLOAD in rep.inner_text("body")                          # the abort reason
     pwned = [p.evaluate("window.__pwned || 0") for p in (page, sp, rep)]
     ctx.close()
     assert dialogs == [] and pwned == [0, 0, 0], (dialogs, pwned)
@@ -474,9 +504,9 @@ def test_a_viewer_flood_is_cut_off_and_costs_bystanders_nothing(srv):
         tc = ticks(srv)
         time.sleep(10.0)                    # the control window: no attack
         t0 = ticks(srv)
-        cam = asyncio.run(relay_flood(srv, att["key"], 10.0, camera_message()))
+        cam = run_async(relay_flood(srv, att["key"], 10.0, camera_message()))
         t1 = ticks(srv)
-        other = asyncio.run(relay_flood(srv, att["key"], 10.0,
+        other = run_async(relay_flood(srv, att["key"], 10.0,
                                         msgspec.msgpack.encode({"type": "GuiUpdateMessage"})))
         t2 = ticks(srv)
     finally:
@@ -498,6 +528,16 @@ def test_a_viewer_flood_is_cut_off_and_costs_bystanders_nothing(srv):
     assert floods and all(e.subject_id is not None and e.run_id is not None for e in floods)
 
 
+def _dropped(srv, sid):
+    wait_written(srv.url)
+    store = st.open_store(str(srv.db))
+    try:
+        return [e for e in st.list_events(store=store, subject_id=sid)
+                if e.kind == "viewer_message_dropped"]
+    finally:
+        store.close()
+
+
 def test_a_finished_runs_view_and_a_malformed_camera_are_closed_and_dropped(srv):
     """Issue 22 §10: a finished run's relay connection (and viser client) stayed open; a
     malformed ViewerCameraMessage passed the filter and made viser log a traceback; relay
@@ -516,6 +556,11 @@ def test_a_finished_runs_view_and_a_malformed_camera_are_closed_and_dropped(srv)
             bad = msgspec.msgpack.decode(_viser_hello())
             bad["fov"] = float("nan")
             await vw.send(msgspec.msgpack.encode(bad))
+            # both reached the relay (audited) before the run ends
+            deadline = time.monotonic() + 10
+            while len(await asyncio.to_thread(_dropped, srv, sid)) < 2:
+                assert time.monotonic() < deadline, "the malformed messages were not audited"
+                await asyncio.sleep(0.2)
             # the experimenter aborts the run: its view is closed by the server
             await asyncio.to_thread(api, srv.url, f"/api/x/subjects/{sid}/abort",
                                     {"reason": "done"})
@@ -527,15 +572,11 @@ def test_a_finished_runs_view_and_a_malformed_camera_are_closed_and_dropped(srv)
                 return time.monotonic() - t0
             except asyncio.TimeoutError:
                 return None
-    took = asyncio.run(go())
+    took = run_async(go())
     att["close"]()
     assert took is not None and took < 2.0, took
     count("finished run's view closed by the server")
-    wait_written(srv.url)
-    store = st.open_store(str(srv.db))
-    dropped = [e for e in st.list_events(store=store, subject_id=sid)
-               if e.kind == "viewer_message_dropped"]
-    store.close()
+    dropped = _dropped(srv, sid)
     assert len(dropped) == 2 and all(d.detail["malformed"] for d in dropped), dropped
     assert all(d.run_id is not None for d in dropped)
     log = (srv.tmp / "server.log").read_text()

@@ -187,3 +187,16 @@ def test_hard_games_cold_start_never_returns_a_wrong_root():
         solved += 1
         assert is_stabilising_nash(A, B, Q, R, r.P, r.K)
     assert solved >= 80, solved
+
+
+def test_best_response_of_a_player_without_input():
+    """A player whose B_i is 0 (hypothesis found it): the balanced CARE was inaccurate
+    (residual > 1e-6) though the equation is a plain Lyapunov one; the gain is 0."""
+    A = np.array([[0.09375, 0.03125, 0.03125], [0, 0, 0.328125], [0, 0.03125, 0]])
+    B = [np.zeros((3, 1)), np.array([[1.0], [0.25], [0.0]])]
+    Q = [0.1 * np.eye(3), 0.1 * np.eye(3)]
+    R = [[np.eye(1), np.zeros((1, 1))], [np.zeros((1, 1)), np.eye(1)]]
+    r = feedback_nash(A, B, Q, R)
+    K0, P0 = best_response_gain(A, B, Q, R, r.K, 0)
+    np.testing.assert_array_equal(K0, np.zeros((1, 3)))
+    np.testing.assert_allclose(P0, r.P[0], rtol=1e-8, atol=1e-10)

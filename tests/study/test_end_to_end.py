@@ -1,4 +1,5 @@
-"""lisc pilot --db, then analyze / report / export; the report in Chromium is not blank."""
+"""lisc pilot --db, then analyze / report / export, in the fast layer (no server process);
+the report in Chromium is not blank (that one test is e2e)."""
 import csv
 import json
 
@@ -10,8 +11,6 @@ from tests.chromium import launch
 from study import store as st
 from study.analysis import AnalysisError, analyze
 
-
-pytestmark = pytest.mark.e2e   # a real server process or a real browser
 
 
 @pytest.fixture(scope="module")
@@ -118,6 +117,7 @@ def test_export_bundle_redoes_the_analysis(pilot_db, tmp_path):
     assert {"consented", "virtual_subject"} <= set(ev.kind)
 
 
+@pytest.mark.e2e   # a real browser
 def test_report_opens_in_chromium(pilot_db, tmp_path):
     from playwright.sync_api import sync_playwright
     d, db = pilot_db

@@ -138,3 +138,29 @@ def test_writer_notices_a_removed_file_and_saves_everything(tmp_path):
     assert ks == list(range(50))
     assert st.get_run(store=s2, run_id=1).status == "interrupted"
     s2.close()
+
+
+def test_hashing_the_database_for_a_report_keeps_the_servers_locks(tmp_path):
+    """The report hashes the database file. Done by opening the file in the server's own
+    process, it dropped SQLite's POSIX locks there (closing any descriptor of a file drops
+    them all): the next program to open and close the database took itself for the last
+    user and deleted the WAL under the server, so what the server wrote next was lost to
+    everyone else (found by issue 22's security tests)."""
+    from study.report import _db_sha256
+    db = str(tmp_path / "h.db")
+    store = st.open_store(db)
+    try:
+        st.log_event(store=store, kind="before_report")
+        digest = _db_sha256(store)
+        assert len(digest) == 64
+        code = ("import sys\nfrom study import store as st\n"
+                "s = st.open_store(sys.argv[1])\n"
+                "print(','.join(e.kind for e in st.list_events(store=s)))\ns.close()\n")
+        # another program (lisc analyze, a backup) opens and closes the database
+        subprocess.run([sys.executable, "-c", code, db], check=True, capture_output=True)
+        st.log_event(store=store, kind="after_report")
+        r = subprocess.run([sys.executable, "-c", code, db], check=True, capture_output=True,
+                           text=True)
+        assert r.stdout.strip().split(",")[-2:] == ["before_report", "after_report"], r.stdout
+    finally:
+        store.close()
