@@ -155,7 +155,7 @@ async def subject_viewer_socket(websocket: WebSocket, token: str, state: StateDe
 
 
 #: a flooded view's key is refused for this long (doubling with each further flood)
-FLOOD_COOLDOWN_S = 5.0
+FLOOD_COOLDOWN_S = 10.0
 #: the closest two camera messages reach viser (its client throttles them to 20 ms)
 CAMERA_SPACING_S = 0.015
 
