@@ -204,10 +204,15 @@ def guarded_protocol(*, header_timeout: float = 10.0, max_header: int = 64 * 102
             self.busy = True
             super().on_headers_complete()
 
+        def on_message_complete(self):
+            # the request is read to its end: what follows is the next one's headers (not
+            # when the response is done: a refused body may still be arriving then)
+            super().on_message_complete()
+            self._in_headers, self._hdr_bytes, self._tail = True, 0, b""
+
         def on_response_complete(self):
             super().on_response_complete()
             self.busy = False
-            self._in_headers, self._hdr_bytes, self._tail = True, 0, b""
 
         def handle_websocket_upgrade(self):
             self._disarm()

@@ -7,6 +7,7 @@ import urllib.request
 import pytest
 
 from .conftest import TOKEN, Server
+from .test_web import wait_js   # wait_for_function evaluates a string: the pages' CSP refuses
 
 pytestmark = pytest.mark.e2e   # a real server process and Chromium
 
@@ -47,11 +48,11 @@ def test_a_wrong_token_in_the_login_link_says_so(srv, browser):
     page = browser.new_page()
     try:
         page.goto(srv.url + "/login?token=wrong")
-        page.wait_for_function("document.getElementById('err').textContent.length > 0")
+        wait_js(page, "document.getElementById('err').textContent.length > 0")
         assert "not this server's" in page.text_content("#err")
         page.fill("#token", "still-wrong")
         page.click("button[type=submit]")
-        page.wait_for_function("document.getElementById('err').textContent === 'Wrong token.'")
+        wait_js(page, "document.getElementById('err').textContent === 'Wrong token.'")
     finally:
         page.close()
 
@@ -61,8 +62,8 @@ def test_a_subject_id_with_a_space_says_which_characters(srv, browser):
     try:
         page.goto(f"{srv.url}/login?token={TOKEN}")
         page.wait_for_url("**/dashboard")
-        page.wait_for_function("!document.querySelector('#add button[type=submit]').disabled",
-                               timeout=15000)
+        wait_js(page, "!document.querySelector('#add button[type=submit]').disabled",
+                timeout=15000)
         page.fill("#code", "P 03")
         page.click("#add button[type=submit]")
         msg = page.eval_on_selector("#code", "e => e.validationMessage")

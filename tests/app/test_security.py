@@ -340,70 +340,78 @@ def test_stored_scripts_do_not_run_in_any_page(srv, browser):
         api(srv.url, f"/api/s/{tok}/{step}", {}, token="")
     dialogs = []
     ctx = browser.new_context()
-    page = ctx.new_page()
-    page.goto(f"{srv.url}/login?token={TOKEN}")
-    page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
-    page.goto(srv.url + "/dashboard")
-    page.wait_for_selector("#subjects tbody tr", timeout=15000)
-    page.select_option("#study", str(study))
-    page.wait_for_timeout(2500)
-    names = page.eval_on_selector_all("#study option", "els => els.map(e => e.textContent)")
-    assert any(PAYLOAD.replace('"', "'") in n for n in names)     # shown as text
-    assert page.query_selector("img[src=x]") is None
-    # the subject's own page, driven to the hostile questionnaire (practice + two drives)
-    sp = ctx.new_page()
-    sp.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
-    sp.goto(f"{srv.url}/s/{tok}")
-    deadline = time.time() + 120
-    while not sp.query_selector("#questionnaire.on"):
-        assert time.time() < deadline, "never reached the questionnaire"
-        btn = sp.query_selector("#btn-start:not([disabled])")
-        if btn is not None and btn.is_visible():
-            btn.click()
-        sp.wait_for_timeout(300)
-    radios = sp.eval_on_selector_all("#q-form input[type=radio]", "els => els.map(e => e.name)")
-    assert radios and set(radios) == {"Q<b>1</b>"}          # the id as a name, not markup
-    assert sp.query_selector("#q-form b, #q-form i, #q-form svg, #q-form script") is None
-    assert "<script>alert(2)</script>text" in sp.inner_text("#q-form")
-    # hostile notes, submitted through the page
-    sp.check("#q-form input[type=radio] >> nth=3")
-    sp.fill("#q-notes", PAYLOAD)
-    sp.click("#btn-q")
-    sp.wait_for_selector("#questionnaire.on", state="hidden", timeout=10000)
-    # hostile reasons: the subject's next drive aborted (its attempt is in the report's
-    # data-quality table), a second subject withdrawn (shown on the dashboard)
-    sp.wait_for_selector("#run.on", timeout=10000)
-    deadline = time.time() + 60
-    while not sp.evaluate("typeof live !== 'undefined' && live !== null && "
-                          "live.phase === 'running'"):
-        assert time.time() < deadline, "the next drive did not start"
-        btn = sp.query_selector("#btn-start:not([disabled])")
-        if btn is not None and btn.is_visible():
-            btn.click()
-        sp.wait_for_timeout(200)
-    api(srv.url, f"/api/x/subjects/{s['id']}/abort", {"reason": PAYLOAD})
-    s3 = api(srv.url, f"/api/x/studies/{study}/subjects", {"code": "X3"})
-    api(srv.url, f"/api/x/subjects/{s3['id']}/withdraw", {"reason": PAYLOAD})
-    page.reload()
-    page.wait_for_selector("#subjects tbody tr", timeout=15000)
-    page.select_option("#study", str(study))
-    page.wait_for_timeout(2500)
-    assert PAYLOAD in page.inner_text("#subjects")                 # the reason, as text
-    assert page.query_selector("#subjects img") is None
-    count("hostile reasons and notes sent", 3)
-    # the report with the hostile study
-    rep = ctx.new_page()
-    rep.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
-    code, body = http(f"{srv.url}/api/x/studies/{study}/report", token=TOKEN)
-    # a study with no complete subject has a report too (issue 22 §11): it is always checked
-    assert code == 200, body[:200]
-    rep.set_content(body.decode())
-    rep.wait_for_timeout(500)
-    assert rep.query_selector("img[src=x]") is None and rep.query_selector("svg[onload]") is None
-    assert PAYLOAD.replace('"', "'") in rep.inner_text("body")      # the name, as text
-    assert PAYLOAD in rep.inner_text("body")                          # the abort reason
-    pwned = [p.evaluate("window.__pwned || 0") for p in (page, sp, rep)]
-    ctx.close()
+    try:
+        page = ctx.new_page()
+        page.goto(f"{srv.url}/login?token={TOKEN}")
+        page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+        page.goto(srv.url + "/dashboard")
+        page.wait_for_selector("#subjects tbody tr", timeout=15000)
+        page.select_option("#study", str(study))
+        page.wait_for_timeout(2500)
+        names = page.eval_on_selector_all("#study option", "els => els.map(e => e.textContent)")
+        assert any(PAYLOAD.replace('"', "'") in n for n in names)     # shown as text
+        assert page.query_selector("img[src=x]") is None
+        # the subject's own page, driven to the hostile questionnaire (practice + two drives)
+        sp = ctx.new_page()
+        sp.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+        sp.goto(f"{srv.url}/s/{tok}")
+        deadline = time.time() + 120
+        while not sp.query_selector("#questionnaire.on"):
+            assert time.time() < deadline, "never reached the questionnaire"
+            btn = sp.query_selector("#btn-start:not([disabled])")
+            if btn is not None and btn.is_visible():
+                btn.click()
+            sp.wait_for_timeout(300)
+        radios = sp.eval_on_selector_all("#q-form input[type=radio]", "els => els.map(e => e.name)")
+        assert radios and set(radios) == {"Q<b>1</b>"}          # the id as a name, not markup
+        assert sp.query_selector("#q-form b, #q-form i, #q-form svg, #q-form script") is None
+        assert "<script>alert(2)</script>text" in sp.inner_text("#q-form")
+        # hostile notes, submitted through the page
+        sp.check("#q-form input[type=radio] >> nth=3")
+        sp.fill("#q-notes", PAYLOAD)
+        sp.click("#btn-q")
+        sp.wait_for_selector("#questionnaire.on", state="hidden", timeout=10000)
+        # hostile reasons: the subject's next drive aborted (its attempt is in the report's
+        # data-quality table), a second subject withdrawn (shown on the dashboard). A drive is
+        # 2 s: one that ended before the abort arrived (409) is followed by the next.
+        sp.wait_for_selector("#run.on", timeout=10000)
+        deadline = time.time() + 90
+        aborted = False
+        while not aborted:
+            assert time.time() < deadline, "no drive could be aborted"
+            if sp.evaluate("typeof live !== 'undefined' && live !== null && "
+                           "live.phase === 'running'"):
+                code, _ = http(f"{srv.url}/api/x/subjects/{s['id']}/abort", method="POST",
+                               data=json.dumps({"reason": PAYLOAD}).encode(), token=TOKEN)
+                aborted = code == 200
+                continue
+            btn = sp.query_selector("#btn-start:not([disabled])")
+            if btn is not None and btn.is_visible():
+                btn.click()
+            sp.wait_for_timeout(100)
+        s3 = api(srv.url, f"/api/x/studies/{study}/subjects", {"code": "X3"})
+        api(srv.url, f"/api/x/subjects/{s3['id']}/withdraw", {"reason": PAYLOAD})
+        page.reload()
+        page.wait_for_selector("#subjects tbody tr", timeout=15000)
+        page.select_option("#study", str(study))
+        page.wait_for_timeout(2500)
+        assert PAYLOAD in page.inner_text("#subjects")                 # the reason, as text
+        assert page.query_selector("#subjects img") is None
+        count("hostile reasons and notes sent", 3)
+        # the report with the hostile study
+        rep = ctx.new_page()
+        rep.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+        code, body = http(f"{srv.url}/api/x/studies/{study}/report", token=TOKEN)
+        # a study with no complete subject has a report too (issue 22 §11): it is always checked
+        assert code == 200, body[:200]
+        rep.set_content(body.decode())
+        rep.wait_for_timeout(500)
+        assert rep.query_selector("img[src=x]") is None and rep.query_selector("svg[onload]") is None
+        assert PAYLOAD.replace('"', "'") in rep.inner_text("body")      # the name, as text
+        assert PAYLOAD in rep.inner_text("body")                          # the abort reason
+        pwned = [p.evaluate("window.__pwned || 0") for p in (page, sp, rep)]
+    finally:
+        ctx.close()   # a failure must not leave its pages driving beside the next tests
     assert dialogs == [] and pwned == [0, 0, 0], (dialogs, pwned)
     count("stored-script payloads rendered inert", 6)
 
@@ -519,8 +527,11 @@ def test_a_viewer_flood_is_cut_off_and_costs_bystanders_nothing(srv):
     COUNTS["viewer flood: bystanders' missed ticks (20 s)"] = missed
     assert cam["closed_1008"] >= 1 and other["closed_1008"] >= 1
     assert cam["refused"] >= 1               # the key waits out its cool-down
-    # ≤ 2 per bystander and 10 s of attack (their runs also had the 10 s control window)
-    assert all(m <= 4 for m in missed), missed
+    # ≤ 2 per bystander and 10 s of attack, over what the same 10 s cost without one (the
+    # suite's other processes share the cores); the runs' own totals are in the counts
+    control = missed_between(tc, t0)
+    assert missed_between(t0, t1) - control <= 2 * 2, (control, missed_between(t0, t1))
+    assert missed_between(t1, t2) - control <= 2 * 2, (control, missed_between(t1, t2))
     wait_written(srv.url)
     store = st.open_store(str(srv.db))
     floods = [e for e in st.list_events(store=store) if e.kind == "viewer_flood"]
