@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import sqlite3
 import threading
 from pathlib import Path
@@ -27,8 +28,10 @@ from .pages import STATIC
 from .replay import Replays
 from .security import SecurityHeaders
 from .routes import experimenter, subject, viewer
-from .live import SessionManager
+from .live import NoActiveRun, SessionManager
 from .state import AppState
+
+log = logging.getLogger("lisc.app")
 
 __all__ = ["create_app"]
 
@@ -61,8 +64,8 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
             state.replays = Replays(store, hub, state.study)
         app.state.lisc = state
         if recovered:
-            print(f"lisc: {len(recovered)} run(s) cut off by the last stop marked "
-                  "interrupted (kept with their samples; the subjects repeat them)", flush=True)
+            log.warning("%d run(s) cut off by the last stop marked interrupted (kept with "
+                        "their samples; the subjects repeat them)", len(recovered))
         on_ready()
         sessions.gc.reset()
         try:
@@ -119,10 +122,14 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
     async def _protocol_error(request: Request, exc: ProtocolError):
         return JSONResponse({"detail": str(exc)}, status_code=409)
 
+    @app.exception_handler(NoActiveRun)
+    async def _no_active_run(request: Request, exc: NoActiveRun):
+        return JSONResponse({"detail": "no active run"}, status_code=409)
+
     @app.get("/api/x/health")
     def health(_: ExperimenterDep, writer: WriterDep, sessions: SessionsDep):
         w = writer.status()
-        return {"ok": w["error"] is None, "writer": w, "active_runs": len(sessions.runs),
+        return {"ok": w["error"] is None, "writer": w, "active_runs": len(sessions.snapshots),
                 "ticks": sessions.stats.ticks, "missed": sessions.stats.missed,
                 "skipped": sessions.stats.skipped,
                 "rejected_messages": sessions.rejected_messages}

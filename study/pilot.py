@@ -19,6 +19,7 @@ from controllers.runtime import CONDITIONS, make_controller
 from .allocation import allocate
 from .config import StudyConfig
 from .protocol import course
+from .runs import RunQuality, RunStatus, StepKind, end_run, judge_end
 from .store import list_subjects, log_event
 from .virtual_subject import SubjectTraits, VirtualSubject, draw_cohort, draw_lq_cohort
 
@@ -195,7 +196,6 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
     sample writer, exactly as for a person; ``faults`` make some runs fail as real ones do.
     Returns ``{"subjects": [...], "elapsed_s", "faults": counts}``.
     """
-    from . import store as st
     from .service import enrol
     from .writer import SampleWriter
     if n_subjects < 1:
@@ -206,8 +206,8 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
     cfg, cs, params, proto = study.config, study.controllers, study.params, study.protocol
     rng = np.random.default_rng(seed)
     cohort = draw_cohort(n_subjects, rng)
-    tracks = {k: course("run", k, cfg, params.v) for k in cfg.trajectories}
-    fam = course("familiarisation", None, cfg, params.v)
+    tracks = {k: course(StepKind.RUN, k, cfg, params.v) for k in cfg.trajectories}
+    fam = course(StepKind.FAMILIARISATION, None, cfg, params.v)
     existing = len(list_subjects(store=store, study_id=study.id))
     total = n_subjects * (1 + len(cfg.conditions) * len(cfg.trajectories))
     done, codes = 0, []
@@ -228,11 +228,11 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
         rmse = {}
         while True:
             step = proto.current(sid)
-            if step.kind in ("familiarisation", "run"):
+            if step.drives:
                 run, step = proto.start_run(sid)
-                cond = step.condition or "NC"
-                track = fam if step.kind == "familiarisation" else tracks[step.trajectory]
-                trial = step.kind == "run"
+                cond = step.controller
+                trial = step.kind == StepKind.RUN
+                track = tracks[step.trajectory] if trial else fam
                 n = track.n_ticks
                 stale = None
                 if trial and rng.random() < faults.stale:
@@ -245,11 +245,12 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
                     cut = int(rng.integers(n // 10, n - 1))
                     writer.submit(run.id, loop.samples[:cut])
                     writer.flush()
-                    st.finish_run(store=store, run_id=run.id, status="interrupted",
-                                  n_samples=cut, reason="(pilot) simulated crash",
-                                  quality={"stale_samples": int(loop.samples[:cut, STALE].sum()),
-                                           "paused_s": 0.0, "missed_ticks": 0,
-                                           "dropped_inputs": 0})
+                    end_run(proto, judge_end(
+                        run.id, RunStatus.INTERRUPTED, step_kind=step.kind,
+                        samples_done=False, n_samples=cut, rmse=math.nan,
+                        quality=RunQuality(stale_samples=int(loop.samples[:cut, STALE].sum())),
+                        max_stale_fraction=cfg.max_stale_fraction,
+                        reason="(pilot) simulated crash"))
                     counts["interrupted"] += 1
                     continue                      # the subject repeats the run
                 paused_s = 0.0
@@ -262,31 +263,32 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
                                   detail={"reason": reason, "k": kp, "pilot": True})
                     counts["paused"] += 1
                 writer.submit(run.id, loop.samples)
-                n_stale = int(loop.samples[:, STALE].sum())
-                quality = {"stale_samples": n_stale, "paused_s": round(paused_s, 3),
-                           "missed_ticks": 0, "dropped_inputs": 0}
-                if trial and n_stale > cfg.max_stale_fraction * n:
-                    writer.flush()
-                    st.finish_run(store=store, run_id=run.id, status="invalid",
-                                  rmse=loop.rmse(), n_samples=n, quality=quality,
-                                  reason=f"stale input in {n_stale} of {n} samples (pilot)")
+                outcome = judge_end(
+                    run.id, RunStatus.COMPLETE, step_kind=step.kind, samples_done=True,
+                    n_samples=n, rmse=loop.rmse(),
+                    quality=RunQuality(stale_samples=int(loop.samples[:, STALE].sum()),
+                                       paused_s=round(paused_s, 3)),
+                    max_stale_fraction=cfg.max_stale_fraction)
+                if outcome.status != RunStatus.COMPLETE:
+                    writer.flush()                # its samples are in before its end
+                end_run(proto, outcome)
+                if outcome.status == RunStatus.INVALID:
                     counts["invalid"] += 1
-                    continue                      # repeated, as the server does
+                    continue                      # repeated, as for a person
                 if stale is not None:
                     counts["stale_complete"] += 1
-                proto.complete_run(run.id, rmse=loop.rmse(), n_samples=n, quality=quality)
-                if step.kind == "run":
+                if trial:
                     rmse.setdefault(cond, []).append(loop.rmse())
                     effort.setdefault(cond, []).append(run_effort(loop.samples))
                 done += 1
                 if progress:
                     progress(done, total)
-            elif step.kind == "questionnaire":
+            elif step.kind == StepKind.QUESTIONNAIRE:
                 ans = QUESTIONNAIRE.answers(
                     cfg.items, rmse=float(np.mean(rmse[step.condition])),
                     effort=float(np.mean(effort[step.condition])), leniency=leniency, rng=rng)
                 proto.submit_questionnaire(sid, ans, notes="(virtual subject)")
-            elif step.kind == "final":
+            elif step.kind == StepKind.FINAL:
                 proto.submit_final(sid, "(virtual subject)")
             else:
                 break

@@ -15,6 +15,7 @@ import math
 
 from . import store as st
 from .config import StudyConfig
+from .runs import RunStatus, StepKind, controller_of, label_of, run_kind
 
 __all__ = ["Step", "steps", "n_runs", "plan_for_subject", "course", "Protocol", "ProtocolError"]
 
@@ -25,10 +26,24 @@ class ProtocolError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class Step:
-    kind: str                     # consent, instructions, familiarisation, run, questionnaire, final, done
+    kind: StepKind
     condition: str | None = None
     trajectory: str | None = None
     index: int = 0                # the run's number among the trial runs (1..6), 0 otherwise
+
+    @property
+    def drives(self) -> bool:
+        """True if this step drives a run (the familiarisation or a trial run)."""
+        return self.kind.drives
+
+    @property
+    def controller(self) -> str:
+        """The controller this step's run drives (NC for the familiarisation)."""
+        return controller_of(self.condition)
+
+    def label(self, labels: dict) -> str | None:
+        """The neutral label the subject sees for this step's run (``labels``: theirs)."""
+        return label_of(self.condition, labels)
 
 
 def plan_for_subject(config: StudyConfig, idx: int, slot: int | None = None):
@@ -42,7 +57,7 @@ def course(kind: str, trajectory: str | None, config: StudyConfig, v: float):
     """The track a run drives: a trial run's course of its type, or the familiarisation's own
     course (another seed: practice must not rehearse the trial step course)."""
     from controllers.references import FAMILIARISATION_SEED, TrackConfig, make_track
-    if kind == "familiarisation":
+    if kind in (StepKind.FAMILIARISATION, "familiarisation"):
         return make_track(TrackConfig(kind="step", duration=config.familiarisation_s, v=v,
                                       seed=FAMILIARISATION_SEED))
     return make_track(TrackConfig(kind=trajectory, duration=config.run_s, v=v))
@@ -54,14 +69,15 @@ def steps(subject: st.SubjectRow) -> list[Step]:
     final questions, done. ``subject.step`` indexes this list."""
     order = subject.order
     trajs = subject.trajectories
-    out = [Step("consent"), Step("instructions"), Step("familiarisation", trajectory="step")]
+    out = [Step(StepKind.CONSENT), Step(StepKind.INSTRUCTIONS),
+           Step(StepKind.FAMILIARISATION, trajectory="step")]
     n = 0
     for c in order:
         for t in trajs[c]:
             n += 1
-            out.append(Step("run", c, t, n))
-        out.append(Step("questionnaire", c))
-    out += [Step("final"), Step("done")]
+            out.append(Step(StepKind.RUN, c, t, n))
+        out.append(Step(StepKind.QUESTIONNAIRE, c))
+    out += [Step(StepKind.FINAL), Step(StepKind.DONE)]
     return out
 
 
@@ -112,10 +128,10 @@ class Protocol:
         s = self.subject(subject_id)
         self._active(s)
         cur = steps(s)[s.step]
-        if cur.kind not in ("run", "familiarisation"):
+        if not cur.drives:
             raise ProtocolError(f"no run to start: the subject is at '{cur.kind}'")
         run = st.create_run(store=self.store, subject_id=subject_id, step=s.step,
-                            kind="trial" if cur.kind == "run" else "familiarisation",
+                            kind=str(run_kind(cur.kind)),
                             condition=cur.condition, trajectory=cur.trajectory or "step")
         return run, cur
 
@@ -135,8 +151,8 @@ class Protocol:
         """Repeat the current run, or the one just completed (if nothing came after it).
 
         The current run if it has an attempt (a running one is marked 'restarted', with the
-        sample count and quality figures of ``ended``: an object with ``run_id``,
-        ``n_samples`` and ``quality``, from the live run that was stopped); else the run just
+        sample count and quality figures of ``ended``, the
+        :class:`~study.runs.RunOutcome` of the live run that was stopped); else the run just
         completed, if the step right before is a run: it keeps its data, is marked
         'restarted' and the subject goes back to it. Either way a new attempt follows.
         """
@@ -147,22 +163,22 @@ class Protocol:
         cur = sp[s.step]
         runs = st.list_runs(store=self.store, subject_id=subject_id)
         started_here = any(r.step == s.step for r in runs)
-        prev_is_run = s.step > 0 and sp[s.step - 1].kind in ("run", "familiarisation")
-        if cur.kind in ("run", "familiarisation") and (started_here or not prev_is_run):
+        prev_is_run = s.step > 0 and sp[s.step - 1].drives
+        if cur.drives and (started_here or not prev_is_run):
             for r in runs:
-                if r.step == s.step and r.status == "running":
+                if r.step == s.step and r.status == RunStatus.RUNNING:
                     mine = ended is not None and ended.run_id == r.id
-                    st.finish_run(store=self.store, run_id=r.id, status="restarted",
+                    st.finish_run(store=self.store, run_id=r.id, status=RunStatus.RESTARTED,
                                   reason=reason, n_samples=ended.n_samples if mine else None,
-                                  quality=ended.quality if mine else None)
+                                  quality=ended.quality.as_dict() if mine else None)
             st.log_event(store=self.store, kind="run_restart", study_id=s.study_id,
                          subject_id=subject_id, detail={"step": s.step, "reason": reason})
             return cur
         prev = s.step - 1
-        if prev >= 0 and sp[prev].kind in ("run", "familiarisation"):
-            done = [r for r in runs if r.step == prev and r.status == "complete"]
+        if prev >= 0 and sp[prev].drives:
+            done = [r for r in runs if r.step == prev and r.status == RunStatus.COMPLETE]
             for r in done:
-                st.finish_run(store=self.store, run_id=r.id, status="restarted",
+                st.finish_run(store=self.store, run_id=r.id, status=RunStatus.RESTARTED,
                               reason=reason)
             st.set_subject_step(store=self.store, subject_id=subject_id, expected=s.step,
                                 step=prev, event="run_restart",
@@ -199,9 +215,9 @@ class Protocol:
         self._active(s)
         sp = steps(s)
         cur = sp[s.step]
-        if cur.kind != "questionnaire":
+        if cur.kind != StepKind.QUESTIONNAIRE:
             prev = sp[s.step - 1] if s.step > 0 else None
-            if prev is not None and prev.kind == "questionnaire":
+            if prev is not None and prev.kind == StepKind.QUESTIONNAIRE:
                 rows = [q for q in st.list_questionnaires(store=self.store, study_id=s.study_id)
                         if q.subject_id == subject_id and q.condition == prev.condition]
                 if rows:

@@ -7,6 +7,7 @@ import datetime
 import numpy as np
 
 from . import store as st
+from .runs import RunKind, RunStatus, controller_of, label_of
 
 __all__ = ["runs_frame", "counted_runs", "iso_utc", "RUN_COLUMNS", "PRACTICE", "run_condition"]
 
@@ -17,8 +18,8 @@ PRACTICE = "practice"
 def run_condition(run) -> tuple:
     """``(condition, controller)`` of a run row as the tables write them: a familiarisation
     is ``(practice, NC)``, a trial run ``(its condition, its condition)``."""
-    ctrl = run.condition or "NC"
-    return (PRACTICE if run.kind == "familiarisation" else ctrl), ctrl
+    ctrl = controller_of(run.condition)
+    return (PRACTICE if run.kind == RunKind.FAMILIARISATION else ctrl), ctrl
 
 RUN_COLUMNS = ("run_id", "subject", "kind", "condition", "controller", "label", "period",
                "position",
@@ -39,7 +40,7 @@ def counted_runs(runs) -> set:
     subject, condition and trajectory (the highest ``attempt`` of each group)."""
     import pandas as pd
     done = pd.DataFrame([(r.id, r.subject_id, r.condition, r.trajectory, r.attempt)
-                         for r in runs if r.kind == "trial" and r.status == "complete"],
+                         for r in runs if r.kind == RunKind.TRIAL and r.status == RunStatus.COMPLETE],
                         columns=["id", "subject_id", "condition", "trajectory", "attempt"])
     if done.empty:
         return set()
@@ -63,13 +64,13 @@ def runs_frame(*, store: st.Store, study_id: int):
         order = s.order
         labels = s.labels
         trajs = s.trajectories
-        fam = r.kind == "familiarisation"
-        cond = r.condition or "NC"
+        fam = r.kind == RunKind.FAMILIARISATION
+        condition, cond = run_condition(r)
         n = r.n_samples or 0
         rows.append({
             "run_id": r.id, "subject": r.subject_code, "kind": r.kind,
-            "condition": PRACTICE if fam else cond, "controller": cond,
-            "label": "Practice" if fam else labels.get(cond),
+            "condition": condition, "controller": cond,
+            "label": label_of(r.condition, labels),
             "period": 0 if fam else order.index(cond) + 1,
             "position": 1 if fam else trajs.get(cond, []).index(r.trajectory) + 1,
             "trajectory": r.trajectory, "step": r.step, "attempt": r.attempt,

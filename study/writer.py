@@ -22,9 +22,9 @@ called once (the server pauses every run and starts no new ones).
 """
 from __future__ import annotations
 
+import logging
 import queue
 import sqlite3
-import sys
 import threading
 import time
 from pathlib import Path
@@ -33,6 +33,8 @@ import numpy as np
 
 from . import store as _store
 from .store import connect, file_identity, insert_samples, migrate
+
+log = logging.getLogger("lisc.writer")
 
 __all__ = ["SampleWriter"]
 
@@ -220,7 +222,7 @@ class SampleWriter:
                     conn.execute("VACUUM INTO ?", (str(target),))
                     saved = True
                 except sqlite3.Error as exc:
-                    print(f"lisc: VACUUM INTO {target} failed: {exc}", file=sys.stderr)
+                    log.error("VACUUM INTO %s failed: %s", target, exc)
                     target.unlink(missing_ok=True)
                 try:
                     conn.close()
@@ -238,12 +240,12 @@ class SampleWriter:
                       + ("" if saved else " (the old file could not be read: only what was "
                                           "not yet written is in it)"))
         self.error = self.fatal
-        print(f"lisc: DATABASE ERROR: {self.fatal}", file=sys.stderr, flush=True)
+        log.critical("DATABASE ERROR: %s", self.fatal)
         if self.on_fatal is not None:
             try:
                 self.on_fatal(self.fatal)
             except Exception as exc:  # the callback must not stop the writer
-                print(f"lisc: on_fatal failed: {exc!r}", file=sys.stderr)
+                log.error("on_fatal failed: %r", exc)
         return new
 
     def _save_unsaved(self) -> None:
@@ -255,11 +257,10 @@ class SampleWriter:
             conn = self._fresh(target)
             if self._commit(conn):
                 self.unsaved_path = str(target)
-                print(f"lisc: the database did not take the last rows; saved to {target}",
-                      file=sys.stderr, flush=True)
+                log.error("the database did not take the last rows; saved to %s", target)
             conn.close()
         except sqlite3.Error as exc:
-            print(f"lisc: could not save the last rows to {target}: {exc}", file=sys.stderr)
+            log.error("could not save the last rows to %s: %s", target, exc)
 
     def _run(self) -> None:
         # The writer sleeps until the next commit is due or a flush/stop is asked for; it

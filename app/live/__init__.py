@@ -14,9 +14,9 @@ the loop: viser's (through :class:`app.scene.ViewerHub`) and the sample writer's
 :meth:`SessionManager.call_soon`).
 """
 from .channel import SubjectChannel
-from .manager import SessionManager
+from .manager import NoActiveRun, SessionManager
 from .run import VIEW_CODES, LiveRun, RunContext
 from .ticks import TickGroups
 
-__all__ = ["SessionManager", "LiveRun", "RunContext", "SubjectChannel", "TickGroups",
+__all__ = ["SessionManager", "NoActiveRun", "LiveRun", "RunContext", "SubjectChannel", "TickGroups",
            "VIEW_CODES"]

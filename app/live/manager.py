@@ -11,28 +11,22 @@ stale samples, time paused, missed ticks and dropped (out-of-order) input messag
 from __future__ import annotations
 
 import asyncio
-import dataclasses
+import logging
 import sqlite3
 import threading
 
-from study import store as st
 from study.rows import RunRow, SubjectRow
+from study.runs import Phase, RunOutcome, RunStatus, end_run, judge_end
 
 from ..scheduler import GcWatch, TickStats
 from .channel import SubjectChannel
-from .run import LiveRun, RunContext
+from .run import LiveRun, LiveSnapshot, RunContext
 from .ticks import TickGroups
 
-__all__ = ["SessionManager", "RunEnd", "RUN_NOTICES", "REPEAT_NOTICE"]
+__all__ = ["SessionManager", "NoActiveRun", "RUN_NOTICES", "REPEAT_NOTICE"]
 
+log = logging.getLogger("lisc.live")
 
-@dataclasses.dataclass(frozen=True)
-class RunEnd:
-    """What a stopped run had: its samples and quality figures (for the record of its end)."""
-
-    run_id: int
-    n_samples: int
-    quality: dict
 
 #: What the subject's page says when a drive ends early (neutral: no condition, no blame).
 RUN_NOTICES = {
@@ -43,6 +37,10 @@ RUN_NOTICES = {
 }
 #: ... and when the experimenter asks for a drive that had ended to be driven again.
 REPEAT_NOTICE = "The experimenter asked to repeat the last drive."
+
+
+class NoActiveRun(LookupError):
+    """The subject has no live run (the web app answers 409)."""
 
 
 class SessionManager:
@@ -63,11 +61,31 @@ class SessionManager:
         self.context = RunContext(writer=writer, ticker=self.ticker, push=self.push,
                                   stats=self.stats, viewer=viewer, finish=self.finish,
                                   countdown_s=settings.countdown_s,
-                                  state_every=settings.state_every)
+                                  state_every=settings.state_every,
+                                  snapshot=self._snapshot)
+        # What routes running in worker threads may read (the loop replaces, never edits,
+        # them): a frozen snapshot of each live run, and who has a socket open.
+        self.snapshots: dict[int, LiveSnapshot] = {}
+        self.connected: frozenset[int] = frozenset()
         self.db_lost: str | None = None   # set when the database file is lost
         # subject -> their newest run, kept after it ends for the dashboard plot. Its samples
         # are the loop's own preallocated array: no per-tick copies, nothing for the GC.
         self.last: dict[int, LiveRun] = {}
+
+    def _snapshot(self, subject_id: int, snap: LiveSnapshot) -> None:
+        lr = self.runs.get(subject_id)
+        if lr is not None and lr.run.id == snap.run_id and not lr.ended:
+            self.snapshots[subject_id] = snap
+
+    def _channels_changed(self) -> None:
+        self.connected = frozenset(self.channels)
+
+    def live_run(self, subject_id: int) -> LiveRun:
+        """The subject's live run (on the loop only); :class:`NoActiveRun` if none."""
+        lr = self.runs.get(subject_id)
+        if lr is None:
+            raise NoActiveRun(subject_id)
+        return lr
 
     def bind(self, loop) -> None:
         self.loop = loop
@@ -106,6 +124,7 @@ class SessionManager:
                               detail={"view": lr.view, "k": 0, "kept": True})
         self.runs[subject.id] = lr
         self.last[subject.id] = lr
+        self.snapshots[subject.id] = lr.snapshot()
         if subject.id not in self.channels:
             lr.set_pause("socket")
         if self.db_lost:
@@ -123,8 +142,7 @@ class SessionManager:
 
     def run_failed(self, lr: LiveRun | None, exc: BaseException) -> None:
         """A run that raised: report it, log it, and end the run as interrupted."""
-        import traceback
-        traceback.print_exception(exc)
+        log.error("live run failed", exc_info=exc)
         if lr is None or lr.ended:
             return
         self.writer.event("run_crashed", subject_id=lr.subject_id, run_id=lr.run.id,
@@ -163,29 +181,26 @@ class SessionManager:
         return await asyncio.wait_for(fut, max(0.0, timeout))
 
     async def finish(self, lr: LiveRun, status: str, reason: str | None = None, *,
-                     deadline: float | None = None) -> None:
-        """End a run: flush its samples, then record its end (both off the loop).
+                     deadline: float | None = None) -> RunOutcome | None:
+        """End a run: flush its samples, then record its end (both off the loop); its
+        :class:`RunOutcome` (None if it had ended already).
 
-        A run with all its samples is ``complete`` whatever asked to end it, or ``invalid``
-        (a trial run with too much stale input). With a ``deadline`` (the shutdown's, on the
-        loop's clock) each step waits only until then; a run whose end could not be recorded
-        in time stays 'running' with its samples, and the next start marks it interrupted.
+        The status is :func:`study.runs.judge_end`'s (a run with all its samples is
+        complete whatever asked to end it, a trial run with too much stale input invalid)
+        and :func:`study.runs.end_run` records it. With a ``deadline`` (the shutdown's, on
+        the loop's clock) each step waits only until then; a run whose end could not be
+        recorded in time stays 'running' with its samples, and the next start marks it
+        interrupted.
         """
         if lr.ended:
-            return
-        if lr.loop.done and status in ("interrupted", "aborted", "restarted"):
-            status, reason = "complete", None
-        quality = lr.quality()
-        n = lr.loop.k
-        if status == "complete" and lr.step.kind == "run" and n and \
-                quality["stale_samples"] > lr.max_stale_fraction * n:
-            status = "invalid"
-            reason = (f"stale input in {quality['stale_samples']} of {n} samples "
-                      f"({quality['stale_samples'] / n:.1%}, limit "
-                      f"{lr.max_stale_fraction:.1%}): the run is repeated")
-        lr.ended = status
+            return None
+        outcome = judge_end(lr.run.id, status, step_kind=lr.step.kind,
+                            samples_done=lr.loop.done, n_samples=lr.loop.k,
+                            rmse=lr.loop.rmse(), quality=lr.quality(),
+                            max_stale_fraction=lr.max_stale_fraction, reason=reason)
+        lr.ended, lr.outcome = outcome.status, outcome
         self.ticker.remove(lr)
-        lr.phase = "ended" if status != "complete" else "finished"
+        lr.phase = Phase.FINISHED if outcome.status == RunStatus.COMPLETE else Phase.ENDED
         loop = asyncio.get_running_loop()
 
         def left():
@@ -196,21 +211,11 @@ class SessionManager:
                 None if deadline is None else left())
         except asyncio.TimeoutError:
             flushed = False
-        if status == "complete":
-            def record():
-                lr.study.protocol.complete_run(lr.run.id, rmse=lr.loop.rmse(),
-                                               n_samples=n, quality=quality)
-        elif status in ("aborted", "interrupted", "invalid"):
-            rmse = lr.loop.rmse() if status == "invalid" else None
-
-            def record():
-                st.finish_run(store=self.store, run_id=lr.run.id, status=status, rmse=rmse,
-                              n_samples=n, reason=reason, quality=quality)
-        else:
-            # "restarted": the protocol's restart records it, with this run's sample count
-            # and quality (RunEnd), in the one transaction that also logs the restart; the
-            # route must not wait here for a locked database (it answers 503 instead)
-            record = None
+        # A restart is recorded by the protocol's restart, with this outcome, in the one
+        # transaction that also logs the restart; the route must not wait here for a locked
+        # database (it answers 503 instead).
+        record = None if outcome.status == RunStatus.RESTARTED else \
+            (lambda: end_run(lr.study.protocol, outcome))
         if deadline is not None:
             # Shutting down: one bounded attempt, and only once the samples are in (the
             # run's status and its samples must agree; the startup recovery counts them).
@@ -218,9 +223,9 @@ class SessionManager:
                 try:
                     await self._in_thread(record, left())
                 except (asyncio.TimeoutError, sqlite3.Error) as exc:
-                    print(f"lisc: run {lr.run.id} left 'running' for the next start to "
-                          f"mark interrupted ({exc!r})", flush=True)
-            return
+                    log.warning("run %s left 'running' for the next start to mark "
+                                "interrupted (%r)", lr.run.id, exc)
+            return outcome
         # The database may be locked, read-only or full: keep the run (and the subject's
         # place) until its end is recorded; the dashboard shows the writer's error meanwhile.
         while record is not None:
@@ -234,20 +239,24 @@ class SessionManager:
         self._release(lr)
         if self.runs.get(lr.subject_id) is lr:
             self.runs.pop(lr.subject_id, None)
+            self.snapshots.pop(lr.subject_id, None)
         msg = {"type": "step_changed"}
-        if status in RUN_NOTICES:   # the page says what happened, in neutral words
-            msg["notice"] = RUN_NOTICES[status]
+        if outcome.notice_key in RUN_NOTICES:   # the page says what happened, neutrally
+            msg["notice"] = RUN_NOTICES[outcome.notice_key]
         self.push(lr.subject_id, msg)
+        return outcome
 
-    async def stop_run(self, subject_id: int, status: str, reason: str | None) -> RunEnd | None:
-        """End the subject's live run as ``status``; what it had (None: no live run)."""
+    async def stop_run(self, subject_id: int, status: str,
+                       reason: str | None) -> RunOutcome | None:
+        """End the subject's live run as ``status`` (or complete, if it had all its samples
+        already); its outcome (None: no live run)."""
         lr = self.runs.get(subject_id)
         if lr is None:
             return None
         if lr.task is not None:
             lr.task.cancel()
         await self.finish(lr, status, reason)
-        return RunEnd(run_id=lr.run.id, n_samples=lr.loop.k, quality=lr.quality())
+        return lr.outcome     # this end, or the one it had already (its last tick's)
 
     def database_lost(self, message: str) -> None:
         """The writer found the database file removed or replaced (it saved everything to a
@@ -267,6 +276,7 @@ class SessionManager:
                 return False
             if self.channels.get(subject_id) is old:
                 del self.channels[subject_id]
+                self._channels_changed()
             old.replaced = True
             asyncio.get_running_loop().create_task(_close_quietly(old))
             self.writer.event("socket_replaced", subject_id=subject_id,
@@ -275,6 +285,7 @@ class SessionManager:
         if subject_id in self.channels:   # another connection won the race meanwhile
             return False
         self.channels[subject_id] = channel
+        self._channels_changed()
         lr = self.runs.get(subject_id)
         if lr is not None:
             lr.new_connection()
@@ -287,6 +298,7 @@ class SessionManager:
     def detach(self, subject_id: int, channel: SubjectChannel) -> None:
         if self.channels.get(subject_id) is channel:
             del self.channels[subject_id]
+            self._channels_changed()
             lr = self.runs.get(subject_id)
             if lr is not None:
                 lr.set_pause("socket")

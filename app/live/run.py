@@ -28,13 +28,35 @@ from controllers.plant import Plant
 from controllers.runtime import make_controller
 from study.protocol import course, n_runs
 from study.rows import RunRow, SubjectRow
+from study.runs import Phase, RunOutcome, RunQuality, RunStatus, StepKind
 
 from ..scheduler import TickInfo, TickStats
 
-__all__ = ["LiveRun", "RunContext", "VIEW_CODES"]
+__all__ = ["LiveRun", "RunContext", "LiveSnapshot", "VIEW_CODES"]
 
 #: The ``view`` column of a sample: what the subject's display showed.
 VIEW_CODES = {"top": 0, "chase": 1}
+
+
+@dataclasses.dataclass(frozen=True)
+class LiveSnapshot:
+    """What other threads may know of a live run: a frozen copy the loop replaces whenever
+    the run's state changes (and with every state message), never the run itself."""
+    run_id: int
+    phase: Phase
+    k: int                       # samples so far
+    n_ticks: int                 # samples of the whole run
+    dt: float                    # s per tick
+    paused_for: tuple[str, ...]
+    viewer_key: str | None
+
+    @property
+    def t(self) -> float:
+        return self.k * self.dt
+
+    @property
+    def duration(self) -> float:
+        return self.n_ticks * self.dt
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +73,7 @@ class RunContext:
     finish: Callable[..., Awaitable[None]]
     countdown_s: float
     state_every: int
+    snapshot: Callable[[int, LiveSnapshot], None] = lambda subject_id, snap: None
 
 
 class LiveRun:
@@ -67,8 +90,7 @@ class LiveRun:
         cfg = study.config
         self.track = course(step.kind, step.trajectory, cfg, study.params.v)
         # Familiarisation is driven with the plain vehicle controller (free practice).
-        self.loop = ClosedLoop(self.track, make_controller(step.condition or "NC",
-                                                           study.controllers),
+        self.loop = ClosedLoop(self.track, make_controller(step.controller, study.controllers),
                                Plant.make(study.params))
         self.held = HeldInput()
         self._seq_in = None            # the newest input's sequence number (optional)
@@ -81,7 +103,7 @@ class LiveRun:
         self.paused_s = 0.0
         self.missed_ticks = 0
         self.dropped_inputs = 0
-        self.phase = "waiting"
+        self.phase = Phase.WAITING
         self.countdown = 0
         self.pause_reasons: set = set()
         self._resume = asyncio.Event()
@@ -98,9 +120,9 @@ class LiveRun:
         # sample records the view it was driven in.
         self.view_choice = cfg.view == "subject-choice"
         self.view = "chase" if cfg.view == "chase" else "top"
-        self.ended = None              # 'complete', 'aborted', 'restarted', 'interrupted'
-        self.label = subject.labels.get(step.condition, "Practice") \
-            if step.condition else "Practice"
+        self.ended: RunStatus | None = None
+        self.outcome: RunOutcome | None = None   # set with ``ended`` by the manager
+        self.label = step.label(subject.labels)
         self.run_number = step.index
         self.n_runs = n_runs(subject)
         if ctx.viewer is not None:
@@ -117,18 +139,28 @@ class LiveRun:
         self.set_pause("viewer")
 
     # -- the event loop ---------------------------------------------------------------
+    def snapshot(self) -> LiveSnapshot:
+        return LiveSnapshot(run_id=self.run.id, phase=self.phase, k=self.loop.k,
+                            n_ticks=self.track.n_ticks, dt=self.loop.dt,
+                            paused_for=tuple(sorted(self.pause_reasons)),
+                            viewer_key=self.viewer_key)
+
+    def _changed(self) -> None:
+        """Hand other threads a fresh :class:`LiveSnapshot` (called on every change)."""
+        self.ctx.snapshot(self.subject_id, self.snapshot())
+
     def public_state(self) -> dict:
         return {"type": "state", "phase": self.phase, "countdown": self.countdown,
                 "t": round(self.loop.k * self.loop.dt, 2), "duration": self.track.n_ticks *
                 self.loop.dt, "run": self.run_number, "n_runs": self.n_runs, "label": self.label,
-                "practice": self.step.kind == "familiarisation",
+                "practice": self.step.kind == StepKind.FAMILIARISATION,
                 "paused_for": sorted(self.pause_reasons), "ack": self.ack,
                 "view": self.view, "view_choice": self.view_choice,
                 # What the subject sees in the view: d_m, d_alpha, d_v, d_theta.
                 "x": [round(float(v), 4) for v in self.loop.x]}
 
     def set_pause(self, reason: str) -> None:
-        if self.phase in ("finished", "ended") or self.loop.done:
+        if self.phase in (Phase.FINISHED, Phase.ENDED) or self.loop.done:
             return
         if not self.pause_reasons:
             # Leaves its tick group at once; after the countdown it rejoins at the group's
@@ -141,13 +173,15 @@ class LiveRun:
         self.pause_reasons.add(reason)
         self.ctx.ticker.remove(self)    # no tick between now and the resume
         self._interrupt.set()
-        self.phase = "paused"
+        self.phase = Phase.PAUSED
+        self._changed()
         self.ctx.push(self.subject_id, self.public_state())
 
     def clear_pause(self, reason: str) -> None:
         if reason not in self.pause_reasons:
             return
         self.pause_reasons.discard(reason)
+        self._changed()
         if not self.pause_reasons:
             self.ctx.writer.event("run_resumed", subject_id=self.subject_id, run_id=self.run.id,
                                 detail={"reason": reason, "k": self.loop.k})
@@ -170,14 +204,14 @@ class LiveRun:
         """The subject's socket was (re)opened: its sequence numbers start afresh."""
         self._seq_in = None
 
-    def quality(self) -> dict:
-        """The run's data-quality figures (the run row's :data:`study.store.RUN_QUALITY`)."""
+    def quality(self) -> RunQuality:
+        """The run's data-quality figures so far (what its row records at its end)."""
         paused = self.paused_s
         if self._paused_at is not None:
             paused += time.perf_counter() - self._paused_at
-        return {"stale_samples": int(self.loop.column("stale").sum()),
-                "paused_s": round(paused, 3), "missed_ticks": self.missed_ticks,
-                "dropped_inputs": self.dropped_inputs}
+        return RunQuality(stale_samples=int(self.loop.column("stale").sum()),
+                          paused_s=round(paused, 3), missed_ticks=self.missed_ticks,
+                          dropped_inputs=self.dropped_inputs)
 
     def set_view(self, mode: str) -> bool:
         """The subject switched the view (only where the study lets them): True if it
@@ -187,7 +221,7 @@ class LiveRun:
         self.view = mode
         self.ctx.writer.event("view_changed", subject_id=self.subject_id, run_id=self.run.id,
                             detail={"view": mode, "k": self.loop.k})
-        if self.phase != "running":
+        if self.phase != Phase.RUNNING:
             self.draw()
         return True
 
@@ -213,7 +247,8 @@ class LiveRun:
                                 run_id=self.run.id, detail={"error": repr(exc)})
         steps_ = max(0, int(round(n)))
         for i in range(steps_, 0, -1):
-            self.phase, self.countdown = "countdown", i
+            self.phase, self.countdown = Phase.COUNTDOWN, i
+            self._changed()
             self.ctx.push(self.subject_id, self.public_state())
             await asyncio.sleep(n / steps_ if steps_ else 0)
             if self.pause_reasons:
@@ -237,7 +272,7 @@ class LiveRun:
         first = True
         while not self.loop.done:
             await self._wait_until_clear()
-            self.phase = "running"
+            self.phase = Phase.RUNNING
             self._flag_pause = not first
             first = False
             now = time.perf_counter()
@@ -245,6 +280,7 @@ class LiveRun:
             if self._paused_at is not None:
                 self.paused_s += now - self._paused_at
                 self._paused_at = None
+            self._changed()
             self.ctx.push(self.subject_id, self.public_state())
             self._interrupt.clear()
             self.ctx.ticker.add(self)
@@ -252,8 +288,8 @@ class LiveRun:
                 await self._interrupt.wait()   # set by set_pause, or by the last tick
             finally:
                 self.ctx.ticker.remove(self)
-        self.phase = "finished"
-        await self.ctx.finish(self, "complete")
+        self.phase = Phase.FINISHED
+        await self.ctx.finish(self, RunStatus.COMPLETE)
 
     def tick(self, deadline: float, group_missed: bool, skipped: int) -> bool:
         """One 25 Hz tick of this run (called by its tick group): read the held input, step
@@ -283,7 +319,7 @@ class LiveRun:
             # This tick filled the last sample: the run leaves its group now, so no catch-up
             # tick of the same group can reach it; its task records the end.
             self.ctx.ticker.remove(self)
-            self.phase = "finished"
+            self.phase = Phase.FINISHED
             self._interrupt.set()
         return True
 
@@ -291,5 +327,6 @@ class LiveRun:
         """After a tick: move this subject's view; every n ticks, return their state."""
         self.draw()
         if self.loop.k % self._every == 0:
+            self._changed()
             return self.public_state()
         return None

@@ -18,9 +18,11 @@ from study.config import ConfigError, parse_config
 from study.designs import DesignFileError
 from study.export import export_csv
 from study.protocol import steps
+from study.runs import Phase, RunStatus
 from study.report import build_report
 from study.service import create_study, enrol
 
+from ..live import NoActiveRun
 from ..live.manager import REPEAT_NOTICE, RUN_NOTICES
 from ..pages import STATIC
 from ..deps import (ExperimenterDep, ReplaysDep, RowId, SessionsDep, StateDep, StoreDep,
@@ -106,18 +108,19 @@ def new_study(body: StudyCreate, _: ExperimenterDep, store: StoreDep):
 
 
 def _subject_row(s, study, sessions):
+    # In a worker thread: the live run is read through its frozen snapshot only.
     sp = steps(s)
     cur = sp[s.step]
-    live = sessions.runs.get(s.id)
+    live = sessions.snapshots.get(s.id)
     prev = sp[s.step - 1] if s.step > 0 else None
-    paused_for = sorted(live.pause_reasons) if live is not None else []
+    paused_for = list(live.paused_for) if live is not None else []
     # What each run control can do now (the dashboard enables only those).
-    can = {"pause": live is not None and live.phase in ("countdown", "running", "paused")
+    can = {"pause": live is not None and live.phase in (Phase.COUNTDOWN, Phase.RUNNING,
+                                                         Phase.PAUSED)
            and "experimenter" not in paused_for,
            "resume": "experimenter" in paused_for,
            "abort": live is not None,
-           "restart": live is not None or cur.kind in ("run", "familiarisation")
-           or (prev is not None and prev.kind in ("run", "familiarisation"))}
+           "restart": live is not None or cur.drives or (prev is not None and prev.drives)}
     withdrawn = s.withdrawn
     if withdrawn:
         can = {k: False for k in can}
@@ -128,11 +131,11 @@ def _subject_row(s, study, sessions):
             "trajectories": s.trajectories,
             "step": cur.kind, "step_index": s.step, "n_steps": len(sp),
             "condition": cur.condition, "trajectory": cur.trajectory,
-            "live": None if live is None else {"phase": live.phase, "t": live.loop.k * 0.04,
-                                               "duration": live.track.n_ticks * 0.04,
+            "live": None if live is None else {"phase": live.phase, "t": live.t,
+                                               "duration": live.duration,
                                                "paused_for": paused_for,
-                                               "run_id": live.run.id},
-            "can": can, "connected": s.id in sessions.channels,
+                                               "run_id": live.run_id},
+            "can": can, "connected": s.id in sessions.connected,
             "slot": s.slot, "withdrawn": withdrawn,
             "withdrawn_reason": s.withdrawn_reason}
 
@@ -174,9 +177,7 @@ async def live(subject_id: RowId, _: ExperimenterDep, sessions: SessionsDep):
 @router.post("/api/x/subjects/{subject_id}/pause")
 async def pause(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, sessions: SessionsDep,
                 writer: WriterDep):
-    lr = sessions.runs.get(subject_id)
-    if lr is None:
-        raise HTTPException(409, "no active run")
+    lr = sessions.live_run(subject_id)
     lr.set_pause("experimenter")
     writer.event("experimenter_pause", subject_id=subject_id, run_id=lr.run.id,
                        detail={"reason": body.reason})
@@ -185,17 +186,14 @@ async def pause(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, sessions:
 
 @router.post("/api/x/subjects/{subject_id}/resume")
 async def resume(subject_id: RowId, _: ExperimenterDep, sessions: SessionsDep):
-    lr = sessions.runs.get(subject_id)
-    if lr is None:
-        raise HTTPException(409, "no active run")
-    lr.clear_pause("experimenter")
+    sessions.live_run(subject_id).clear_pause("experimenter")
     return {"ok": True}
 
 
 @router.post("/api/x/subjects/{subject_id}/abort")
 async def abort(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, sessions: SessionsDep):
-    if not await sessions.stop_run(subject_id, "aborted", body.reason):
-        raise HTTPException(409, "no active run")
+    if not await sessions.stop_run(subject_id, RunStatus.ABORTED, body.reason):
+        raise NoActiveRun(subject_id)
     return {"ok": True}
 
 
@@ -204,7 +202,7 @@ async def restart(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, state: 
                   store: StoreDep):
     # The database calls run in threads: this route runs on the loop every run ticks on.
     s = await asyncio.to_thread(st.get_subject, store=store, subject_id=subject_id)
-    stopped = await state.sessions.stop_run(subject_id, "restarted", body.reason)
+    stopped = await state.sessions.stop_run(subject_id, RunStatus.RESTARTED, body.reason)
 
     def protocol_restart():
         return state.study(s.study_id).protocol.restart_run(subject_id, reason=body.reason,
@@ -222,7 +220,7 @@ async def withdraw(subject_id: RowId, body: ReasonIn, _: ExperimenterDep,
     """The subject drops out: a live run is aborted, their data stay but enter no test, and
     their slot (sequence) goes to the next subject enrolled."""
     await asyncio.to_thread(st.get_subject, store=store, subject_id=subject_id)
-    await sessions.stop_run(subject_id, "aborted", f"withdrawn: {body.reason}")
+    await sessions.stop_run(subject_id, RunStatus.ABORTED, f"withdrawn: {body.reason}")
     await asyncio.to_thread(st.withdraw_subject, store=store, subject_id=subject_id,
                             reason=body.reason)
     sessions.push(subject_id, {"type": "step_changed"})

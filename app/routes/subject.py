@@ -61,7 +61,7 @@ def subject_state(s: SubjectDep, state: StateDep):
     study = state.study(s.study_id)
     cur = steps(s)[s.step]
     labels = s.labels
-    live = state.sessions.runs.get(s.id)
+    live = state.sessions.snapshots.get(s.id)   # a worker thread: the frozen snapshot
     out = {"step": "done" if s.withdrawn else cur.kind,
            "run": cur.index, "n_runs": n_runs(s),
            "label": labels.get(cur.condition) if cur.condition and not s.withdrawn else None,
