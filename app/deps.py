@@ -11,8 +11,8 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Path, Request
 from starlette.requests import HTTPConnection
 
-from study.store import Store
-from study.writer import SampleWriter
+from study.storage.sqlite import Store
+from study.storage.writer import SampleWriter
 
 from .auth import SESSION_COOKIE
 from .config import Settings

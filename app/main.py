@@ -14,11 +14,11 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
-from study import store as st
-from study.config import StudyConfig, load_config
-from study.protocol import ProtocolError
-from study.service import create_study
-from study.writer import SampleWriter
+from study import storage as st
+from study.protocol.config import StudyConfig, load_config
+from study.protocol.steps import ProtocolError
+from study.protocol.service import create_study
+from study.storage.writer import SampleWriter
 
 from .auth import ExperimenterSessions, SameOrigin
 from .config import Settings, experimenter_token

@@ -22,9 +22,9 @@ import numpy as np
 
 from controllers import PAPER_PARAMS, published_controller_set
 from controllers.human_input import InputMap
-from study.config import QuestionItem
-from study.pilot import QUESTIONNAIRE
-from study.virtual_subject import VirtualSubject, draw_cohort
+from study.protocol.config import QuestionItem
+from study.simulation.pilot import QUESTIONNAIRE
+from study.simulation.virtual_subject import VirtualSubject, draw_cohort
 
 __all__ = ["ServerPilotError", "run_server_pilot"]
 

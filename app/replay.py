@@ -13,8 +13,8 @@ import threading
 import numpy as np
 
 from controllers.plant import poses
-from study import store as st
-from study.protocol import course
+from study import storage as st
+from study.protocol.steps import course
 
 from .scene import SceneView
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import dataclasses
 import threading
 
-from study import store as st
-from study.service import LoadedStudy, load_study
-from study.writer import SampleWriter
+from study import storage as st
+from study.protocol.service import LoadedStudy, load_study
+from study.storage.writer import SampleWriter
 
 from .auth import ExperimenterSessions
 from .config import Settings

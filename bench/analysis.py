@@ -21,11 +21,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controllers.loop import COLUMNS
-from study import store as st
-from study.config import StudyConfig
-from study.protocol import steps
-from study.service import create_study, enrol, load_study
-from study.writer import SampleWriter
+from study import storage as st
+from study.protocol.config import StudyConfig
+from study.protocol.steps import steps
+from study.protocol.service import create_study, enrol, load_study
+from study.storage.writer import SampleWriter
 
 
 def cli(*args):

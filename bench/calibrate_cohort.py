@@ -27,8 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from controllers import PUBLISHED, published_controller_set
 from controllers.model import PAPER_PARAMS
 from controllers.references import TrackConfig, make_track
-from study.pilot import QUESTIONNAIRE, run_effort, simulate_run
-from study.virtual_subject import COHORT, draw_cohort
+from study.simulation.pilot import QUESTIONNAIRE, run_effort, simulate_run
+from study.simulation.virtual_subject import COHORT, draw_cohort
 
 CS = published_controller_set(PAPER_PARAMS)
 TRACKS = {k: make_track(TrackConfig(kind=k, duration=100.0, v=PAPER_PARAMS.v))
@@ -82,7 +82,7 @@ def main():
     paper = dict(zip(("NC", "FISC", "LISC"), PUBLISHED.rmse))
     sets = [("published", CS)]
     if args.design:
-        from study.designs import load_controller_set
+        from study.protocol.designs import load_controller_set
         sets.append((f"designed ({args.design})", load_controller_set(args.design)[0]))
     efforts = []
     for name, cs in sets:
@@ -107,7 +107,7 @@ def main():
     print(f"NC effort (mean |ȧ| + mean |α̇|): mean {e.mean():.4f}, SD {e.std(ddof=1):.4f} "
           f"(QuestionnaireModel.effort_ref = {QUESTIONNAIRE.effort_ref})")
     # the questionnaire on NC: the simulated answers' mean and SD beside the paper's
-    from study.config import PAPER_ITEMS
+    from study.protocol.config import PAPER_ITEMS
     paper_q = {"Q1": PUBLISHED.q1[0], "Q2": PUBLISHED.q2[0], "Q3": PUBLISHED.q3[0]}
     for s in seeds:
         st = cohort_stats(COHORT, s)

@@ -46,7 +46,7 @@ SCALES = (0.0, 0.5, 1.0)
 
 def controller_sets(design_path: str | None):
     if design_path:
-        from study.designs import load_controller_set
+        from study.protocol.designs import load_controller_set
         cs, params = load_controller_set(design_path)
     else:
         d = run_design(lisc_objective="task")

@@ -56,7 +56,7 @@ def designs():
 
 def one(job):
     name, cs, params, cohort, seed, n = job
-    from study.pilot import run_pilot
+    from study.simulation.pilot import run_pilot
     with threadpool_limits(limits=1, user_api="blas"):
         tab = run_pilot(n, cs, params, seed=seed, cohort=cohort).table()
     return name, cohort, seed, {c: tab[c]["rmse_mean"] for c in ("NC", "FISC", "LISC")}

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from threadpoolctl import threadpool_limits
 
 from controllers import XI_METHODS, published_controller_set, run_design
-from study.pilot import run_pilot
+from study.simulation.pilot import run_pilot
 
 
 def main() -> None:

@@ -27,7 +27,7 @@ import numpy as np
 import websockets
 
 from controllers import PAPER_PARAMS, published_controller_set
-from study.virtual_subject import SubjectTraits, VirtualSubject
+from study.simulation.virtual_subject import SubjectTraits, VirtualSubject
 
 
 def viewer_hello() -> bytes:

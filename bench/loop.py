@@ -25,7 +25,7 @@ from controllers.loop import ClosedLoop
 from controllers.plant import Plant
 from controllers.references import TrackConfig, make_track
 from controllers.runtime import make_controller
-from study.virtual_subject import SubjectTraits, VirtualSubject
+from study.simulation.virtual_subject import SubjectTraits, VirtualSubject
 
 
 def headless(cond, with_subject):

@@ -50,7 +50,7 @@ def main() -> None:
     a = ap.parse_args()
     from playwright.sync_api import sync_playwright
 
-    from study import store as st
+    from study import storage as st
     tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"lisc-stale-{os.getpid()}"
     tmp.mkdir(parents=True, exist_ok=True)
     srv = Server(tmp, study_text=f"familiarisation_s = {a.run_s}\nrun_s = 5.0\n"

@@ -7,7 +7,7 @@ the loop ``delay`` ticks late and predicts the present from that picture with it
 model of the loop and the commands it gave since (:func:`internal_model`), then goes through
 the same input path as a person: axes in [−1, 1] with the stick's deadzone, low-passed motor
 noise on the axes, the rate limits. :class:`LQCohort` runs many such humans over many
-courses as one vectorised loop; it is the same human as ``study.virtual_subject``'s
+courses as one vectorised loop; it is the same human as ``study.simulation.virtual_subject``'s
 ``VirtualSubject`` with the LQ cohort's traits, tick for tick (tested).
 """
 from __future__ import annotations

@@ -128,9 +128,9 @@ def test_design_runs_on_one_blas_thread_and_records_it(tmp_path):
 
 @pytest.mark.parametrize("cmd", ["analyze", "report", "export"])
 def test_unknown_study_id_is_one_line(tmp_path, capsys, cmd):
-    from study import store as st
-    from study.config import StudyConfig
-    from study.service import create_study
+    from study import storage as st
+    from study.protocol.config import StudyConfig
+    from study.protocol.service import create_study
     db = tmp_path / "a.db"
     store = st.open_store(str(db))
     create_study(store=store, config=StudyConfig())

@@ -12,7 +12,7 @@ __all__ = ["register"]
 
 
 def cmd_study_init(args) -> int:
-    from study.config import DEFAULT_TOML
+    from study.protocol.config import DEFAULT_TOML
     p = Path(args.file)
     if p.exists() and not args.force:
         raise CLIError(f"{p} exists (use --force to overwrite)")
@@ -32,7 +32,7 @@ def _print_analysis(res) -> None:
     print(f"study #{st_['id']} {st_['name']!r}: n = {res.n} complete of {res.n_enrolled} "
           f"({st_['controllers']} controllers, v = {st_['v']})")
     print(res.counterbalancing["note"])
-    from study.analysis import exclusion_text
+    from study.analysis.analyze import exclusion_text
     for e in res.excluded:
         print(f"  excluded {e['subject']}: {exclusion_text(e)}")
     print("\nRMSE of d_m, mean (SD) in m")
@@ -65,7 +65,7 @@ def _study_errors(out: str | None = None):
     """What reading a study can raise, as the one-line errors of the CLI: no such study names
     ``--study-id``, an unwritable output names ``--out``, the rest (too few subjects, a bad
     value) is said as it is."""
-    from study.store import StoreError
+    from study.storage.sqlite import StoreError
     try:
         yield
     except StoreError as exc:
@@ -79,7 +79,7 @@ def _study_errors(out: str | None = None):
 
 
 def cmd_analyze(args) -> int:
-    from study.analysis import analyze
+    from study.analysis.analyze import analyze
     store = existing_store(args.db)
     with _study_errors():
         res = analyze(store=store, study_id=args.study_id)
@@ -91,7 +91,7 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from study.report import build_report
+    from study.outputs.report import build_report
     store = existing_store(args.db)
     with _study_errors():
         text = build_report(store=store, study_id=args.study_id)
@@ -101,7 +101,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from study.export import ExportTargetError, export_csv
+    from study.outputs.export import ExportTargetError, export_csv
     store = existing_store(args.db)
     with _study_errors(out=args.out):
         try:
@@ -115,9 +115,9 @@ def cmd_export(args) -> int:
 
 
 def cmd_plan(args) -> int:
-    from study.analysis import AnalysisError
-    from study.planning import inputs_from_paper, inputs_from_pilot, plan, prereg_markdown
-    from study.config import ConfigError, StudyConfig, load_config
+    from study.analysis.analyze import AnalysisError
+    from study.analysis.planning import inputs_from_paper, inputs_from_pilot, plan, prereg_markdown
+    from study.protocol.config import ConfigError, StudyConfig, load_config
     try:
         cfg = load_config(args.study) if args.study else StudyConfig()
     except ConfigError as exc:
@@ -128,7 +128,7 @@ def cmd_plan(args) -> int:
         if not Path(args.source).is_file():
             raise CLIError(f"--from: expected 'paper' or a pilot database, no such file: "
                              f"{args.source}")
-        from study.store import StoreError, lisc_database_problem, open_store
+        from study.storage.sqlite import StoreError, lisc_database_problem, open_store
         problem = lisc_database_problem(args.source)
         if problem is not None:
             raise CLIError(f"--from: {problem}")

@@ -76,7 +76,7 @@ def share(text: str) -> float:
 
 def load_json(path, option: str):
     """The JSON at ``path``; any failure is a one-line error naming ``option``."""
-    from study.files import load_document
+    from study.protocol.files import load_document
     return load_document(path, what=f"{option}: file", error=CLIError)
 
 
@@ -93,7 +93,7 @@ def write_text(path, text: str, option: str) -> Path:
 
 def existing_store(path, option: str = "--db"):
     """An existing study database (never creates one at a mistyped path)."""
-    from study.store import StoreError, lisc_database_problem, open_store
+    from study.storage.sqlite import StoreError, lisc_database_problem, open_store
     problem = lisc_database_problem(path)
     if problem is not None:
         raise CLIError(f"{option}: {problem}")
@@ -105,7 +105,7 @@ def existing_store(path, option: str = "--db"):
 
 def controller_set(args):
     """``(ControllerSet, VMParams)`` of ``--design`` (default: the published set)."""
-    from study.designs import DesignFileError, load_controller_set
+    from study.protocol.designs import DesignFileError, load_controller_set
     try:
         return load_controller_set(args.design)
     except DesignFileError as exc:

@@ -15,8 +15,8 @@ def cmd_serve(args) -> int:
     import uvicorn
     from app.config import Settings, experimenter_token
     from app.main import create_app
-    from study.config import ConfigError, load_config
-    from study.designs import DesignFileError, load_controller_set
+    from study.protocol.config import ConfigError, load_config
+    from study.protocol.designs import DesignFileError, load_controller_set
     cfg = None
     if args.study:
         try:
@@ -30,7 +30,7 @@ def cmd_serve(args) -> int:
     if parent.exists() and not parent.is_dir():
         raise CLIError(f"--db: {parent} is a file, not a folder; the database goes in a "
                          "folder (it is created if missing)")
-    from study.store import DatabaseInUse, lock_database
+    from study.storage.sqlite import DatabaseInUse, lock_database
     try:
         # Held until the process ends (the kernel drops it on kill -9): a second server on
         # the same database would mark this one's live runs interrupted under it.
@@ -121,8 +121,8 @@ def _check_same_study(db: str, path: str, cfg) -> None:
     """``--study`` names the study to create in a new database. On a database that already
     holds studies it must be one of them (the server would otherwise ignore it)."""
 
-    from study import store as st
-    from study.config import StudyConfig
+    from study import storage as st
+    from study.protocol.config import StudyConfig
     if not Path(db).is_file():
         return
     store = st.open_store(db)

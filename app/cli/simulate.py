@@ -22,8 +22,8 @@ def _write_samples_csv(path: Path, samples, extra: dict | None = None) -> None:
 
 def cmd_simulate(args) -> int:
     from controllers.references import TrackConfig, make_track
-    from study.pilot import simulate_run
-    from study.virtual_subject import draw_cohort
+    from study.simulation.pilot import simulate_run
+    from study.simulation.virtual_subject import draw_cohort
     import numpy as np
     cs, params = controller_set(args)
     traits = draw_cohort(1, np.random.default_rng(args.seed))[0]
@@ -36,7 +36,7 @@ def cmd_simulate(args) -> int:
             _write_samples_csv(Path(args.out), loop.samples)
             print(f"wrote {args.out}")
         if args.plot:
-            from study.plots import plot_run
+            from study.outputs.plots import plot_run
             plot_run(track, loop.samples, args.plot,
                      title=f"{args.condition}, {args.trajectory} track, RMSE {loop.rmse():.3f} m")
             print(f"wrote {args.plot}")
@@ -46,7 +46,7 @@ def cmd_simulate(args) -> int:
 
 
 def _study_config(args):
-    from study.config import ConfigError, StudyConfig, load_config
+    from study.protocol.config import ConfigError, StudyConfig, load_config
     if args.study:
         try:
             return load_config(args.study), Path(args.study).read_text()
@@ -68,7 +68,7 @@ def _print_rmse_table(table: dict, header: str) -> None:
 
 
 def cmd_pilot(args) -> int:
-    from study.pilot import run_pilot
+    from study.simulation.pilot import run_pilot
     if args.server:
         return _pilot_server(args)
     if args.db:
@@ -98,7 +98,7 @@ def cmd_pilot(args) -> int:
         except OSError as exc:
             raise CLIError(f"--out: cannot write {out}: {exc}") from None
     if args.json:
-        from study.virtual_subject import COHORT
+        from study.simulation.virtual_subject import COHORT
         print(json.dumps({"n_subjects": res.n_subjects, "conditions": table,
                           "cohort": {"seed": args.seed, "traits": COHORT.to_dict()},
                           "elapsed_s": res.elapsed_s}))
@@ -139,11 +139,11 @@ def _pilot_server(args) -> int:
 
 def _pilot_db(args) -> int:
     import time
-    from study.analysis import collect
-    from study.designs import DesignFileError
-    from study.pilot import run_pilot_db
-    from study.service import create_study, load_study
-    from study.store import StoreError, open_store
+    from study.analysis.analyze import collect
+    from study.protocol.designs import DesignFileError
+    from study.simulation.pilot import run_pilot_db
+    from study.protocol.service import create_study, load_study
+    from study.storage.sqlite import StoreError, open_store
     import numpy as np
     config, toml_text = _study_config(args)
     try:
@@ -158,7 +158,7 @@ def _pilot_db(args) -> int:
 
     bar = progress(args)
 
-    from study.pilot import PilotFaults
+    from study.simulation.pilot import PilotFaults
     faults = PilotFaults(interrupt=args.interrupt_rate, pause=args.pause_rate,
                          stale=args.stale_rate)      # each rate checked by `share`
     t0 = time.perf_counter()
@@ -173,14 +173,14 @@ def _pilot_db(args) -> int:
         table[c] = {"rmse_mean": float(np.mean(v)),
                     "rmse_sd": float(np.std(v, ddof=1)) if len(v) > 1 else 0.0}
     if args.out:
-        from study.export import export_csv
+        from study.outputs.export import export_csv
         try:
             export_csv(store=store, out_dir=args.out, study_id=sid)
         except OSError as exc:
             raise CLIError(f"--out: cannot write {args.out}: {exc}") from None
     store.close()
     if args.json:
-        from study.virtual_subject import COHORT
+        from study.simulation.virtual_subject import COHORT
         print(json.dumps({"n_subjects": args.subjects, "conditions": table,
                           "cohort": {"seed": args.seed, "traits": COHORT.to_dict()},
                           "elapsed_s": elapsed, "db": args.db, "study_id": sid,

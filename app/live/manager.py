@@ -15,8 +15,8 @@ import logging
 import sqlite3
 import threading
 
-from study.rows import RunRow, SubjectRow
-from study.runs import Phase, RunOutcome, RunStatus, end_run, judge_end
+from study.storage.rows import RunRow, SubjectRow
+from study.protocol.runs import Phase, RunOutcome, RunStatus, end_run, judge_end
 
 from ..scheduler import GcWatch, TickStats
 from .channel import SubjectChannel
@@ -185,9 +185,9 @@ class SessionManager:
         """End a run: flush its samples, then record its end (both off the loop); its
         :class:`RunOutcome` (None if it had ended already).
 
-        The status is :func:`study.runs.judge_end`'s (a run with all its samples is
+        The status is :func:`study.protocol.runs.judge_end`'s (a run with all its samples is
         complete whatever asked to end it, a trial run with too much stale input invalid)
-        and :func:`study.runs.end_run` records it. With a ``deadline`` (the shutdown's, on
+        and :func:`study.protocol.runs.end_run` records it. With a ``deadline`` (the shutdown's, on
         the loop's clock) each step waits only until then; a run whose end could not be
         recorded in time stays 'running' with its samples, and the next start marks it
         interrupted.

@@ -26,9 +26,9 @@ from controllers.human_input import HeldInput
 from controllers.loop import ClosedLoop
 from controllers.plant import Plant
 from controllers.runtime import make_controller
-from study.protocol import course, n_runs
-from study.rows import RunRow, SubjectRow
-from study.runs import Phase, RunOutcome, RunQuality, RunStatus, StepKind
+from study.protocol.steps import course, n_runs
+from study.storage.rows import RunRow, SubjectRow
+from study.protocol.runs import Phase, RunOutcome, RunQuality, RunStatus, StepKind
 
 from ..scheduler import TickInfo, TickStats
 

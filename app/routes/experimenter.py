@@ -12,15 +12,15 @@ from pathlib import Path
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
 
-from study import store as st
-from study.analysis import AnalysisError, analyze
-from study.config import ConfigError, parse_config
-from study.designs import DesignFileError
-from study.export import export_csv
-from study.protocol import steps
-from study.runs import Phase, RunStatus
-from study.report import build_report
-from study.service import create_study, enrol
+from study import storage as st
+from study.analysis.analyze import AnalysisError, analyze
+from study.protocol.config import ConfigError, parse_config
+from study.protocol.designs import DesignFileError
+from study.outputs.export import export_csv
+from study.protocol.steps import steps
+from study.protocol.runs import Phase, RunStatus
+from study.outputs.report import build_report
+from study.protocol.service import create_study, enrol
 
 from ..live import NoActiveRun
 from ..live.manager import REPEAT_NOTICE, RUN_NOTICES

@@ -15,9 +15,9 @@ from fastapi import APIRouter, Depends, HTTPException, WebSocket, WebSocketDisco
 from fastapi.responses import FileResponse
 from pydantic import TypeAdapter, ValidationError
 
-from study import store as st
-from study.config import subject_texts
-from study.protocol import ProtocolError, n_runs, steps
+from study import storage as st
+from study.protocol.config import subject_texts
+from study.protocol.steps import ProtocolError, n_runs, steps
 
 from ..pages import STATIC
 from ..deps import StateDep, StoreDep

@@ -20,7 +20,7 @@ from urllib.parse import urlsplit
 from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response
 
-from study import store as st
+from study import storage as st
 
 from ..deps import StateDep
 

@@ -16,7 +16,7 @@ import time
 
 import websockets
 
-from study import store as st
+from study import storage as st
 
 from .conftest import Server, SubjectSocket, api, new_subject, wait_written
 

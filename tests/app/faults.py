@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 
-from study import store as st
+from study import storage as st
 
 from .conftest import Server, SubjectSocket, api, new_subject
 

@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from study import store as st
+from study import storage as st
 
 from .conftest import ROOT, TOKEN, Server, SubjectSocket, api, http, new_subject
 

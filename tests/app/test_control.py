@@ -8,7 +8,7 @@ import time
 import pytest
 import websockets
 
-from study import store as st
+from study import storage as st
 
 from .conftest import SubjectSocket, Server, api, new_subject
 

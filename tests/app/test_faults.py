@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from study import store as st
+from study import storage as st
 
 from .conftest import SubjectSocket, TOKEN, Server, api, new_subject, wait_written
 from .faults import kill_cycle

@@ -14,7 +14,7 @@ import websockets
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as hs
 
-from study import store as st
+from study import storage as st
 
 from .conftest import TOKEN, Server, api, http, new_subject, wait_written
 
@@ -317,7 +317,7 @@ def test_generated_questionnaire_bodies(env):
     and oversized answers are refused; nothing out of range is ever stored."""
     qid, qtok = new_subject(env["srv"].url, "Q1")
     store = st.open_store(str(env["srv"].db))
-    from study.protocol import steps
+    from study.protocol.steps import steps
     s = st.get_subject(store=store, subject_id=qid)
     q_step = next(i for i, x in enumerate(steps(s)) if x.kind == "questionnaire")
     with store.tx() as c:  # a test shortcut to the questionnaire step (no runs needed)
@@ -404,7 +404,7 @@ def test_y_bystander_kept_its_rate_and_nothing_invalid_was_stored(env):
     assert bad == 0
     assert n > 25 * 5
     assert sum(1 for e in ev if e.kind == "message_rejected") > 0  # audited
-    from study.config import StudyConfig
+    from study.protocol.config import StudyConfig
     items = {i.id: i for i in StudyConfig().items}
     for (a,) in qs:  # a generated body that was a complete, in-range questionnaire is fine
         answers = json.loads(a)

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from study import store as st
+from study import storage as st
 
 from .conftest import Server, SubjectSocket, api, http, new_subject
 from .integrity import (lost_database_case, running, sigterm_case, sigterm_locked_case,

@@ -11,10 +11,10 @@ from app.config import Settings
 from app import live as sess
 import app.live.ticks  # noqa: F401  (sess.ticks: the module the test patches)
 from app.scheduler import FixedRateScheduler, VirtualClock
-from study import store as st
-from study.config import StudyConfig
-from study.service import create_study, enrol, load_study
-from study.writer import SampleWriter
+from study import storage as st
+from study.protocol.config import StudyConfig
+from study.protocol.service import create_study, enrol, load_study
+from study.storage.writer import SampleWriter
 
 
 class FakeSocket:

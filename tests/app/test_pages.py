@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from study import store as st
+from study import storage as st
 
 from . import pixels
 from .conftest import TOKEN, Server, api, http

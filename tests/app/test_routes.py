@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 from app.config import Settings
 from app.deps import get_replays, require_experimenter
 from app.main import create_app
-from study import store as st
+from study import storage as st
 
 TOKEN = "in-process-token-0123456789"
 STUDY = 'name = "in-process"\nseed = 5\nfamiliarisation_s = 1.0\nrun_s = 1.0\n'

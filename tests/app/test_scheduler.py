@@ -9,7 +9,7 @@ from app.scheduler import FixedRateScheduler, MonotonicClock, VirtualClock
 from controllers.loop import COLUMNS, ClosedLoop
 from controllers.plant import Plant
 from controllers.runtime import make_controller
-from study.virtual_subject import SubjectTraits, VirtualSubject
+from study.simulation.virtual_subject import SubjectTraits, VirtualSubject
 
 
 class JumpClock(VirtualClock):
@@ -93,8 +93,8 @@ def test_a_live_run_and_a_headless_replay_give_identical_samples(tmp_path):
 
     from app.config import Settings
     from app.main import create_app
-    from study import store as st
-    from study.protocol import course
+    from study import storage as st
+    from study.protocol.steps import course
     token = "scheduler-token-0123456789"
     study = tmp_path / "study.toml"
     study.write_text('name = "rt"\nseed = 4\nfamiliarisation_s = 3.0\nrun_s = 1.0\n')

@@ -12,8 +12,8 @@ import urllib.request
 import pytest
 import websockets
 
-from study import store as st
-from study.export import safe_cell
+from study import storage as st
+from study.outputs.export import safe_cell
 
 from .attacks import run_async
 from .conftest import TOKEN, Server, SubjectSocket, api, http, new_subject, wait_written

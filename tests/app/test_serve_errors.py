@@ -7,9 +7,9 @@ import sys
 
 import pytest
 
-from study import store as st
-from study.config import parse_config
-from study.service import create_study
+from study import storage as st
+from study.protocol.config import parse_config
+from study.protocol.service import create_study
 
 from .conftest import ROOT, TOKEN, free_port
 

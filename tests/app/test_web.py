@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from controllers.loop import COLUMNS
-from study import store as st
+from study import storage as st
 
 from .conftest import TOKEN, api, http
 

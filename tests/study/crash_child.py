@@ -8,10 +8,10 @@ from controllers.loop import ClosedLoop
 from controllers.plant import Plant
 from controllers.references import TrackConfig, make_track
 from controllers.runtime import make_controller
-from study import store as st
-from study.config import StudyConfig
-from study.service import create_study, enrol, load_study
-from study.writer import SampleWriter
+from study import storage as st
+from study.protocol.config import StudyConfig
+from study.protocol.service import create_study, enrol, load_study
+from study.storage.writer import SampleWriter
 
 
 def main(db: str) -> None:

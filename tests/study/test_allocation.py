@@ -7,12 +7,12 @@ import pytest
 
 from controllers import published_controller_set
 from controllers.model import PAPER_PARAMS
-from study import store as st
-from study.allocation import allocate, balance, block_order
-from study.config import StudyConfig
-from study.pilot import run_pilot
-from study.protocol import ProtocolError, course, steps
-from study.service import create_study, enrol, load_study
+from study import storage as st
+from study.protocol.allocation import allocate, balance, block_order
+from study.protocol.config import StudyConfig
+from study.simulation.pilot import run_pilot
+from study.protocol.steps import ProtocolError, course, steps
+from study.protocol.service import create_study, enrol, load_study
 
 
 def test_every_complete_block_balances_positions_carryover_and_courses():

@@ -11,10 +11,10 @@ from app.cli import main
 from controllers import PUBLISHED, published_controller_set
 from controllers.model import PAPER_PARAMS
 from controllers.references import TrackConfig, make_track
-from study import store as st
-from study.config import PAPER_ITEMS
-from study.pilot import QUESTIONNAIRE, run_effort, simulate_run
-from study.virtual_subject import COHORT, draw_cohort
+from study import storage as st
+from study.protocol.config import PAPER_ITEMS
+from study.simulation.pilot import QUESTIONNAIRE, run_effort, simulate_run
+from study.simulation.virtual_subject import COHORT, draw_cohort
 
 CS = published_controller_set(PAPER_PARAMS)
 TRACKS = {k: make_track(TrackConfig(kind=k, duration=100.0, v=PAPER_PARAMS.v))
@@ -127,7 +127,7 @@ def test_pilot_records_the_cohort(tmp_path, capsys):
 
 
 def test_pilot_faults_exercise_the_data_quality_paths(tmp_path, capsys):
-    from study.analysis import analyze
+    from study.analysis.analyze import analyze
     cfg = tmp_path / "study.toml"
     assert main(["study", "init", str(cfg)]) == 0
     cfg.write_text(cfg.read_text().replace("run_s = 100.0", "run_s = 4.0").replace(

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from study import store as st
-from study.service import load_study
+from study import storage as st
+from study.protocol.service import load_study
 
 
 pytestmark = pytest.mark.e2e   # a real server process or a real browser

@@ -8,8 +8,8 @@ import pytest
 
 from app.cli import main
 from tests.chromium import launch
-from study import store as st
-from study.analysis import AnalysisError, analyze
+from study import storage as st
+from study.analysis.analyze import AnalysisError, analyze
 
 
 
@@ -190,7 +190,7 @@ def test_report_sections(pilot_db, tmp_path):
 def test_partial_data_is_analysed_on_complete_subjects(pilot_db):
     d, db = pilot_db
     store = st.open_store(str(db))
-    from study.service import enrol, load_study
+    from study.protocol.service import enrol, load_study
     study = load_study(store=store, study_id=1)
     enrol(store=store, study=study, code="LATE")
     res = analyze(store=store)

@@ -8,9 +8,9 @@ import pandas as pd
 import pytest
 
 from app.cli import main
-from study import store as st
-from study.service import load_study
-from study.pilot import run_pilot_db
+from study import storage as st
+from study.protocol.service import load_study
+from study.simulation.pilot import run_pilot_db
 
 
 @pytest.fixture(scope="module")

@@ -7,9 +7,9 @@ import pandas as pd
 import pytest
 
 from app.cli import main
-from study import store as st
-from study.config import StudyConfig
-from study.service import create_study, enrol, load_study
+from study import storage as st
+from study.protocol.config import StudyConfig
+from study.protocol.service import create_study, enrol, load_study
 
 STAGES = ("no subjects", "subjects without runs", "only practice", "one condition done")
 

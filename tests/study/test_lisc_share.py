@@ -12,8 +12,8 @@ from controllers.lisc import LISC_UPDATES
 from controllers.lisc_task import design_lisc_task
 from controllers.lq_human import LQCohort, draw_lq_humans
 from controllers.references import TrackConfig, make_track
-from study.pilot import run_pilot, simulate_run
-from study.virtual_subject import SubjectTraits, draw_lq_cohort
+from study.simulation.pilot import run_pilot, simulate_run
+from study.simulation.virtual_subject import SubjectTraits, draw_lq_cohort
 
 
 @pytest.fixture(scope="module")

@@ -9,9 +9,9 @@ import pytest
 from statsmodels.stats.power import TTestPower
 
 from app.cli import main
-from study import statistics as stt
-from study.config import ConfigError, StudyConfig, parse_config
-from study.planning import inputs_from_paper, inputs_from_pilot, plan
+from study.analysis import statistics as stt
+from study.protocol.config import ConfigError, StudyConfig, parse_config
+from study.analysis.planning import inputs_from_paper, inputs_from_pilot, plan
 
 
 def test_effects_implied_by_the_paper():
@@ -74,8 +74,8 @@ def test_plan_from_a_pilot(tmp_path, capsys):
     capsys.readouterr()
     assert main(["plan", "--from", str(db), "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
-    from study import store as st
-    from study.analysis import collect
+    from study import storage as st
+    from study.analysis.analyze import collect
     store = st.open_store(str(db))
     subs = collect(store=store, study_id=1)["subjects"]
     dd = np.array([s["rmse"]["NC"] - s["rmse"]["LISC"] for s in subs.values()])

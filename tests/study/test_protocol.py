@@ -4,10 +4,10 @@ import tomllib
 
 import pytest
 
-from study import store as st
-from study.config import DEFAULT_TOML, ConfigError, StudyConfig, load_config, parse_config
-from study.protocol import ProtocolError, plan_for_subject
-from study.service import create_study, enrol, load_study
+from study import storage as st
+from study.protocol.config import DEFAULT_TOML, ConfigError, StudyConfig, load_config, parse_config
+from study.protocol.steps import ProtocolError, plan_for_subject
+from study.protocol.service import create_study, enrol, load_study
 
 
 @pytest.fixture

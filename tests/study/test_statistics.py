@@ -5,7 +5,7 @@ from hypothesis import given, strategies as st
 from statsmodels.stats.power import TTestPower
 from statsmodels.stats.weightstats import DescrStatsW, ttost_paired
 
-from study import statistics as stt
+from study.analysis import statistics as stt
 
 
 @pytest.mark.parametrize("seed", range(8))

@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from study import store as st
-from study.writer import SampleWriter
+from study import storage as st
+from study.storage.writer import SampleWriter
 
 
 def _v1_database(path):
@@ -60,7 +60,7 @@ def test_v1_database_migrates_with_every_row(tmp_path):
 def test_one_process_per_database(tmp_path):
     db = str(tmp_path / "a.db")
     lock = st.lock_database(db)
-    code = ("import sys\nfrom study import store as st\n"
+    code = ("import sys\nfrom study import storage as st\n"
             f"try:\n    st.lock_database({db!r})\nexcept st.DatabaseInUse as e:\n"
             "    print(e)\n    sys.exit(3)\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
@@ -86,7 +86,7 @@ def test_the_lock_follows_the_file_not_its_name(tmp_path):
     try:
         for alias in ("sym.db", "hard.db", "sub/a.db"):
             p = str(tmp_path / alias)
-            code = ("import sys\nfrom study import store as st\n"
+            code = ("import sys\nfrom study import storage as st\n"
                     f"try:\n    st.lock_database({p!r})\nexcept st.DatabaseInUse as e:\n"
                     "    print(e)\n    sys.exit(3)\n")
             r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
@@ -146,14 +146,14 @@ def test_hashing_the_database_for_a_report_keeps_the_servers_locks(tmp_path):
     them all): the next program to open and close the database took itself for the last
     user and deleted the WAL under the server, so what the server wrote next was lost to
     everyone else (found by issue 22's security tests)."""
-    from study.report import _db_sha256
+    from study.outputs.report import _db_sha256
     db = str(tmp_path / "h.db")
     store = st.open_store(db)
     try:
         st.log_event(store=store, kind="before_report")
         digest = _db_sha256(store)
         assert len(digest) == 64
-        code = ("import sys\nfrom study import store as st\n"
+        code = ("import sys\nfrom study import storage as st\n"
                 "s = st.open_store(sys.argv[1])\n"
                 "print(','.join(e.kind for e in st.list_events(store=s)))\ns.close()\n")
         # another program (lisc analyze, a backup) opens and closes the database

@@ -3,8 +3,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from study import store as st
-from study.tables import counted_runs
+from study import storage as st
+from study.analysis.tables import counted_runs
 
 from .test_store_integrity import _v1_database
 

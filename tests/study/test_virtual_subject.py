@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from controllers import PAPER_PARAMS, published_controller_set, system_matrices
-from study.latin_square import carryover_counts, williams_design
-from study.pilot import run_pilot, simulate_run
-from study.virtual_subject import SubjectTraits, best_response_gain, draw_cohort
+from study.protocol.latin_square import carryover_counts, williams_design
+from study.simulation.pilot import run_pilot, simulate_run
+from study.simulation.virtual_subject import SubjectTraits, best_response_gain, draw_cohort
 from controllers.game import published_fi_nash
 
 

@@ -7,10 +7,10 @@ import time
 import numpy as np
 import pytest
 
-from study import store as st
-from study.config import StudyConfig
-from study.service import create_study, enrol, load_study
-from study.writer import SampleWriter
+from study import storage as st
+from study.protocol.config import StudyConfig
+from study.protocol.service import create_study, enrol, load_study
+from study.storage.writer import SampleWriter
 
 
 @pytest.fixture

@@ -13,10 +13,10 @@ import json
 from pathlib import Path
 
 
-from . import store as st
-from .analysis import analyze
-from .protocol import steps
-from .tables import iso_utc, run_condition, runs_frame
+from study import storage as st
+from study.analysis.analyze import analyze
+from study.protocol.steps import steps
+from study.analysis.tables import iso_utc, run_condition, runs_frame
 
 __all__ = ["export_csv", "EXPORT_FILES", "BUNDLE_FILES", "ExportTargetError", "safe_cell", "CODEBOOK"]
 

@@ -6,8 +6,8 @@ import datetime
 
 import numpy as np
 
-from . import store as st
-from .runs import RunKind, RunStatus, controller_of, label_of
+from study import storage as st
+from study.protocol.runs import RunKind, RunStatus, controller_of, label_of
 
 __all__ = ["runs_frame", "counted_runs", "iso_utc", "RUN_COLUMNS", "PRACTICE", "run_condition"]
 

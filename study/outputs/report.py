@@ -11,10 +11,10 @@ import numpy as np
 from controllers import PUBLISHED
 from controllers.references import TrackConfig, make_track
 
-from . import store as st
-from .analysis import analyze, collect, exclusion_text
-from .plots import paired_figure, run_figure, svg
-from .virtual_subject import COHORT_NOTE
+from study import storage as st
+from study.analysis.analyze import analyze, collect, exclusion_text
+from study.outputs.plots import paired_figure, run_figure, svg
+from study.simulation.virtual_subject import COHORT_NOTE
 
 __all__ = ["build_report"]
 
@@ -49,7 +49,7 @@ def _env():
     numbers and our own labels) are marked safe."""
     import jinja2
     env = jinja2.Environment(
-        loader=jinja2.PackageLoader("study", "templates"),
+        loader=jinja2.PackageLoader("study.outputs", "templates"),
         autoescape=True, undefined=jinja2.StrictUndefined, trim_blocks=True,
         lstrip_blocks=True)
     env.globals["table"] = env.from_string(
@@ -246,7 +246,7 @@ def _assumption_rows(res) -> list:
 
 
 def _methods(res, study, cfg, runs) -> str:
-    from .config import families_of
+    from study.protocol.config import families_of
     fams = "; ".join(f"{f.name} ({f.hypothesis} on {', '.join(f.outcomes)}: α = {f.alpha:g}, "
                      f"{f.correction}{'' if f.m is None else f' over m = {f.m}'})"
                      for f in families_of(cfg))
@@ -279,7 +279,7 @@ def _mixed_rows(mm) -> list:
 
 
 def build_report(*, store: st.Store, study_id: int | None = None) -> str:
-    """The report as an HTML string (``study/templates/report.html``, Jinja2, autoescaped)."""
+    """The report as an HTML string (``study/outputs/templates/report.html``, Jinja2, autoescaped)."""
     from markupsafe import Markup
     res = analyze(store=store, study_id=study_id)
     sid = res.study["id"]
@@ -327,8 +327,8 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
     dq = res.data_quality
     counts = ", ".join(f"{k} {v}" for k, v in sorted(dq["by_status"].items()))
     example_note, example_figs = _examples(store, sid, study, subs, conds)
-    from .mixed_model import fit_mixed_model
-    from .tables import runs_frame
+    from study.analysis.mixed_model import fit_mixed_model
+    from study.analysis.tables import runs_frame
     runs = runs_frame(store=store, study_id=sid)
     p99 = _lateness_p99(store, runs[runs.kind == "trial"].run_id.tolist())
     quality_rows, quality_note = _quality_rows(runs, p99)

@@ -1,5 +1,5 @@
 """The rows the store returns: frozen, typed, their JSON columns decoded once (in
-:mod:`study.store`), so no caller parses stored text."""
+:mod:`study.storage.sqlite`), so no caller parses stored text."""
 from __future__ import annotations
 
 import dataclasses

@@ -13,9 +13,9 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from . import store as st
-from .config import StudyConfig
-from .runs import RunStatus, StepKind, controller_of, label_of, run_kind
+from study import storage as st
+from study.protocol.config import StudyConfig
+from study.protocol.runs import RunStatus, StepKind, controller_of, label_of, run_kind
 
 __all__ = ["Step", "steps", "n_runs", "plan_for_subject", "course", "Protocol", "ProtocolError"]
 
@@ -48,8 +48,8 @@ class Step:
 
 def plan_for_subject(config: StudyConfig, idx: int, slot: int | None = None):
     """``(sequence_index, order, labels, trajectories)`` of the subject enrolled idx-th in
-    ``slot`` (default: idx), by :func:`study.allocation.allocate` (permuted blocks)."""
-    from .allocation import allocate
+    ``slot`` (default: idx), by :func:`study.protocol.allocation.allocate` (permuted blocks)."""
+    from study.protocol.allocation import allocate
     return allocate(config, idx if slot is None else slot, idx)
 
 
@@ -152,7 +152,7 @@ class Protocol:
 
         The current run if it has an attempt (a running one is marked 'restarted', with the
         sample count and quality figures of ``ended``, the
-        :class:`~study.runs.RunOutcome` of the live run that was stopped); else the run just
+        :class:`~study.protocol.runs.RunOutcome` of the live run that was stopped); else the run just
         completed, if the step right before is a run: it keeps its data, is marked
         'restarted' and the subject goes back to it. Either way a new attempt follows.
         """

@@ -6,12 +6,12 @@ import math
 
 import numpy as np
 
-from . import statistics as stt
-from . import store as st
-from .config import StudyConfig, TestFamily, families_of
-from .protocol import steps
-from .service import load_study
-from .tables import runs_frame
+from study.analysis import statistics as stt
+from study import storage as st
+from study.protocol.config import StudyConfig, TestFamily, families_of
+from study.protocol.steps import steps
+from study.protocol.service import load_study
+from study.analysis.tables import runs_frame
 
 __all__ = ["collect", "exclusion_text", "analyze", "Analysis", "OutcomeResult", "FamilyResult", "AnalysisError",
            "data_quality"]
@@ -280,7 +280,7 @@ def _not_yet(n: int, enrolled: int, excluded) -> str:
 
 def _counterbalancing(cfg, analysed) -> dict:
     """Positions, carry-over and course orders of the analysed subjects, counted."""
-    from .allocation import balance
+    from study.protocol.allocation import balance
     b = balance([s["order"] for s in analysed], cfg.conditions,
                 [s["trajectories"] for s in analysed])
     if not analysed:

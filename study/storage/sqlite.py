@@ -9,16 +9,16 @@ restarted run keeps its row and its samples.
 from __future__ import annotations
 
 import json
-import os
 import secrets
 import sqlite3
 import threading
 import time
 from pathlib import Path
 
-from controllers.loop import COLUMNS
-
-from .rows import RUN_QUALITY, EventRow, QuestionnaireRow, RunRow, StudyRow, SubjectRow
+from study.storage.errors import DatabaseInUse, NotFound, StoreError
+from study.storage.lock import DatabaseLock, file_identity, lock_database
+from study.storage.migrations import MIGRATIONS, SAMPLE_COLUMNS, SCHEMA_VERSION, migrate
+from study.storage.rows import RUN_QUALITY, EventRow, QuestionnaireRow, RunRow, StudyRow, SubjectRow
 
 __all__ = ["Store", "open_store", "StoreError", "NotFound", "SCHEMA_VERSION", "SAMPLE_COLUMNS",
            "insert_study", "get_study", "list_studies", "add_subject", "get_subject",
@@ -27,147 +27,9 @@ __all__ = ["Store", "open_store", "StoreError", "NotFound", "SCHEMA_VERSION", "S
            "list_questionnaires", "log_event", "append_event", "list_events", "insert_samples", "get_samples",
            "samples_frame",
            "set_final_notes", "DEFAULT_DB", "complete_run", "RUN_QUALITY", "DatabaseInUse", "lock_database", "lisc_database_problem",
-           "file_identity", "StudyRow", "SubjectRow", "RunRow", "QuestionnaireRow", "EventRow"]
+           "file_identity", "DatabaseLock", "MIGRATIONS", "migrate", "connect", "StudyRow", "SubjectRow", "RunRow", "QuestionnaireRow", "EventRow"]
 
 DEFAULT_DB = "data/lisc.db"
-SAMPLE_COLUMNS = tuple(c for c in COLUMNS)
-SCHEMA_VERSION = 4
-
-
-class StoreError(RuntimeError):
-    """A request the data does not allow (unknown id, a step out of order, …)."""
-
-
-class NotFound(StoreError):
-    """No row with that id (the web app answers 404)."""
-
-
-#: Columns a later schema version added to the samples table (not in v1's CREATE TABLE).
-_ADDED_SAMPLE_COLUMNS = {"view": 3}
-_SAMPLE_COLS_SQL = ", ".join(f'"{c}" REAL' for c in SAMPLE_COLUMNS
-                             if c != "k" and c not in _ADDED_SAMPLE_COLUMNS)
-
-MIGRATIONS = {
-    1: f"""
-    CREATE TABLE studies (
-        id INTEGER PRIMARY KEY,
-        name TEXT NOT NULL,
-        seed INTEGER NOT NULL,
-        config_json TEXT NOT NULL,
-        config_toml TEXT,
-        controllers_json TEXT NOT NULL,
-        params_json TEXT NOT NULL,
-        created_at REAL NOT NULL
-    );
-    CREATE TABLE subjects (
-        id INTEGER PRIMARY KEY,
-        study_id INTEGER NOT NULL REFERENCES studies(id),
-        code TEXT NOT NULL,
-        idx INTEGER NOT NULL,
-        sequence_index INTEGER NOT NULL,
-        order_json TEXT NOT NULL,
-        labels_json TEXT NOT NULL,
-        trajectories_json TEXT NOT NULL,
-        token TEXT NOT NULL UNIQUE,
-        age INTEGER,
-        gender TEXT,
-        step INTEGER NOT NULL DEFAULT 0,
-        final_notes TEXT,
-        created_at REAL NOT NULL,
-        UNIQUE (study_id, code),
-        UNIQUE (study_id, idx)
-    );
-    CREATE TABLE runs (
-        id INTEGER PRIMARY KEY,
-        subject_id INTEGER NOT NULL REFERENCES subjects(id),
-        step INTEGER NOT NULL,
-        kind TEXT NOT NULL CHECK (kind IN ('familiarisation', 'trial')),
-        condition TEXT,
-        trajectory TEXT NOT NULL,
-        attempt INTEGER NOT NULL,
-        status TEXT NOT NULL CHECK (status IN ('running', 'complete', 'interrupted',
-                                               'restarted', 'aborted')),
-        reason TEXT,
-        started_at REAL NOT NULL,
-        ended_at REAL,
-        n_samples INTEGER,
-        rmse REAL,
-        UNIQUE (subject_id, step, attempt)
-    );
-    CREATE TABLE samples (
-        run_id INTEGER NOT NULL REFERENCES runs(id),
-        "k" INTEGER NOT NULL,
-        {_SAMPLE_COLS_SQL},
-        PRIMARY KEY (run_id, "k")
-    ) WITHOUT ROWID;
-    CREATE TABLE questionnaires (
-        id INTEGER PRIMARY KEY,
-        subject_id INTEGER NOT NULL REFERENCES subjects(id),
-        condition TEXT NOT NULL,
-        answers_json TEXT NOT NULL,
-        notes TEXT NOT NULL DEFAULT '',
-        submitted_at REAL NOT NULL,
-        UNIQUE (subject_id, condition)
-    );
-    CREATE TABLE events (
-        id INTEGER PRIMARY KEY,
-        study_id INTEGER,
-        subject_id INTEGER,
-        run_id INTEGER,
-        kind TEXT NOT NULL,
-        detail_json TEXT NOT NULL DEFAULT '{{}}',
-        at REAL NOT NULL
-    );
-    CREATE INDEX events_subject ON events(subject_id);
-    CREATE INDEX runs_subject ON runs(subject_id);
-    """,
-    # v2: a run records its data quality, and a run with too much stale input is 'invalid'
-    # (repeated like an interrupted one). SQLite cannot change a CHECK in place: the table is
-    # rebuilt (the documented create-copy-drop-rename sequence, foreign keys off meanwhile).
-    2: """
-    CREATE TABLE runs_v2 (
-        id INTEGER PRIMARY KEY,
-        subject_id INTEGER NOT NULL REFERENCES subjects(id),
-        step INTEGER NOT NULL,
-        kind TEXT NOT NULL CHECK (kind IN ('familiarisation', 'trial')),
-        condition TEXT,
-        trajectory TEXT NOT NULL,
-        attempt INTEGER NOT NULL,
-        status TEXT NOT NULL CHECK (status IN ('running', 'complete', 'interrupted',
-                                               'restarted', 'aborted', 'invalid')),
-        reason TEXT,
-        started_at REAL NOT NULL,
-        ended_at REAL,
-        n_samples INTEGER,
-        rmse REAL,
-        stale_samples INTEGER,
-        paused_s REAL,
-        missed_ticks INTEGER,
-        dropped_inputs INTEGER,
-        UNIQUE (subject_id, step, attempt)
-    );
-    INSERT INTO runs_v2 (id, subject_id, step, kind, condition, trajectory, attempt, status,
-                         reason, started_at, ended_at, n_samples, rmse)
-        SELECT id, subject_id, step, kind, condition, trajectory, attempt, status, reason,
-               started_at, ended_at, n_samples, rmse FROM runs;
-    DROP TABLE runs;
-    ALTER TABLE runs_v2 RENAME TO runs;
-    CREATE INDEX runs_subject ON runs(subject_id);
-    """,
-    # v3: every sample records the view the subject had (0 top-down, 1 chase); samples of
-    # runs recorded before v3 have NULL there (unknown, read as NaN).
-    3: """
-    ALTER TABLE samples ADD COLUMN "view" REAL
-    """,
-    # v4: allocation by slots in permuted blocks (a withdrawn subject's slot is reused by
-    # the next enrolment); subjects enrolled before v4 keep slot = idx.
-    4: """
-    ALTER TABLE subjects ADD COLUMN slot INTEGER;
-    ALTER TABLE subjects ADD COLUMN withdrawn_at REAL;
-    ALTER TABLE subjects ADD COLUMN withdrawn_reason TEXT;
-    UPDATE subjects SET slot = idx
-    """,
-}
 
 
 class Store:
@@ -231,91 +93,6 @@ class _Tx:
         return False
 
 
-class DatabaseInUse(StoreError):
-    """Another lisc server holds the database."""
-
-
-class DatabaseLock:
-    """Exclusive OS locks on ``<db>.lock`` and on the database file itself, held while this
-    object lives (the kernel drops them when the process dies, kill -9 included, so a crash
-    never blocks the restart)."""
-
-    def __init__(self, fd: int, path: Path, db_fd: int | None = None):
-        self.fd, self.path, self.db_fd = fd, path, db_fd
-
-    def release(self) -> None:
-        for name in ("db_fd", "fd"):
-            fd = getattr(self, name)
-            if fd is not None:
-                os.close(fd)
-                setattr(self, name, None)
-
-
-def _flock_holder(fd: int) -> str:
-    """The pid holding a flock on the file open at ``fd`` (from ``/proc/locks``), or "?"."""
-    s_ = os.fstat(fd)
-    want = f"{os.major(s_.st_dev):02x}:{os.minor(s_.st_dev):02x}:{s_.st_ino}"
-    try:
-        with open("/proc/locks") as f:
-            for line in f:
-                parts = line.split()
-                if len(parts) > 5 and parts[1] == "FLOCK" and parts[5] == want:
-                    return parts[4]
-    except OSError:
-        pass
-    return "?"
-
-
-def lock_database(path: str) -> DatabaseLock:
-    """Take the database for this process, or raise :class:`DatabaseInUse` naming the pid
-    of the process that has it.
-
-    The lock follows the file, not the name it was given (issue 22 §7): the lock file sits
-    beside the database's resolved path (a symlink leads to the same one), and the database
-    file itself is locked too, so a hard link (another name for the same inode, with its
-    own WAL: a second server there would corrupt the study) is refused as well. flock is
-    independent of the POSIX locks SQLite takes on the same file; this fd stays open until
-    the server ends, so its close cannot drop SQLite's locks under it.
-    """
-    import fcntl
-    db = Path(path).resolve()
-    db.parent.mkdir(parents=True, exist_ok=True)
-    lock = db.with_name(db.name + ".lock")
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o600)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-        os.close(fd)
-        raise DatabaseInUse(f"database {path} is in use by another lisc server "
-                            f"(pid {pid})") from None
-    try:
-        db_fd = os.open(db, os.O_RDWR | os.O_CREAT, 0o600)
-    except OSError:
-        os.close(fd)
-        raise
-    try:
-        fcntl.flock(db_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        pid = _flock_holder(db_fd)
-        os.close(db_fd)
-        os.close(fd)
-        raise DatabaseInUse(f"database {path} is in use by another lisc server under "
-                            f"another name of the same file (pid {pid})") from None
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-    return DatabaseLock(fd, lock, db_fd)
-
-
-def file_identity(path: str):
-    """``(device, inode)`` of the file at ``path``, or None if there is none."""
-    try:
-        st_ = os.stat(path)
-    except OSError:
-        return None
-    return (st_.st_dev, st_.st_ino)
-
-
 def connect(path: str) -> sqlite3.Connection:
     """A connection in autocommit mode (transactions are explicit), WAL, foreign keys on."""
     if path != ":memory:":
@@ -327,35 +104,6 @@ def connect(path: str) -> sqlite3.Connection:
     conn.execute("PRAGMA foreign_keys=ON")
     conn.execute("PRAGMA busy_timeout=10000")
     return conn
-
-
-def migrate(conn: sqlite3.Connection) -> int:
-    """Apply the migrations above the file's ``user_version``; return the new version."""
-    v = conn.execute("PRAGMA user_version").fetchone()[0]
-    if v > SCHEMA_VERSION:
-        raise StoreError(f"database schema v{v} is newer than this lisc (v{SCHEMA_VERSION})")
-    if v == SCHEMA_VERSION:
-        return v
-    # A table rebuild must not cascade or fail on the references into it; the pragma only
-    # takes effect outside a transaction.
-    conn.execute("PRAGMA foreign_keys=OFF")
-    try:
-        for target in range(v + 1, SCHEMA_VERSION + 1):
-            conn.execute("BEGIN IMMEDIATE")
-            try:
-                for stmt in MIGRATIONS[target].split(";"):
-                    if stmt.strip():
-                        conn.execute(stmt)
-                if conn.execute("PRAGMA foreign_key_check").fetchone() is not None:
-                    raise StoreError(f"migration to v{target} broke a foreign key")
-                conn.execute(f"PRAGMA user_version = {target}")
-                conn.execute("COMMIT")
-            except Exception:
-                conn.execute("ROLLBACK")
-                raise
-    finally:
-        conn.execute("PRAGMA foreign_keys=ON")
-    return SCHEMA_VERSION
 
 
 def lisc_database_problem(path: str) -> str | None:
@@ -439,7 +187,7 @@ def add_subject(*, store: Store, study_id: int, code: str, plan_for, age: int | 
     subject's is reused) and the plan are decided inside the same transaction, so two
     concurrent enrolments cannot get the same index or slot.
     """
-    from .allocation import next_slot
+    from study.protocol.allocation import next_slot
     with store.tx() as c:
         if c.execute("SELECT 1 FROM studies WHERE id = ?", (study_id,)).fetchone() is None:
             raise NotFound(f"no study {study_id}")

@@ -3,9 +3,9 @@ preregistration draft. The inputs are effects stated in advance, from the paper'
 statistics (``--from paper``, derivation in docs/planning.md) or from a pilot's data.
 
 H1: the one-tailed paired t-test at the RMSE family's per-test α, power from the noncentral
-t (:func:`study.statistics.n_for_power`; equal to statsmodels' ``TTestPower`` rounded up).
+t (:func:`study.analysis.statistics.n_for_power`; equal to statsmodels' ``TTestPower`` rounded up).
 H2: the paired TOST at the H2 family's α for RMSE, power exact by numerical integration
-over the sample SD (:func:`study.statistics.tost_power`, the bivariate noncentral t).
+over the sample SD (:func:`study.analysis.statistics.tost_power`, the bivariate noncentral t).
 """
 from __future__ import annotations
 
@@ -18,8 +18,8 @@ import scipy.stats as ss
 
 from controllers import PUBLISHED
 
-from . import statistics as stt
-from .config import StudyConfig, families_of
+from study.analysis import statistics as stt
+from study.protocol.config import StudyConfig, families_of
 
 __all__ = ["PlanInputs", "Plan", "inputs_from_paper", "inputs_from_pilot", "plan",
            "prereg_markdown", "per_test_alpha"]
@@ -95,12 +95,12 @@ def inputs_from_paper() -> PlanInputs:
 
 def inputs_from_pilot(*, store, study_id: int | None = None) -> PlanInputs:
     """The effects a pilot's complete subjects show (its RMSE per condition)."""
-    from .analysis import AnalysisError, analyze
+    from study.analysis.analyze import AnalysisError, analyze
     res = analyze(store=store, study_id=study_id)
     rm = res.rmse
     if res.n < 3:
         raise AnalysisError(f"the pilot has {res.n} complete subject(s): at least 3 needed")
-    from .analysis import collect
+    from study.analysis.analyze import collect
     subs = collect(store=store, study_id=res.study["id"])["subjects"]
     vals = [s["rmse"] for s in subs.values() if s["rmse_complete"]]
     d1 = np.array([v["NC"] - v["LISC"] for v in vals])

@@ -19,8 +19,8 @@ import itertools
 
 import numpy as np
 
-from .blinding import assign_labels
-from .latin_square import carryover_counts, williams_design
+from study.protocol.blinding import assign_labels
+from study.protocol.latin_square import carryover_counts, williams_design
 
 __all__ = ["allocate", "next_slot", "block_order", "balance"]
 

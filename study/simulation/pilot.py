@@ -16,12 +16,12 @@ from controllers.plant import Plant
 from controllers.references import TRAJECTORY_TYPES, TrackConfig, make_track
 from controllers.runtime import CONDITIONS, make_controller
 
-from .allocation import allocate
-from .config import StudyConfig
-from .protocol import course
-from .runs import RunQuality, RunStatus, StepKind, end_run, judge_end
-from .store import list_subjects, log_event
-from .virtual_subject import SubjectTraits, VirtualSubject, draw_cohort, draw_lq_cohort
+from study.protocol.allocation import allocate
+from study.protocol.config import StudyConfig
+from study.protocol.steps import course
+from study.protocol.runs import RunQuality, RunStatus, StepKind, end_run, judge_end
+from study.storage import list_subjects, log_event
+from study.simulation.virtual_subject import SubjectTraits, VirtualSubject, draw_cohort, draw_lq_cohort
 
 __all__ = ["PilotRun", "PilotResult", "run_pilot", "simulate_run",
            "run_pilot_db", "QuestionnaireModel", "QUESTIONNAIRE", "run_effort",
@@ -192,12 +192,12 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
                  faults: PilotFaults = PilotFaults()) -> dict:
     """Run ``n_subjects`` virtual subjects through the real protocol into the database.
 
-    Every step goes through :class:`study.protocol.Protocol` and the samples through the
+    Every step goes through :class:`study.protocol.steps.Protocol` and the samples through the
     sample writer, exactly as for a person; ``faults`` make some runs fail as real ones do.
     Returns ``{"subjects": [...], "elapsed_s", "faults": counts}``.
     """
-    from .service import enrol
-    from .writer import SampleWriter
+    from study.protocol.service import enrol
+    from study.storage.writer import SampleWriter
     if n_subjects < 1:
         raise ValueError(f"subjects: expected ≥ 1, got {n_subjects}")
     t0 = time.perf_counter()

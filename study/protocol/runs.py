@@ -151,7 +151,7 @@ def end_run(protocol, outcome: RunOutcome):
     A ``restarted`` outcome is recorded by :meth:`Protocol.restart_run` instead, in the
     transaction that also logs the restart and its reason.
     """
-    from . import store as st
+    from study import storage as st
     if outcome.status == RunStatus.RESTARTED:
         raise ValueError("a restart is recorded by Protocol.restart_run (with its reason)")
     if outcome.status == RunStatus.COMPLETE:

@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import store as _store
-from .store import connect, file_identity, insert_samples, migrate
+from study import storage as _store
+from study.storage import connect, file_identity, insert_samples, migrate
 
 log = logging.getLogger("lisc.writer")
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from controllers import ControllerSet, PAPER_PARAMS, VMParams, published_controller_set
 
-from .files import load_document
+from study.protocol.files import load_document
 
 __all__ = ["DesignFileError", "load_controller_set"]
 

@@ -472,5 +472,5 @@ def _stale_fraction(d, default) -> float:
 
 
 def load_config(path) -> StudyConfig:
-    from .files import load_document
+    from study.protocol.files import load_document
     return parse_config(load_document(path, what="study config", error=ConfigError, fmt="toml"))

@@ -5,10 +5,10 @@ import dataclasses
 
 from controllers import ControllerSet, VMParams
 
-from . import store as st
-from .config import StudyConfig
-from .designs import load_controller_set
-from .protocol import Protocol, plan_for_subject
+from study import storage as st
+from study.protocol.config import StudyConfig
+from study.protocol.designs import load_controller_set
+from study.protocol.steps import Protocol, plan_for_subject
 
 __all__ = ["create_study", "load_study", "enrol", "LoadedStudy"]
 

@@ -1,0 +1,14 @@
+"""The study's protocol: what a subject goes through, in which order, under which label.
+
+========================  ==============================================================
+:mod:`.config`            the study file (TOML): durations, conditions, items, hypotheses
+:mod:`.steps`             the steps of a subject and the persisted state machine over them
+:mod:`.runs`              a run's life: statuses, phases, the rule and record of its end
+:mod:`.allocation`        counterbalancing: permuted blocks over the Latin-square orders
+:mod:`.latin_square`      the Williams design
+:mod:`.blinding`          the neutral labels
+:mod:`.designs`           the controller set a study drives (design files)
+:mod:`.service`           creating a study and enrolling a subject
+:mod:`.files`             reading the documents a study is made from
+========================  ==============================================================
+"""
