@@ -22,7 +22,7 @@ import numpy as np
 
 from controllers import PAPER_PARAMS, published_controller_set
 from controllers.human_input import InputMap
-from study.protocol.config import QuestionItem
+from study.protocol.texts import QuestionItem
 from study.simulation.pilot import QUESTIONNAIRE
 from study.simulation.virtual_subject import VirtualSubject, draw_cohort
 

@@ -107,7 +107,7 @@ def main():
     print(f"NC effort (mean |ȧ| + mean |α̇|): mean {e.mean():.4f}, SD {e.std(ddof=1):.4f} "
           f"(QuestionnaireModel.effort_ref = {QUESTIONNAIRE.effort_ref})")
     # the questionnaire on NC: the simulated answers' mean and SD beside the paper's
-    from study.protocol.config import PAPER_ITEMS
+    from study.protocol.texts import PAPER_ITEMS
     paper_q = {"Q1": PUBLISHED.q1[0], "Q2": PUBLISHED.q2[0], "Q3": PUBLISHED.q3[0]}
     for s in seeds:
         st = cohort_stats(COHORT, s)

@@ -117,7 +117,8 @@ def cmd_export(args) -> int:
 def cmd_plan(args) -> int:
     from study.analysis.analyze import AnalysisError
     from study.analysis.planning import inputs_from_paper, inputs_from_pilot, plan, prereg_markdown
-    from study.protocol.config import ConfigError, StudyConfig, load_config
+    from study.protocol.config import StudyConfig, load_config
+    from study.protocol.fields import ConfigError
     try:
         cfg = load_config(args.study) if args.study else StudyConfig()
     except ConfigError as exc:

@@ -15,7 +15,8 @@ def cmd_serve(args) -> int:
     import uvicorn
     from app.config import Settings, experimenter_token
     from app.main import create_app
-    from study.protocol.config import ConfigError, load_config
+    from study.protocol.config import load_config
+    from study.protocol.fields import ConfigError
     from study.protocol.designs import DesignFileError, load_controller_set
     cfg = None
     if args.study:

@@ -46,7 +46,8 @@ def cmd_simulate(args) -> int:
 
 
 def _study_config(args):
-    from study.protocol.config import ConfigError, StudyConfig, load_config
+    from study.protocol.config import StudyConfig, load_config
+    from study.protocol.fields import ConfigError
     if args.study:
         try:
             return load_config(args.study), Path(args.study).read_text()

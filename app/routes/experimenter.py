@@ -14,7 +14,8 @@ from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Resp
 
 from study import storage as st
 from study.analysis.analyze import AnalysisError, analyze
-from study.protocol.config import ConfigError, parse_config
+from study.protocol.config import parse_config
+from study.protocol.fields import ConfigError
 from study.protocol.designs import DesignFileError
 from study.outputs.export import export_csv
 from study.protocol.steps import steps

@@ -16,7 +16,7 @@ from fastapi.responses import FileResponse
 from pydantic import TypeAdapter, ValidationError
 
 from study import storage as st
-from study.protocol.config import subject_texts
+from study.protocol.texts import subject_texts
 from study.protocol.steps import ProtocolError, n_runs, steps
 
 from ..pages import STATIC

@@ -8,7 +8,8 @@ import numpy as np
 
 from study.analysis import statistics as stt
 from study import storage as st
-from study.protocol.config import StudyConfig, TestFamily, families_of
+from study.protocol.config import StudyConfig
+from study.protocol.hypotheses import TestFamily, families_of
 from study.protocol.steps import steps
 from study.protocol.service import load_study
 from study.analysis.tables import runs_frame

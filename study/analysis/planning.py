@@ -19,7 +19,8 @@ import scipy.stats as ss
 from controllers import PUBLISHED
 
 from study.analysis import statistics as stt
-from study.protocol.config import StudyConfig, families_of
+from study.protocol.config import StudyConfig
+from study.protocol.hypotheses import families_of
 
 __all__ = ["PlanInputs", "Plan", "inputs_from_paper", "inputs_from_pilot", "plan",
            "prereg_markdown", "per_test_alpha"]

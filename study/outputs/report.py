@@ -246,7 +246,7 @@ def _assumption_rows(res) -> list:
 
 
 def _methods(res, study, cfg, runs) -> str:
-    from study.protocol.config import families_of
+    from study.protocol.hypotheses import families_of
     fams = "; ".join(f"{f.name} ({f.hypothesis} on {', '.join(f.outcomes)}: α = {f.alpha:g}, "
                      f"{f.correction}{'' if f.m is None else f' over m = {f.m}'})"
                      for f in families_of(cfg))

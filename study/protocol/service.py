@@ -8,6 +8,7 @@ from controllers import ControllerSet, VMParams
 from study import storage as st
 from study.protocol.config import StudyConfig
 from study.protocol.designs import load_controller_set
+from study.protocol.allocation import next_slot
 from study.protocol.steps import Protocol, plan_for_subject
 
 __all__ = ["create_study", "load_study", "enrol", "LoadedStudy"]
@@ -48,5 +49,12 @@ def enrol(*, store: st.Store, study: LoadedStudy, code: str, age: int | None = N
     if gender is not None and (not isinstance(gender, str) or len(gender) > 32):
         raise ValueError("gender: expected text of at most 32 characters")
     return st.add_subject(store=store, study_id=study.id, code=code.strip(),
-                          plan_for=lambda idx, slot: plan_for_subject(study.config, idx, slot),
+                          plan_for=lambda idx, taken: _plan(study.config, idx, taken),
                           age=age, gender=gender)
+
+
+def _plan(config: StudyConfig, idx: int, taken: set) -> tuple:
+    """``(slot, sequence_index, order, labels, trajectories)`` of the ``idx``-th enrolment:
+    the lowest slot no active subject holds (a withdrawn subject's is reused first)."""
+    slot = next_slot(taken)
+    return (slot, *plan_for_subject(config, idx, slot))

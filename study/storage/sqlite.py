@@ -180,14 +180,13 @@ def list_studies(*, store: Store) -> list[StudyRow]:
 
 def add_subject(*, store: Store, study_id: int, code: str, plan_for, age: int | None = None,
                 gender: str | None = None) -> SubjectRow:
-    """Enrol a subject; ``plan_for(idx, slot)`` gives ``(sequence_index, order, labels,
-    trajectories)``.
+    """Enrol a subject; ``plan_for(idx, taken)`` gives ``(slot, sequence_index, order, labels,
+    trajectories)`` for the ``idx``-th enrolment while the active subjects hold the slots
+    ``taken`` (the protocol's allocation decides; the store only persists).
 
-    The enrolment index, the slot (the lowest one no active subject holds: a withdrawn
-    subject's is reused) and the plan are decided inside the same transaction, so two
-    concurrent enrolments cannot get the same index or slot.
+    The enrolment index, the slot and the plan are decided inside the same transaction, so
+    two concurrent enrolments cannot get the same index or slot.
     """
-    from study.protocol.allocation import next_slot
     with store.tx() as c:
         if c.execute("SELECT 1 FROM studies WHERE id = ?", (study_id,)).fetchone() is None:
             raise NotFound(f"no study {study_id}")
@@ -196,10 +195,10 @@ def add_subject(*, store: Store, study_id: int, code: str, plan_for, age: int | 
             raise StoreError(f"subject {code!r} already exists in this study")
         idx = c.execute("SELECT COUNT(*) FROM subjects WHERE study_id = ?",
                         (study_id,)).fetchone()[0]
-        slot = next_slot(r[0] for r in c.execute(
+        taken = {r[0] for r in c.execute(
             "SELECT slot FROM subjects WHERE study_id = ? AND withdrawn_at IS NULL",
-            (study_id,)))
-        seq, order, labels, trajs = plan_for(idx, slot)
+            (study_id,))}
+        slot, seq, order, labels, trajs = plan_for(idx, taken)
         token = secrets.token_urlsafe(24)
         cur = c.execute(
             "INSERT INTO subjects (study_id, code, idx, slot, sequence_index, order_json, "

@@ -12,7 +12,7 @@ from controllers import PUBLISHED, published_controller_set
 from controllers.model import PAPER_PARAMS
 from controllers.references import TrackConfig, make_track
 from study import storage as st
-from study.protocol.config import PAPER_ITEMS
+from study.protocol.texts import PAPER_ITEMS
 from study.simulation.pilot import QUESTIONNAIRE, run_effort, simulate_run
 from study.simulation.virtual_subject import COHORT, draw_cohort
 

@@ -10,7 +10,8 @@ from statsmodels.stats.power import TTestPower
 
 from app.cli import main
 from study.analysis import statistics as stt
-from study.protocol.config import ConfigError, StudyConfig, parse_config
+from study.protocol.config import StudyConfig, parse_config
+from study.protocol.fields import ConfigError
 from study.analysis.planning import inputs_from_paper, inputs_from_pilot, plan
 
 

@@ -5,7 +5,8 @@ import tomllib
 import pytest
 
 from study import storage as st
-from study.protocol.config import DEFAULT_TOML, ConfigError, StudyConfig, load_config, parse_config
+from study.protocol.config import DEFAULT_TOML, StudyConfig, load_config, parse_config
+from study.protocol.fields import ConfigError
 from study.protocol.steps import ProtocolError, plan_for_subject
 from study.protocol.service import create_study, enrol, load_study
 
