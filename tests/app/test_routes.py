@@ -8,6 +8,7 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
+from app.bot import condition_names_in
 from app.config import Settings
 from app.deps import get_replays, require_experimenter
 from app.main import create_app
@@ -16,7 +17,6 @@ from study import storage as st
 TOKEN = "in-process-token-0123456789"
 STUDY = 'name = "in-process"\nseed = 5\nfamiliarisation_s = 1.0\nrun_s = 1.0\n'
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-CONDITION_NAMES = ("NC", "FISC", "LISC", "FI", "LI")
 
 
 @pytest.fixture
@@ -139,13 +139,6 @@ def _drive_one(ws, frames: list, seq: list) -> None:
         if json.loads(msg)["type"] == "step_changed":
             return
     pytest.fail(f"the run did not end: {frames[-3:]}")
-
-
-def condition_names_in(frames) -> list:
-    """Every condition name (as a word) in what the subject's socket received."""
-    import re
-    pat = re.compile(r"\b(" + "|".join(CONDITION_NAMES) + r")\b")
-    return sorted({m for f in frames for m in pat.findall(f)})
 
 
 def _practice_and_first_trial(client, tok) -> list:
