@@ -68,11 +68,15 @@ def env(tmp_path_factory):
     assert by.running.wait(20)
     time.sleep(0.5)
     hid, htok = new_subject(srv.url, "H1")
-    yield {"srv": srv, "bystander": by, "t0": api(srv.url, "/api/x/ticks"), "hostile": htok,
+    env = {"srv": srv, "bystander": by, "t0": api(srv.url, "/api/x/ticks"), "hostile": htok,
            "hostile_id": hid}
-    by.stop.set()
-    by.thread.join(5)
-    srv.stop()
+    yield env
+    try:
+        _check_the_bystander_and_the_database(env)
+    finally:
+        by.stop.set()
+        by.thread.join(5)
+        srv.stop()
     print("\nhostile cases tried:", json.dumps(CASES, sort_keys=True))
 
 
@@ -376,9 +380,11 @@ def test_oversized_body_and_path_tricks(env):
         assert b"root:" not in body and b"experimenter_token" not in body
 
 
-# -- the bystander and the database, after all of the above ---------------------------
+# -- the bystander and the database, after all the tests of this module -----------------
 
-def test_y_bystander_kept_its_rate_and_nothing_invalid_was_stored(env):
+def _check_the_bystander_and_the_database(env):
+    """After every test of this module, whatever their order (the env fixture's teardown
+    runs it): the bystander kept its rate and nothing invalid was stored."""
     t1 = api(env["srv"].url, "/api/x/ticks")
     diag = {k: t1[k] for k in ("max_lateness_s", "gc_max_s", "gc_max_by_gen_s")}
     # Target: 0 missed ticks. Met in every run of this module alone (6 of 6); in 2 of 6 full
@@ -402,8 +408,9 @@ def test_y_bystander_kept_its_rate_and_nothing_invalid_was_stored(env):
     ev = st.list_events(store=store)
     store.close()
     assert bad == 0
-    assert n > 25 * 5
-    assert sum(1 for e in ev if e.kind == "message_rejected") > 0  # audited
+    assert n >= t1["ticks"] > 25     # every tick before t1 has its sample stored
+    if CASES.get("websocket messages") or CASES.get("websocket raw text"):
+        assert sum(1 for e in ev if e.kind == "message_rejected") > 0  # audited
     from study.protocol.config import StudyConfig
     items = {i.id: i for i in StudyConfig().items}
     for (a,) in qs:  # a generated body that was a complete, in-range questionnaire is fine
@@ -415,28 +422,45 @@ def test_y_bystander_kept_its_rate_and_nothing_invalid_was_stored(env):
     assert all(re.fullmatch(r"[A-Za-z0-9_.\-]{1,64}", c) for c in codes)
 
 
-def test_z1_no_experimenter_data_from_a_subject_link(env):
+# -- bad tokens, from another address: their backoff slows no other test ------------------
+
+def get_from(url, path, token=TOKEN, source="127.0.0.2"):
+    """``(status, body)`` of a GET sent from another loopback address (the token backoff is
+    per address, so these tests cannot slow the others, whatever the order)."""
+    import http.client
+    from urllib.parse import urlsplit
+    u = urlsplit(url)
+    c = http.client.HTTPConnection(u.hostname, u.port, timeout=10, source_address=(source, 0))
+    try:
+        c.request("GET", path, headers={"Authorization": f"Bearer {token}"} if token else {})
+        r = c.getresponse()
+        return r.status, r.read()
+    finally:
+        c.close()
+
+
+def test_no_experimenter_data_from_a_subject_link(env):
     url, tok = env["srv"].url, env["hostile"]
     for path in ["/api/x/studies", "/api/x/studies/1/subjects", "/api/x/health",
                  "/api/x/studies/1/export", "/api/x/studies/1/analysis"]:
         for token in (tok, "", "Bearer " + tok):
-            status, _ = get(url, path, token=token)
+            status, _ = get_from(url, path, token=token, source="127.0.0.3")
             count("http subject-token on experimenter routes")
             assert status == 401, (path, status)
 
 
-def test_z2_token_brute_force_is_slowed_never_a_lockout(env):
-    """Failed tokens (from z1 and here) are answered ever more slowly from this address
+def test_token_brute_force_is_slowed_never_a_lockout(env):
+    """Failed tokens are answered ever more slowly from their address
     (backoff, capped at 1 s), but the right token is accepted at once: no one on the same
     NAT or proxy can keep the experimenter out (issue 11 §5)."""
     url = env["srv"].url
     took = []
     for i in range(15):
         t0 = time.monotonic()
-        code = get(url, "/api/x/studies", token=f"guess-{i:04d}-0123456789abcdef")[0]
+        code = get_from(url, "/api/x/studies", token=f"guess-{i:04d}-0123456789abcdef")[0]
         took.append(time.monotonic() - t0)
         assert code == 401
     count("http bad experimenter tokens", 15)
     assert max(took[-3:]) >= 0.5               # slowed
     t0 = time.monotonic()
-    assert get(url, "/api/x/studies")[0] == 200 and time.monotonic() - t0 < 0.5
+    assert get_from(url, "/api/x/studies")[0] == 200 and time.monotonic() - t0 < 0.5
