@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-__all__ = ["TrackConfig", "Track", "make_track", "TRAJECTORY_TYPES", "DEFAULT_SEEDS",
+__all__ = ["TrackConfig", "Track", "make_track", "TRAJECTORY_TYPES", "DEFAULT_SEEDS", "TICK_S",
            "FAMILIARISATION_SEED"]
 
 TRAJECTORY_TYPES = ("step", "v")
@@ -27,6 +27,8 @@ TRAJECTORY_TYPES = ("step", "v")
 DEFAULT_SEEDS = {"step": 101, "v": 202}
 #: The familiarisation's own step course (not the trial step course's first part).
 FAMILIARISATION_SEED = 303
+#: The tick of every run, s (SPEC: a fixed 25 Hz); the pages get it from the server.
+TICK_S = 0.04
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,7 +36,7 @@ class TrackConfig:
     kind: str = "step"
     duration: float = 100.0
     v: float = 1.25
-    dt: float = 0.04
+    dt: float = TICK_S
     seed: int | None = None
     lead_in: float = 5.0
     step_level_max: float = 0.8

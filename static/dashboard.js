@@ -2,13 +2,18 @@
 const $ = (id) => document.getElementById(id);
 let studyId = null, liveSubject = null, replayKey = null;
 
+// The experimenter's calls: a lost session goes back to the login.
 async function j(url, body, method) {
-  const r = await fetch(url, body === undefined && !method ? {} : {method: method || "POST",
-    headers: {"Content-Type": "application/json"}, body: JSON.stringify(body || {})});
-  if (r.status === 401) { location.href = "/login"; throw new Error("login"); }
-  const d = await r.json().catch(() => ({}));
-  if (!r.ok) throw new Error(typeof d.detail === "string" ? d.detail : JSON.stringify(d.detail));
-  return d;
+  try { return await lisc.request(url, body, method); }
+  catch (e) { if (e.status === 401) location.href = "/login"; throw e; }
+}
+
+// A poll that fails says so under the subjects (and clears once one succeeds again).
+function polled(fn) {
+  return async () => {
+    try { await fn(); $("poll-err").textContent = ""; }
+    catch (e) { $("poll-err").textContent = `Not up to date: ${e.message}`; }
+  };
 }
 
 async function loadStudies() {
@@ -20,7 +25,7 @@ async function loadStudies() {
   $("add-btn").disabled = !studyId;
   links();
 }
-$("study").onchange = () => { studyId = +$("study").value; links(); refresh(); };
+$("study").onchange = () => { studyId = +$("study").value; links(); safeRefresh(); };
 
 function links() {
   $("dl-report").href = `/api/x/studies/${studyId}/report`;
@@ -74,7 +79,7 @@ async function refresh() {
         : `Reason to ${what} the run of ${s.code}:`);
       if (needReason && !reason) return;
       try { await j(`/api/x/subjects/${s.id}/${what}`, needReason ? {reason} : {}); } catch (e) { alert(e.message); }
-      refresh();
+      safeRefresh();
     };
     tr.querySelector(".p").onclick = act("pause", true);
     tr.querySelector(".r").onclick = act("resume", false);
@@ -106,7 +111,7 @@ $("add").onsubmit = async (e) => {
   const body = {code: $("code").value.trim()};
   if ($("age").value) body.age = parseInt($("age").value, 10);
   if ($("gender").value) body.gender = $("gender").value;
-  try { await j(`/api/x/studies/${studyId}/subjects`, body); $("add").reset(); refresh(); }
+  try { await j(`/api/x/studies/${studyId}/subjects`, body); $("add").reset(); safeRefresh(); }
   catch (err) { $("add-err").textContent = err.message; }
 };
 
@@ -184,10 +189,10 @@ $("analyze").onclick = async () => {
 };
 
 // Replay: open a recorded run (POST: it creates a viewer), then seek with the slider or play.
-let replayN = 0, replayTimer = null, seeking = false;
+let replayN = 0, replayDt = 0.04, replayTimer = null, seeking = false;
 async function replaySeek(k) {
   $("replay-k").value = k;
-  $("replay-t").textContent = `${(k * 0.04).toFixed(2)} s`;
+  $("replay-t").textContent = `${(k * replayDt).toFixed(2)} s`;
   if (seeking) return;   // one seek in flight; the next tick sends the newest position
   seeking = true;
   try { await j(`/api/x/replay/${replayKey}/seek`, {k}); $("replay-err").textContent = ""; }
@@ -205,12 +210,11 @@ $("replay-open").onclick = async () => {
     const r = await j(`/api/x/runs/${$("replay-run").value}/replay`, {});
     // the previous replay's viewer key goes back to the server
     if (replayKey) j(`/api/x/replay/${replayKey}/close`, {}).catch(() => {});
-    replayKey = r.key; replayN = r.n;
+    replayKey = r.key; replayN = r.n; replayDt = r.dt;   // the server's tick, s
     $("replay-k").max = Math.max(0, r.n - 1); $("replay-k").value = 0;
     $("replay-k").disabled = r.n === 0; $("replay-play").disabled = r.n === 0;
     $("replay-t").textContent = r.n ? "0.00 s" : "no samples";
-    const proto = location.protocol === "https:" ? "wss" : "ws";
-    $("replay-view").src = `/viewer/?websocket=${proto}://${location.host}/v/${r.key}`;
+    $("replay-view").src = `/viewer/?websocket=${lisc.socketUrl(`/v/${r.key}`)}`;
   } catch (e) { $("replay-err").textContent = e.message; }
 };
 $("replay-k").oninput = () => { replayStop(); if (replayKey) replaySeek(+$("replay-k").value); };
@@ -220,8 +224,8 @@ $("replay-play").onclick = () => {
   if (k0 >= replayN - 1) k0 = 0;
   const t0 = performance.now();
   $("replay-play").textContent = "Pause";
-  replayTimer = setInterval(() => {   // in real time: 25 samples a second
-    const k = Math.min(replayN - 1, k0 + Math.round((performance.now() - t0) / 40));
+  replayTimer = setInterval(() => {   // in real time: one sample per tick
+    const k = Math.min(replayN - 1, k0 + Math.round((performance.now() - t0) / (1000 * replayDt)));
     replaySeek(k);
     if (k >= replayN - 1) replayStop();
   }, 100);
@@ -229,10 +233,13 @@ $("replay-play").onclick = () => {
 
 $("create").onclick = async () => {
   $("create-err").textContent = "";
-  try { const r = await j("/api/x/studies", {config_toml: $("toml").value}); studyId = r.id; await loadStudies(); refresh(); }
+  try { const r = await j("/api/x/studies", {config_toml: $("toml").value}); studyId = r.id; await loadStudies(); safeRefresh(); }
   catch (e) { $("create-err").textContent = e.message; }
 };
-$("logout").onclick = async () => { await fetch("/logout", {method: "POST"}); location.href = "/login"; };
+$("logout").onclick = async () => {
+  try { await lisc.request("/logout", {}); } catch (_) { /* gone either way: back to the login */ }
+  location.href = "/login";
+};
 
 async function health() {
   try { const h = await j("/api/x/health");
@@ -241,8 +248,9 @@ async function health() {
   } catch (e) { $("health").textContent = "server unreachable"; $("health").className = "conn bad"; }
 }
 
-loadStudies().then(refresh);
-setInterval(refresh, 2000);
-setInterval(plot, 250);
+const safeRefresh = polled(refresh), safePlot = polled(plot);
+polled(loadStudies)().then(safeRefresh);
+setInterval(safeRefresh, 2000);
+setInterval(safePlot, 250);
 setInterval(health, 2000);
 health();

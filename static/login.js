@@ -7,26 +7,14 @@ if (new URLSearchParams(location.search).has("failed"))
   err.textContent = "That link's token is not this server's: paste the token `lisc serve` " +
     "printed (or the one in lisc-token.txt beside the database).";
 
-// FastAPI's errors: {"detail": "text"} or, for a malformed body, {"detail": [{msg: …}, …]}
-function detailText(body, fallback) {
-  const d = body && body.detail;
-  if (typeof d === "string") return d;
-  if (Array.isArray(d)) return d.map(x => (x && x.msg) || String(x)).join("; ");
-  return fallback;
-}
-
 document.getElementById("f").onsubmit = async (e) => {
   e.preventDefault();
-  let r;
+  err.textContent = "";
   try {
-    r = await fetch("/login", {method: "POST", headers: {"Content-Type": "application/json"},
-      body: JSON.stringify({token: document.getElementById("token").value})});
-  } catch (_) {
-    err.textContent = "The server does not answer: is `lisc serve` running?";
-    return;
+    await lisc.request("/login", {token: document.getElementById("token").value});
+    location.href = "/dashboard";
+  } catch (x) {
+    err.textContent = x.status === 401 ? "Wrong token." :
+      x.status === 0 ? "The server does not answer: is `lisc serve` running?" : x.message;
   }
-  if (r.ok) { location.href = "/dashboard"; return; }
-  let body = null;
-  try { body = await r.json(); } catch (_) { /* not JSON */ }
-  err.textContent = r.status === 401 ? "Wrong token." : detailText(body, "login failed");
 };

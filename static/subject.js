@@ -18,12 +18,20 @@ function show(id) {
   for (const s of document.querySelectorAll("main > section")) s.classList.toggle("on", s.id === id);
 }
 
-async function api(path, body) {
-  const r = await fetch(`/api/s/${token}/${path}`, body === undefined ? {} :
-    {method: "POST", headers: {"Content-Type": "application/json"}, body: JSON.stringify(body)});
-  const data = await r.json().catch(() => ({}));
-  if (!r.ok) throw new Error(typeof data.detail === "string" ? data.detail : "request failed");
-  return data;
+function api(path, body) { return lisc.request(`/api/s/${token}/${path}`, body); }
+
+// What went wrong, in the server's words, on the page itself (cleared by the next success).
+function pageError(text) { $("page-err").textContent = text || ""; }
+
+// A button's request: shown as failed on the page, the button usable again.
+function clicked(btn, fn) {
+  return async () => {
+    $(btn).disabled = true;
+    try { await fn(); pageError(""); }
+    catch (e) { pageError(e.message); }
+    finally { $(btn).disabled = false; }
+    refresh();
+  };
 }
 
 // A config's text as paragraphs (a blank line starts one), always as text, never markup.
@@ -43,7 +51,8 @@ function hudIdle() {
 
 async function refresh() {
   if (refused) return;
-  try { view = await api("state"); } catch (e) { setTimeout(refresh, 1000); return; }
+  try { view = await api("state"); }
+  catch (e) { pageError(e.message); setTimeout(refresh, 1000); return; }
   if (refused) return;  // a refusal may arrive while the request was under way
   const s = view.step;
   paragraphs($("consent-text"), view.texts.consent);
@@ -83,7 +92,6 @@ function setViewer(key) {
   if (!key) return;
   if (key === viewerKey && Date.now() - viewerLoadedAt < 3000) return;
   viewerKey = key; viewerLoadedAt = Date.now();
-  const proto = location.protocol === "https:" ? "wss" : "ws";
   // viser's client retries only while its frame has focus; the frame never gets focus here
   // (the steering keys stay on this page), so a lost viewer is reloaded instead.
   // ?dpr=0.5 on the subject link fixes the view's render scale (for slow machines).
@@ -91,7 +99,7 @@ function setViewer(key) {
   const fixed = dpr && /^[0-9.]+$/.test(dpr) ? `&fixedDpr=${dpr}` : "";
   // The view's socket goes through this page's own host and port (the app relays it to
   // the current run's view). One address for the whole session: the browser caches it.
-  $("viewer").src = `/viewer/?websocket=${proto}://${location.host}/v/s/${token}${fixed}`;
+  $("viewer").src = `/viewer/?websocket=${lisc.socketUrl(`/v/s/${token}`)}${fixed}`;
 }
 
 // The rendered frame rate of the view (animation frames of its window per second). Below
@@ -138,7 +146,6 @@ function onState(m) {
 }
 
 function connect() {
-  const proto = location.protocol === "https:" ? "wss" : "ws";
   sock.onmessage = (ev) => {
     const e = ev.data;
     if (e.type === "open") { wsOpen = true; conn(true); refresh(); return; }
@@ -163,7 +170,7 @@ function connect() {
       return;
     }
     const m = JSON.parse(e.data);
-    if (m.type === "state") onState(m);
+    if (m.type === "state") { starting = false; onState(m); }
     else if (m.type === "viewer") setViewer(m.key);
     else if (m.type === "step_changed") {
       live = null; notice = m.notice || ""; hudIdle(); refresh();
@@ -173,9 +180,13 @@ function connect() {
       $("hud-conn").classList.add("hidden");   // this tab is not connecting: say nothing about it
       $("refused-text").textContent = m.message; show("refused");
     }
-    else if (m.type === "error") console.warn(m.message);
+    else if (m.type === "error") {
+      // a refused start gives the button back, with the reason; anything else is shown
+      if (starting) { starting = false; overlay(m.message, "", true); }
+      else pageError(m.message);
+    }
   };
-  sock.postMessage({type: "connect", url: `${proto}://${location.host}/ws/s/${token}`});
+  sock.postMessage({type: "connect", url: lisc.socketUrl(`/ws/s/${token}`)});
 }
 
 function conn(ok) {
@@ -227,10 +238,12 @@ window.addEventListener("blur", () => keys.clear());
 $("shield").addEventListener("mousedown", (e) => { e.preventDefault(); document.body.focus(); });
 $("viewer").addEventListener("load", () => { document.body.focus(); });
 
-$("btn-consent").onclick = async () => { await api("consent", {}); refresh(); };
-$("btn-instructions").onclick = async () => { await api("instructions", {}); refresh(); };
+$("btn-consent").onclick = clicked("btn-consent", () => api("consent", {}));
+$("btn-instructions").onclick = clicked("btn-instructions", () => api("instructions", {}));
+let starting = false;       // a start was sent and neither a state nor an error came back
 $("btn-start").onclick = () => {
   send({type: "start"});
+  starting = true;
   overlay("Starting…", "", false);
   document.body.focus();
 };
@@ -280,11 +293,7 @@ $("btn-q").onclick = async () => {
   catch (e) { $("q-err").textContent = e.message; }
   finally { $("btn-q").disabled = false; }
 };
-$("btn-final").onclick = async () => {
-  $("btn-final").disabled = true;
-  try { await api("final", {notes: $("f-notes").value}); } finally { $("btn-final").disabled = false; }
-  refresh();
-};
+$("btn-final").onclick = clicked("btn-final", () => api("final", {notes: $("f-notes").value}));
 
 connect();
 refresh();

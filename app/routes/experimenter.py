@@ -12,6 +12,7 @@ from pathlib import Path
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
 
+from controllers.references import TICK_S
 from study import storage as st
 from study.analysis.analyze import AnalysisError, analyze
 from study.protocol.config import parse_config
@@ -271,7 +272,7 @@ def samples(run_id: RowId, _: ExperimenterDep, store: StoreDep):
 def replay(run_id: RowId, _: ExperimenterDep, replays: ReplaysDep, store: StoreDep):
     """Open a viser replay of a recorded run: returns the viewer key for the iframe."""
     run = st.get_run(store=store, run_id=run_id)
-    return {"key": replays.open(run), "n": run.n_samples or 0}
+    return {"key": replays.open(run), "n": run.n_samples or 0, "dt": TICK_S}
 
 
 # Seek and close run on the loop (async def), where the replay's view is drawn.

@@ -79,7 +79,13 @@ class _Tx:
 
     def __enter__(self):
         self.store.lock.acquire()
-        self.store.conn.execute("BEGIN IMMEDIATE")
+        try:
+            self.store.conn.execute("BEGIN IMMEDIATE")
+        except BaseException:
+            # A BEGIN that fails (the file locked by another program past the busy timeout,
+            # read-only, gone) must not keep the lock: every later request would hang on it.
+            self.store.lock.release()
+            raise
         return self.store.conn
 
     def __exit__(self, et, ev, tb):

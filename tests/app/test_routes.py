@@ -118,7 +118,7 @@ def test_replays_are_refused_without_a_viewer_and_reach_the_registry_with_one(cl
     client.app.dependency_overrides[get_replays] = Registry
     try:
         r = client.post(f"/api/x/runs/{run.id}/replay", json={}, headers=AUTH)
-        assert r.json() == {"key": "key-1", "n": 0}
+        assert r.json() == {"key": "key-1", "n": 0, "dt": 0.04}
         assert Registry.opened[0] == st.get_run(store=store, run_id=run.id)
         assert client.post("/api/x/replay/key-1/close", json={}, headers=AUTH).json() == {"ok": True}
         assert client.post("/api/x/replay/other/close", json={}, headers=AUTH).status_code == 404

@@ -164,3 +164,28 @@ def test_hashing_the_database_for_a_report_keeps_the_servers_locks(tmp_path):
         assert r.stdout.strip().split(",")[-2:] == ["before_report", "after_report"], r.stdout
     finally:
         store.close()
+
+
+def test_a_transaction_that_cannot_begin_leaves_the_store_usable(tmp_path):
+    """A BEGIN refused by a lock past the busy timeout kept the store's lock: every later
+    request of the server (the dashboard's too) hung for good, after one Start pressed
+    while another program held the database (found by tests/app/test_page_errors.py)."""
+    import sqlite3
+    import threading
+    store = st.open_store(str(tmp_path / "busy.db"))
+    other = sqlite3.connect(str(tmp_path / "busy.db"), isolation_level=None)
+    try:
+        store.conn.execute("PRAGMA busy_timeout = 50")
+        other.execute("BEGIN EXCLUSIVE")
+        with pytest.raises(sqlite3.OperationalError, match="locked"):
+            st.log_event(store=store, kind="probe")
+        other.execute("ROLLBACK")
+        done = threading.Event()
+        t = threading.Thread(target=lambda: (st.log_event(store=store, kind="probe"),
+                                             done.set()), daemon=True)
+        t.start()
+        assert done.wait(5), "the store's lock was left held"
+        assert [e.kind for e in st.list_events(store=store)] == ["probe"]
+    finally:
+        other.close()
+        store.close(timeout=1)
