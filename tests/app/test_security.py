@@ -376,13 +376,16 @@ def test_stored_scripts_do_not_run_in_any_page(srv, browser):
         # 2 s: one that ended before the abort arrived (409) is followed by the next.
         sp.wait_for_selector("#run.on", timeout=10000)
         deadline = time.time() + 90
-        aborted = False
+        aborted, tried = False, []
         while not aborted:
-            assert time.time() < deadline, "no drive could be aborted"
-            if sp.evaluate("typeof live !== 'undefined' && live !== null && "
-                           "live.phase === 'running'"):
-                code, _ = http(f"{srv.url}/api/x/subjects/{s['id']}/abort", method="POST",
-                               data=json.dumps({"reason": PAYLOAD}).encode(), token=TOKEN)
+            assert time.time() < deadline, f"no drive could be aborted: {tried[-5:]}"
+            # the server's own view of the drive (the page's may lag a state message)
+            row = next(r for r in api(srv.url, f"/api/x/studies/{study}/subjects")
+                       if r["id"] == s["id"])
+            if row["live"] is not None and row["live"]["phase"] == "running":
+                code, body = http(f"{srv.url}/api/x/subjects/{s['id']}/abort", method="POST",
+                                  data=json.dumps({"reason": PAYLOAD}).encode(), token=TOKEN)
+                tried.append((code, body[:120]))
                 aborted = code == 200
                 continue
             btn = sp.query_selector("#btn-start:not([disabled])")
