@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+from typing import TYPE_CHECKING
 
 from study import storage as st
 from study.protocol.service import LoadedStudy, load_study
@@ -13,6 +14,10 @@ from .auth import ExperimenterSessions
 from .config import Settings
 from .live import SessionManager
 from .replay import Replays
+
+if TYPE_CHECKING:   # the viewer and the limiter import the app's heavier parts
+    from .deps import AuthLimiter
+    from .scene import ViewerHub
 
 __all__ = ["AppState"]
 
@@ -26,10 +31,10 @@ class AppState:
     store: st.Store
     writer: SampleWriter
     sessions: SessionManager
-    viewer: object | None
+    viewer: ViewerHub | None
     replays: Replays | None
     token: str
-    limiter: object
+    limiter: AuthLimiter
     logins: ExperimenterSessions = dataclasses.field(default_factory=ExperimenterSessions)
     _studies: dict = dataclasses.field(default_factory=dict)
     _lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)

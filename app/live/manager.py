@@ -15,6 +15,8 @@ import logging
 import sqlite3
 import threading
 
+from study.protocol.service import LoadedStudy
+from study.protocol.steps import Step
 from study.storage.rows import RunRow, SubjectRow
 from study.protocol.runs import Phase, RunOutcome, RunStatus, end_run, judge_end
 
@@ -109,7 +111,7 @@ class SessionManager:
         k = lr.loop.k
         return lr.loop.samples[max(0, k - n): k]
 
-    def start(self, subject: SubjectRow, run: RunRow, step, study) -> LiveRun:
+    def start(self, subject: SubjectRow, run: RunRow, step: Step, study: LoadedStudy) -> LiveRun:
         old = self.runs.get(subject.id)
         if old is not None and old.task is not None and not old.task.done():
             old.task.cancel()

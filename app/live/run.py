@@ -26,11 +26,13 @@ from controllers.human_input import HeldInput
 from controllers.loop import ClosedLoop
 from controllers.plant import Plant
 from controllers.runtime import make_controller
-from study.protocol.steps import course, n_runs
+from study.protocol.service import LoadedStudy
+from study.protocol.steps import Step, course, n_runs
 from study.storage.rows import RunRow, SubjectRow
 from study.protocol.runs import Phase, RunOutcome, RunQuality, RunStatus, StepKind
 
 from ..scheduler import TickInfo, TickStats
+from .ports import SampleSink, TickScheduler, ViewerRegistry
 
 __all__ = ["LiveRun", "RunContext", "LiveSnapshot", "VIEW_CODES"]
 
@@ -65,11 +67,11 @@ class RunContext:
     :class:`~app.live.manager.SessionManager`): the writer (``event``, ``submit``), the tick
     groups (``add``, ``remove``), a way to queue a message for its subject's socket, the
     tick statistics, the viewer hub (or None), the end of a run, and two settings."""
-    writer: object
-    ticker: object
+    writer: SampleSink
+    ticker: TickScheduler
     push: Callable[[int, dict], None]
     stats: TickStats
-    viewer: object | None
+    viewer: ViewerRegistry | None
     finish: Callable[..., Awaitable[None]]
     countdown_s: float
     state_every: int
@@ -80,7 +82,8 @@ class LiveRun:
     """One subject's run: its closed loop, held input, pause reasons and view. It reaches
     the rest of the server only through its :class:`RunContext`."""
 
-    def __init__(self, ctx: RunContext, subject: SubjectRow, run: RunRow, step, study):
+    def __init__(self, ctx: RunContext, subject: SubjectRow, run: RunRow, step: Step,
+                 study: LoadedStudy):
         self.ctx = ctx
         self.subject_id = subject.id
         self.subject = subject
