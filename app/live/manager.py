@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import sqlite3
 import threading
 
@@ -196,9 +197,10 @@ class SessionManager:
         """
         if lr.ended:
             return None
+        n = lr.loop.k
         outcome = judge_end(lr.run.id, status, step_kind=lr.step.kind,
-                            samples_done=lr.loop.done, n_samples=lr.loop.k,
-                            rmse=lr.loop.rmse(), quality=lr.quality(),
+                            samples_done=lr.loop.done, n_samples=n,
+                            rmse=lr.loop.rmse() if n else math.nan, quality=lr.quality(),
                             max_stale_fraction=lr.max_stale_fraction, reason=reason)
         lr.ended, lr.outcome = outcome.status, outcome
         self.ticker.remove(lr)

@@ -315,3 +315,24 @@ def test_a_stalled_server_loop_does_not_read_as_silent_input(env):
     assert "input" not in reasons, reasons
     assert k1 > k0
     assert stale[k0:k1].sum() == 0, (k0, k1, np.flatnonzero(stale))
+
+
+@pytest.mark.parametrize("status", ["restarted", "aborted", "interrupted"])
+def test_a_run_stopped_before_its_first_tick_is_recorded(env, status):
+    """Restart or abort pressed before a run's first sample: the end's RMSE was computed
+    from no samples and the route answered 500 (found by the control test of issue 25's
+    redesign); the run is recorded with 0 samples and no RMSE."""
+    store, writer, make = env
+    study, subj = make(familiarisation_s=3.0, run_s=3.0)
+
+    async def go():
+        m, lr, _ = await _start(store, writer, study, subj)
+        assert lr.loop.k == 0
+        out = await m.stop_run(subj.id, status, "before it began")
+        if status == "restarted":
+            study.protocol.restart_run(subj.id, reason="before it began", ended=out)
+        return out
+    out = asyncio.run(go())
+    assert (out.status, out.n_samples, out.rmse) == (status, 0, None)
+    run = st.get_run(store=store, run_id=out.run_id)
+    assert (run.status, run.n_samples, run.rmse) == (status, 0, None)
