@@ -46,6 +46,8 @@ def test_a_refused_click_is_shown_and_the_page_moves_on(srv, browser):
     try:
         page.goto(f"{srv.url}/s/{tok}")
         page.wait_for_selector("#consent.on")
+        # the page refreshes once more when its socket opens: only then is it settled
+        wait_js(page, "document.getElementById('hud-conn').textContent === 'connected'")
         api(srv.url, f"/api/s/{tok}/consent", {}, token="")
         page.click("#btn-consent")
         page.wait_for_selector("#instructions.on")
