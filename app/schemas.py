@@ -6,6 +6,8 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from study.protocol.service import AGE_RANGE, CODE_MAX, GENDER_MAX
+
 __all__ = ["InputMessage", "StartMessage", "PingMessage", "ClientMessage", "QuestionnaireIn",
            "FinalIn", "SubjectCreate", "StudyCreate", "ReasonIn", "LoginIn", "SeekIn",
            "SubjectStateOut", "OkOut", "QuestionnaireOut", "NEUTRAL_LABEL"]
@@ -60,9 +62,10 @@ class FinalIn(_Strict):
 
 
 class SubjectCreate(_Strict):
-    code: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")
-    age: int | None = Field(default=None, ge=1, le=129)
-    gender: str | None = Field(default=None, max_length=32)
+    # the limits are the enrolment's own (study.protocol.service); the API adds the pattern
+    code: str = Field(min_length=1, max_length=CODE_MAX, pattern=r"^[A-Za-z0-9_.\-]+$")
+    age: int | None = Field(default=None, ge=AGE_RANGE[0], le=AGE_RANGE[1])
+    gender: str | None = Field(default=None, max_length=GENDER_MAX)
 
 
 class StudyCreate(_Strict):

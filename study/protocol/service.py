@@ -40,14 +40,22 @@ def load_study(*, store: st.Store, study_id: int) -> LoadedStudy:
                        protocol=Protocol(store, config))
 
 
+#: What an enrolment accepts (the API's request schema takes its limits from here).
+CODE_MAX = 64
+AGE_RANGE = (1, 129)
+GENDER_MAX = 32
+
+
 def enrol(*, store: st.Store, study: LoadedStudy, code: str, age: int | None = None,
           gender: str | None = None) -> st.SubjectRow:
-    if not isinstance(code, str) or not code.strip() or len(code) > 64:
-        raise ValueError("code: expected a subject ID of 1..64 characters")
-    if age is not None and (isinstance(age, bool) or not isinstance(age, int) or not 0 < age < 130):
-        raise ValueError("age: expected an integer between 1 and 129")
-    if gender is not None and (not isinstance(gender, str) or len(gender) > 32):
-        raise ValueError("gender: expected text of at most 32 characters")
+    lo, hi = AGE_RANGE
+    if not isinstance(code, str) or not code.strip() or len(code) > CODE_MAX:
+        raise ValueError(f"code: expected a subject ID of 1..{CODE_MAX} characters")
+    if age is not None and (isinstance(age, bool) or not isinstance(age, int)
+                            or not lo <= age <= hi):
+        raise ValueError(f"age: expected an integer between {lo} and {hi}")
+    if gender is not None and (not isinstance(gender, str) or len(gender) > GENDER_MAX):
+        raise ValueError(f"gender: expected text of at most {GENDER_MAX} characters")
     return st.add_subject(store=store, study_id=study.id, code=code.strip(),
                           plan_for=lambda idx, taken: _plan(study.config, idx, taken),
                           age=age, gender=gender)
