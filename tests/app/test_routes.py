@@ -8,7 +8,7 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
-from app.bot import condition_names_in
+from app.bot import InProcess, condition_names_in
 from app.config import Settings
 from app.deps import get_replays, require_experimenter
 from app.main import create_app
@@ -23,8 +23,11 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 def app(tmp_path):
     study = tmp_path / "study.toml"
     study.write_text(STUDY)
+    # A countdown as in a study: the page's input arrives before the first tick (without
+    # one, a run's first sample could be stale, and 1 of a 1 s run's 25 is over the 2 %
+    # that makes a trial run invalid).
     return create_app(Settings(db=str(tmp_path / "lisc.db"), study=str(study), viewer=False,
-                               token=TOKEN, countdown_s=0.0, state_every=1))
+                               token=TOKEN, countdown_s=1.0, state_every=1))
 
 
 @pytest.fixture
@@ -127,17 +130,22 @@ def test_replays_are_refused_without_a_viewer_and_reach_the_registry_with_one(cl
 
 
 def _drive_one(ws, frames: list, seq: list) -> None:
-    """Start the current run over the socket, hold an input, collect every frame until the
-    step moves on."""
-    ws.send_text(json.dumps({"type": "start"}))
+    """Start the current run over the socket and hold an input, sent 30 times a second as a
+    page does (not in step with the frames: a late frame must not make the input late);
+    collect every frame until the step moves on."""
+    ws.send(json.dumps({"type": "start"}))
     deadline = time.monotonic() + 20
+    t_next = time.monotonic()
     while time.monotonic() < deadline:
+        msg = ws.recv(max(0.0, t_next - time.monotonic()))
+        if msg is not None:
+            frames.append(msg)
+            if json.loads(msg)["type"] == "step_changed":
+                return
+            continue
+        t_next += 1 / 30
         seq[0] += 1
-        ws.send_text(json.dumps({"type": "input", "axes": [0.5, 0.0], "seq": seq[0]}))
-        msg = ws.receive_text()
-        frames.append(msg)
-        if json.loads(msg)["type"] == "step_changed":
-            return
+        ws.send(json.dumps({"type": "input", "axes": [0.5, 0.0], "seq": seq[0]}))
     pytest.fail(f"the run did not end: {frames[-3:]}")
 
 
@@ -145,7 +153,7 @@ def _practice_and_first_trial(client, tok) -> list:
     for step in ("consent", "instructions"):
         client.post(f"/api/s/{tok}/{step}", json={})
     frames, seq = [], [0]
-    with client.websocket_connect(f"/ws/s/{tok}") as ws:
+    with InProcess(client).socket(f"/ws/s/{tok}") as ws:
         _drive_one(ws, frames, seq)          # the familiarisation (condition None)
         _drive_one(ws, frames, seq)          # the first trial run: a real condition
     return frames
