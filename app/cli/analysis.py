@@ -32,9 +32,8 @@ def _print_analysis(res) -> None:
     print(f"study #{st_['id']} {st_['name']!r}: n = {res.n} complete of {res.n_enrolled} "
           f"({st_['controllers']} controllers, v = {st_['v']})")
     print(res.counterbalancing["note"])
-    from study.analysis.analyze import exclusion_text
     for e in res.excluded:
-        print(f"  excluded {e['subject']}: {exclusion_text(e)}")
+        print(f"  excluded {e.subject}: {e.text()}")
     print("\nRMSE of d_m, mean (SD) in m")
     for c, v in res.descriptives.items():
         print(f"  {c:5} {_num(v['mean'])} ({_num(v['sd'])})")

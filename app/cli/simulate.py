@@ -167,10 +167,10 @@ def _pilot_db(args) -> int:
                        progress=bar, faults=faults)
     elapsed = time.perf_counter() - t0
     bar.close()
-    subs = collect(store=store, study_id=sid)["subjects"]
+    subs = collect(store=store, study_id=sid).subjects
     table = {}
     for c in study.config.conditions:
-        v = [s["rmse"][c] for s in subs.values() if c in s["rmse"]]
+        v = [s.rmse[c] for s in subs.values() if c in s.rmse]
         table[c] = {"rmse_mean": float(np.mean(v)),
                     "rmse_sd": float(np.std(v, ddof=1)) if len(v) > 1 else 0.0}
     if args.out:

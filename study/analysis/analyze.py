@@ -11,10 +11,11 @@ from study import storage as st
 from study.protocol.config import StudyConfig
 from study.protocol.hypotheses import TestFamily, families_of
 from study.protocol.steps import steps
-from study.protocol.service import load_study
+from study.protocol.service import LoadedStudy, load_study
 from study.analysis.tables import runs_frame
 
-__all__ = ["collect", "exclusion_text", "analyze", "Analysis", "OutcomeResult", "FamilyResult", "AnalysisError",
+__all__ = ["collect", "CollectedStudy", "CollectedSubject", "Exclusion",
+           "analyze", "Analysis", "OutcomeResult", "FamilyResult", "AnalysisError",
            "data_quality"]
 
 
@@ -22,19 +23,74 @@ class AnalysisError(ValueError):
     """The database has no study, or too few complete subjects to test."""
 
 
-def exclusion_text(entry: dict) -> str:
-    """Why a subject enters no test, in words: ``withdrawn at the run step: felt unwell`` or
-    ``missing NC runs, FISC answers (at the questionnaire step)``; ``entry`` has ``missing``
-    and, where known, ``at_step``."""
-    missing = list(entry["missing"])
-    at = entry.get("at_step")
-    if missing and missing[0].startswith("withdrawn ("):
-        reason = missing[0][len("withdrawn ("):-1]
-        return f"withdrawn{f' at the {at} step' if at else ''}: {reason}"
-    return f"missing {', '.join(missing)}" + (f" (at the {at} step)" if at else "")
+@dataclasses.dataclass(frozen=True)
+class Exclusion:
+    """A subject who enters no test (or only some): what they lack and the step they
+    reached."""
+    subject: str
+    missing: tuple[str, ...]
+    at_step: str | None = None
+
+    def text(self) -> str:
+        """Why, in words: ``withdrawn at the run step: felt unwell`` or ``missing NC runs,
+        FISC answers (at the questionnaire step)``."""
+        at = self.at_step
+        if self.missing and self.missing[0].startswith("withdrawn ("):
+            reason = self.missing[0][len("withdrawn ("):-1]
+            return f"withdrawn{f' at the {at} step' if at else ''}: {reason}"
+        return f"missing {', '.join(self.missing)}" + (f" (at the {at} step)" if at else "")
+
+    def to_dict(self) -> dict:
+        return {"subject": self.subject, "missing": list(self.missing), "at_step": self.at_step}
 
 
-def collect(*, store: st.Store, study_id: int) -> dict:
+@dataclasses.dataclass(frozen=True)
+class CollectedSubject:
+    """One subject as the analysis sees them: their allocation, RMSE per condition (m; the
+    mean of the latest counted run of each trajectory), answers per condition (item id →
+    0–10), and what they lack."""
+    code: str
+    idx: int
+    sequence_index: int
+    order: tuple[str, ...]
+    labels: dict
+    trajectories: dict
+    rmse: dict                   # condition -> m, only conditions with every trajectory
+    answers: dict                # condition -> {item id: answer}
+    withdrawn: bool
+    rmse_complete: bool          # an RMSE for every condition, not withdrawn: RMSE tests
+    questionnaire_complete: bool  # answers for every condition, not withdrawn: item tests
+    missing: tuple[str, ...]     # "NC runs", "FISC questionnaire", "withdrawn (…)"
+    at_step: str
+    runs: dict                   # "condition/trajectory" -> the counted run's RMSE or None
+
+    @property
+    def complete(self) -> bool:
+        return not self.missing
+
+    def exclusion(self) -> Exclusion:
+        return Exclusion(self.code, self.missing, self.at_step)
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectedStudy:
+    """A study's data as the analysis, the report and the planning read it."""
+    study: LoadedStudy
+    subjects: dict               # code -> CollectedSubject, in enrolment order
+
+    def in_enrolment_order(self) -> list[CollectedSubject]:
+        return sorted(self.subjects.values(), key=lambda s: s.idx)
+
+    def rmse_complete(self) -> dict:
+        """code -> {condition: RMSE} of the subjects with every condition's RMSE."""
+        return {c: s.rmse for c, s in self.subjects.items() if s.rmse_complete}
+
+    def answers_complete(self) -> dict:
+        """code -> {condition: {item: answer}} of the subjects with every questionnaire."""
+        return {c: s.answers for c, s in self.subjects.items() if s.questionnaire_complete}
+
+
+def collect(*, store: st.Store, study_id: int) -> CollectedStudy:
     """Per subject: RMSE per condition (mean of the latest complete run of each trajectory)
     and the answers per condition; which subjects are complete and why others are not."""
     import pandas as pd
@@ -69,17 +125,14 @@ def collect(*, store: st.Store, study_id: int) -> dict:
         if s.withdrawn:   # a drop-out: their data enter no test
             missing = [f"withdrawn ({s.withdrawn_reason})"]
             missing_q = []
-        by_subject[s.code] = {
-            "idx": s.idx, "sequence_index": s.sequence_index,
-            "order": s.order, "labels": s.labels,
-            "trajectories": s.trajectories, "rmse": rmse,
-            "answers": answers, "rmse_complete": not missing,
-            "questionnaire_complete": not missing_q and not s.withdrawn,
-            "withdrawn": s.withdrawn,
-            "missing": missing + [f"{c} questionnaire" for c in missing_q],
-            "at_step": sp[s.step].kind, "runs": per_run.get(s.code, {}),
-        }
-    return {"study": study, "subjects": by_subject}
+        by_subject[s.code] = CollectedSubject(
+            code=s.code, idx=s.idx, sequence_index=s.sequence_index, order=tuple(s.order),
+            labels=s.labels, trajectories=s.trajectories, rmse=rmse, answers=answers,
+            withdrawn=s.withdrawn, rmse_complete=not missing,
+            questionnaire_complete=not missing_q and not s.withdrawn,
+            missing=tuple(missing + [f"{c} questionnaire" for c in missing_q]),
+            at_step=sp[s.step].kind, runs=per_run.get(s.code, {}))
+    return CollectedStudy(study=study, subjects=by_subject)
 
 
 def _pair(values: dict, a: str, b: str):
@@ -139,6 +192,8 @@ class Analysis:
     families: tuple
     data_quality: dict
     tests_note: str | None
+    #: the collected data the tests were run on (the report reads these, not the store again)
+    data: CollectedStudy | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @property
     def H1(self) -> stt.PairedTest | None:
@@ -156,7 +211,7 @@ class Analysis:
         cfg = self.config
         return _finite({
             "study": self.study, "n": self.n, "n_enrolled": self.n_enrolled,
-            "excluded": list(self.excluded), "counterbalancing": self.counterbalancing,
+            "excluded": [e.to_dict() for e in self.excluded], "counterbalancing": self.counterbalancing,
             "alpha_h1": cfg.alpha_h1, "bonferroni": cfg.bonferroni,
             "alpha_h1_corrected": cfg.alpha_h1_corrected, "alpha_h2": cfg.alpha_h2,
             "tost_bounds": {"rmse": list(cfg.tost_rmse), "items": list(cfg.tost_items)},
@@ -226,12 +281,11 @@ def analyze(*, store: st.Store, study_id: int | None = None) -> Analysis:
     if study_id is None:
         study_id = studies[-1].id
     data = collect(store=store, study_id=study_id)
-    study, subs = data["study"], data["subjects"]
+    study, subs = data.study, data.subjects
     cfg = study.config
-    rmse_ok = {c: s["rmse"] for c, s in subs.items() if s["rmse_complete"]}
-    q_ok = {c: s["answers"] for c, s in subs.items() if s["questionnaire_complete"]}
-    excluded = tuple({"subject": c, "missing": s["missing"], "at_step": s["at_step"]}
-                     for c, s in subs.items() if s["missing"])
+    rmse_ok = data.rmse_complete()
+    q_ok = data.answers_complete()
+    excluded = tuple(s.exclusion() for s in subs.values() if s.missing)
     n = len(rmse_ok)
     desc = {c: stt.descriptives([v[c] for v in rmse_ok.values()]) for c in cfg.conditions}
     raw = {}   # (hypothesis, outcome) -> (provisional test, data, bounds, alternative)
@@ -265,14 +319,14 @@ def analyze(*, store: st.Store, study_id: int | None = None) -> Analysis:
         config=cfg, rmse=rmse, questionnaire=q, families=fam_results,
         data_quality=data_quality(store=store, study_id=study_id,
                                   max_stale_fraction=cfg.max_stale_fraction),
-        tests_note=None if n >= 3 else _not_yet(n, len(subs), excluded))
+        tests_note=None if n >= 3 else _not_yet(n, len(subs), excluded), data=data)
 
 
 def _not_yet(n: int, enrolled: int, excluded) -> str:
     """What a study that cannot be tested yet lacks, in words (a study on its first day is
     analysed, reported and exported like any other: issue 22 §11)."""
     if n == 0:
-        who = ", ".join(e["subject"] for e in excluded[:20]) + (" …" if len(excluded) > 20
+        who = ", ".join(e.subject for e in excluded[:20]) + (" …" if len(excluded) > 20
                                                                  else "")
         return (f"no complete subject yet ({enrolled} enrolled"
                 + (f"; incomplete: {who}" if excluded else "") + "): nothing to test")
@@ -282,8 +336,8 @@ def _not_yet(n: int, enrolled: int, excluded) -> str:
 def _counterbalancing(cfg, analysed) -> dict:
     """Positions, carry-over and course orders of the analysed subjects, counted."""
     from study.protocol.allocation import balance
-    b = balance([s["order"] for s in analysed], cfg.conditions,
-                [s["trajectories"] for s in analysed])
+    b = balance([list(s.order) for s in analysed], cfg.conditions,
+                [s.trajectories for s in analysed])
     if not analysed:
         note = "no subject analysed yet"
     elif b["balanced"]:

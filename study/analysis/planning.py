@@ -101,9 +101,7 @@ def inputs_from_pilot(*, store, study_id: int | None = None) -> PlanInputs:
     rm = res.rmse
     if res.n < 3:
         raise AnalysisError(f"the pilot has {res.n} complete subject(s): at least 3 needed")
-    from study.analysis.analyze import collect
-    subs = collect(store=store, study_id=res.study["id"])["subjects"]
-    vals = [s["rmse"] for s in subs.values() if s["rmse_complete"]]
+    vals = list(res.data.rmse_complete().values())
     d1 = np.array([v["NC"] - v["LISC"] for v in vals])
     d2 = np.array([v["FISC"] - v["LISC"] for v in vals])
     sd1, sd2 = float(d1.std(ddof=1)), float(d2.std(ddof=1))

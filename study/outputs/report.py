@@ -12,7 +12,7 @@ from controllers import PUBLISHED
 from controllers.references import TrackConfig, make_track
 
 from study import storage as st
-from study.analysis.analyze import analyze, collect, exclusion_text
+from study.analysis.analyze import Analysis, analyze
 from study.outputs.plots import paired_figure, run_figure, svg
 from study.simulation.virtual_subject import COHORT_NOTE
 
@@ -177,16 +177,16 @@ def file_sha256(path: str) -> str:
 
 def _flow(res, subs) -> list:
     n_enr = len(subs)
-    started = sum(1 for s in subs.values() if s["at_step"] not in ("consent",))
-    rmse_ok = sum(1 for s in subs.values() if s["rmse_complete"])
-    q_ok = sum(1 for s in subs.values() if s["questionnaire_complete"])
-    both = sum(1 for s in subs.values() if not s["missing"])
+    started = sum(1 for s in subs.values() if s.at_step not in ("consent",))
+    rmse_ok = sum(1 for s in subs.values() if s.rmse_complete)
+    q_ok = sum(1 for s in subs.values() if s.questionnaire_complete)
+    both = sum(1 for s in subs.values() if s.complete)
     return [["enrolled", n_enr, ""],
             ["consented", started, f"{n_enr - started} not yet" if n_enr - started else ""],
             ["complete runs in every condition (RMSE tests)", rmse_ok, ""],
             ["every questionnaire (questionnaire tests)", q_ok, ""],
             ["complete", both, ""],
-            *[[f"excluded: {e['subject']}", "", exclusion_text(e)] for e in res.excluded]]
+            *[[f"excluded: {e.subject}", "", e.text()] for e in res.excluded]]
 
 
 def _lateness_p99(store, run_ids) -> dict:
@@ -278,13 +278,18 @@ def _mixed_rows(mm) -> list:
              f"[{_f(t[5], 4)}, {_f(t[6], 4)}]"] for t in mm.terms]
 
 
-def build_report(*, store: st.Store, study_id: int | None = None) -> str:
-    """The report as an HTML string (``study/outputs/templates/report.html``, Jinja2, autoescaped)."""
+def build_report(*, store: st.Store, study_id: int | None = None,
+                 analysis: Analysis | None = None) -> str:
+    """The report as an HTML string (``study/outputs/templates/report.html``, Jinja2,
+    autoescaped). It reports ``analysis`` (default: :func:`analyze` of the study) and reads
+    from the store only what the analysis does not hold: samples, run timing, audit events.
+    """
     from markupsafe import Markup
-    res = analyze(store=store, study_id=study_id)
+    res = analysis if analysis is not None else analyze(store=store, study_id=study_id)
+    if res.data is None:
+        raise ValueError("build_report needs an Analysis made by analyze() (with its data)")
     sid = res.study["id"]
-    data = collect(store=store, study_id=sid)
-    study, subs = data["study"], data["subjects"]
+    study, subs = res.data.study, res.data.subjects
     cfg, cs = study.config, study.controllers
     conds = list(cfg.conditions)
     decisions = []
@@ -300,14 +305,14 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
             decisions.append(_h2(it.id, q.H2, it.id, "points"))
     p = study.params
     subject_rows = [
-        [code, s["sequence_index"], " → ".join(s["order"]),
-         ", ".join(f"{c}: {s['labels'][c]}" for c in conds),
-         "; ".join(f"{c}: {'/'.join(s['trajectories'][c])}" for c in conds),
-         "complete" if not s["missing"] else exclusion_text(s)]
-        for code, s in sorted(subs.items(), key=lambda kv: kv[1]["idx"])]
+        [s.code, s.sequence_index, " → ".join(s.order),
+         ", ".join(f"{c}: {s.labels[c]}" for c in conds),
+         "; ".join(f"{c}: {'/'.join(s.trajectories[c])}" for c in conds),
+         "complete" if s.complete else s.exclusion().text()]
+        for s in res.data.in_enrolment_order()]
     pub = dict(zip(("NC", "FISC", "LISC"), PUBLISHED.rmse))
     d = res.descriptives
-    rm = {c: s["rmse"] for c, s in subs.items() if s["rmse_complete"]}
+    rm = res.data.rmse_complete()
     q_rows, q_figs = [], []
     for it in cfg.items:
         q = res.questionnaire[it.id]
@@ -319,8 +324,8 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
                        _f(q.H1.p, 4) if q.H1 is not None else "–",
                        (f"{_f(q.H2.p_lower, 3)}, {_f(q.H2.p_upper, 3)}"
                         if q.H2 is not None else "–")])
-        vals = {c: {k: s["answers"][k][it.id] for k in conds} for c, s in subs.items()
-                if s["questionnaire_complete"]}
+        vals = {c: {k: a[k][it.id] for k in conds}
+                for c, a in res.data.answers_complete().items()}
         if vals:
             q_figs.append(Markup(svg(paired_figure(vals, conds, ylabel="answer (0–10)",
                                                    title=it.id))))
@@ -365,7 +370,7 @@ def build_report(*, store: st.Store, study_id: int | None = None) -> str:
         "position_rows": [[c, *v] for c, v in res.counterbalancing["positions"].items()],
         "course_rows": [[c, o, n] for c, v in res.counterbalancing.get("course_orders", {}).items()
                         for o, n in v.items()],
-        "excluded": "; ".join(f"{e['subject']}: {exclusion_text(e)}" for e in res.excluded),
+        "excluded": "; ".join(f"{e.subject}: {e.text()}" for e in res.excluded),
         "hypotheses": ("H1: LISC better than NC, one-tailed paired t-tests. H2: FISC and "
                        "LISC equivalent, paired TOST with the declared bounds RMSE "
                        f"[{cfg.tost_rmse[0]:g}, {cfg.tost_rmse[1]:g}] m and the items "
@@ -421,8 +426,8 @@ def _examples(store, sid, study, subs, conds):
     """One run per condition of the first complete subject, on the first track type."""
     from markupsafe import Markup
     cfg = study.config
-    first = next((c for c, s in sorted(subs.items(), key=lambda kv: kv[1]["idx"])
-                  if s["rmse_complete"]), None)
+    first = next((s.code for s in sorted(subs.values(), key=lambda s: s.idx)
+                  if s.rmse_complete), None)
     if first is None:
         return None, []
     sub_id = next(s.id for s in st.list_subjects(store=store, study_id=sid)

@@ -195,7 +195,7 @@ def test_partial_data_is_analysed_on_complete_subjects(pilot_db):
     enrol(store=store, study=study, code="LATE")
     res = analyze(store=store)
     assert res.n == 6 and res.n_enrolled == 7
-    assert res.excluded[0]["subject"] == "LATE"
+    assert res.excluded[0].subject == "LATE"
     store.close()
 
 

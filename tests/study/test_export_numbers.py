@@ -89,3 +89,30 @@ def test_every_text_cell_is_neutralised_whatever_its_dtype(small_study):
     assert any("felt unwell" in v for v in cells)
     assert not [v for v in cells if v.startswith(("=", "+", "@"))], \
         [v for v in cells if v.startswith(("=", "+", "@"))][:5]
+
+
+def test_the_report_reports_the_analysis_it_is_given(small_study, monkeypatch):
+    """The report is made from one :class:`Analysis` (issue 25 §1): given one, it neither
+    analyses nor collects the study again, and its numbers are that analysis's."""
+    import study.analysis.analyze as an
+    import study.outputs.report as rp
+    db, _ = small_study
+    store = st.open_store(str(db))
+    try:
+        res = an.analyze(store=store)
+        assert res.data is not None and len(res.data.subjects) == 4
+        withdrawn = [s for s in res.data.subjects.values() if s.withdrawn]
+        assert len(withdrawn) == 1 and not withdrawn[0].rmse_complete
+        assert [e.subject for e in res.excluded] == [withdrawn[0].code]
+
+        def again(**_):
+            raise AssertionError("the report analysed or collected the study again")
+        monkeypatch.setattr(an, "collect", again)
+        monkeypatch.setattr(rp, "analyze", again)
+        html = rp.build_report(store=store, analysis=res)
+        mean = res.descriptives["LISC"]["mean"]
+        assert f"{mean:.4f}" in html and "felt unwell" in html
+        with pytest.raises(AssertionError, match="again"):
+            rp.build_report(store=store)        # without one it analyses (patched here)
+    finally:
+        store.close()

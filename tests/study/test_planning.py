@@ -78,8 +78,8 @@ def test_plan_from_a_pilot(tmp_path, capsys):
     from study import storage as st
     from study.analysis.analyze import collect
     store = st.open_store(str(db))
-    subs = collect(store=store, study_id=1)["subjects"]
-    dd = np.array([s["rmse"]["NC"] - s["rmse"]["LISC"] for s in subs.values()])
+    subs = collect(store=store, study_id=1).subjects
+    dd = np.array([s.rmse["NC"] - s.rmse["LISC"] for s in subs.values()])
     assert d["H1"]["d_z"] == pytest.approx(dd.mean() / dd.std(ddof=1), rel=1e-12)
     assert inputs_from_pilot(store=store).source == "pilot #1"
     store.close()
