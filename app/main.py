@@ -22,12 +22,12 @@ from study.storage.writer import SampleWriter
 
 from .auth import ExperimenterSessions, SameOrigin
 from .config import Settings, experimenter_token
-from .deps import AuthLimiter, ExperimenterDep, SessionsDep, WriterDep
+from .deps import AuthLimiter
 from .limits import BodyLimit
 from .pages import STATIC
 from .replay import Replays
 from .security import SecurityHeaders
-from .routes import experimenter, subject, viewer
+from .routes import experimenter, status, subject, viewer
 from .live import NoActiveRun, SessionManager
 from .state import AppState
 
@@ -48,7 +48,7 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
             cfg = load_config(settings.study) if settings.study else StudyConfig()
             create_study(store=store, config=cfg,
                          config_toml=Path(settings.study).read_text() if settings.study else None)
-        writer = SampleWriter(settings.db, store=store)
+        writer = SampleWriter(settings.db, lock=store.lock, on_moved=store.reopen)
         hub = None
         if settings.viewer:
             from .scene import ViewerHub
@@ -126,23 +126,7 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
     async def _no_active_run(request: Request, exc: NoActiveRun):
         return JSONResponse({"detail": "no active run"}, status_code=409)
 
-    @app.get("/api/x/health")
-    def health(_: ExperimenterDep, writer: WriterDep, sessions: SessionsDep):
-        w = writer.status()
-        return {"ok": w["error"] is None, "writer": w, "active_runs": len(sessions.snapshots),
-                "ticks": sessions.stats.ticks, "missed": sessions.stats.missed,
-                "skipped": sessions.stats.skipped,
-                "rejected_messages": sessions.rejected_messages}
-
-    @app.get("/api/x/ticks")
-    def ticks(_: ExperimenterDep, sessions: SessionsDep):
-        """Tick counts and the lateness histogram since the server started (for load tests:
-        the difference of two snapshots is a window)."""
-        return {**sessions.stats.snapshot(), "gc_count": sessions.gc.count,
-                "gc_total_s": sessions.gc.total_s, "gc_max_s": sessions.gc.max_s,
-                "gc_max_by_gen_s": sessions.gc.max_by_gen,
-                "gc_count_by_gen": sessions.gc.count_by_gen}
-
+    app.include_router(status.router)
     app.include_router(viewer.router)
     app.include_router(subject.router)
     app.include_router(experimenter.router)

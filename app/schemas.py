@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal, Union
+from typing import Annotated, Any, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -10,7 +10,9 @@ from study.protocol.service import AGE_RANGE, CODE_MAX, GENDER_MAX
 
 __all__ = ["InputMessage", "StartMessage", "PingMessage", "ClientMessage", "QuestionnaireIn",
            "FinalIn", "SubjectCreate", "StudyCreate", "ReasonIn", "LoginIn", "SeekIn",
-           "SubjectStateOut", "OkOut", "QuestionnaireOut", "NEUTRAL_LABEL"]
+           "SubjectStateOut", "OkOut", "QuestionnaireOut", "NEUTRAL_LABEL",
+           "StudyOut", "CreatedOut", "SubjectRowOut", "LiveOut", "RestartOut", "AnalysisOut",
+           "SamplesOut", "ReplayOut", "HealthOut", "TicksOut"]
 
 
 class _Strict(BaseModel):
@@ -134,3 +136,177 @@ class OkOut(_Out):
 
 class QuestionnaireOut(OkOut):
     created: bool
+
+
+# -- what the experimenter's browser receives --------------------------------------------
+# Typed like the subject's side: a field the route forgets or adds is a 500 in the tests,
+# not a silent change of the API the dashboard and the scripts read.
+
+class StudyOut(_Out):
+    id: int
+    name: str
+    created_at: float
+    controllers: str             # where the design came from ("paper", a design file, …)
+
+
+class CreatedOut(_Out):
+    id: int
+
+
+class SubjectLiveOut(_Out):
+    phase: str
+    t: float                     # s driven
+    duration: float              # s of the whole run
+    paused_for: list[str]
+    run_id: int
+
+
+class RunControlsOut(_Out):
+    """What each run control can do now (the dashboard enables only those)."""
+    pause: bool
+    resume: bool
+    abort: bool
+    restart: bool
+    withdraw: bool
+
+
+class SubjectRowOut(_Out):
+    id: int
+    code: str
+    idx: int
+    age: int | None
+    gender: str | None
+    link: str
+    order: list[str]
+    labels: dict[str, str]
+    trajectories: dict[str, list[str]]
+    step: str
+    step_index: int
+    n_steps: int
+    condition: str | None
+    trajectory: str | None
+    live: SubjectLiveOut | None
+    can: RunControlsOut
+    connected: bool
+    slot: int | None
+    withdrawn: bool
+    withdrawn_reason: str | None
+
+
+class LiveOut(_Out):
+    """The last 20 s of the subject's newest run, column by column (the dashboard's plot)."""
+    active: bool
+    phase: str | None
+    t: list[float]
+    d_m: list[float]
+    u_a: list[float]
+    uh_a: list[float]
+    uh_alpha: list[float]
+    axis_0: list[float]
+    axis_1: list[float]
+
+
+class RestartOut(OkOut):
+    step: str
+
+
+class RunOut(_Out):
+    id: int
+    subject_id: int
+    step: int
+    kind: str
+    condition: str | None
+    trajectory: str
+    attempt: int
+    status: str
+    reason: str | None
+    started_at: float
+    ended_at: float | None
+    n_samples: int | None
+    rmse: float | None
+    stale_samples: int | None
+    paused_s: float | None
+    missed_ticks: int | None
+    dropped_inputs: int | None
+    subject_code: str | None = None
+    subject_idx: int | None = None
+
+
+class SamplesOut(_Out):
+    run: RunOut
+    columns: list[str]
+    rows: list[list[float]]
+
+
+class ReplayOut(_Out):
+    key: str
+    n: int                       # samples
+    dt: float                    # s per sample
+
+
+class ExclusionOut(_Out):
+    subject: str
+    missing: list[str]
+    at_step: str | None
+
+
+class AnalysisOut(_Out):
+    """``lisc analyze --json``: the decisions at the top level; the tests, descriptives and
+    tables as the statistics module writes them (:meth:`Analysis.to_dict`)."""
+    study: dict[str, Any]
+    n: int
+    n_enrolled: int
+    excluded: list[ExclusionOut]
+    counterbalancing: dict[str, Any]
+    alpha_h1: float
+    bonferroni: int               # H1's α is divided by this
+    alpha_h1_corrected: float
+    alpha_h2: float
+    tost_bounds: dict[str, list[float]]
+    bounds_justification: str
+    descriptives: dict[str, dict[str, Any]]
+    data_quality: dict[str, Any]
+    H1: dict[str, Any] | None
+    H2: dict[str, Any] | None
+    tests_note: str | None
+    questionnaire: dict[str, dict[str, Any]]
+    families: list[dict[str, Any]]
+
+
+class WriterStatusOut(_Out):
+    error: str | None
+    fatal: bool
+    rescue_path: str | None
+    unsaved_path: str | None
+    pending_rows: int
+    committed_rows: int
+    dropped_rows: int
+    pending_events: int
+    dropped_events: int
+    seconds_since_commit: float
+    max_buffer_rows: int
+
+
+class HealthOut(_Out):
+    ok: bool
+    writer: WriterStatusOut
+    active_runs: int
+    ticks: int
+    missed: int
+    skipped: int
+    rejected_messages: int
+
+
+class TicksOut(_Out):
+    """Cumulative tick counts and the lateness histogram (bin index → count, bin × bin_s)."""
+    ticks: int
+    missed: int
+    skipped: int
+    max_lateness_s: float
+    bin_s: float
+    hist: dict[int, int]
+    gc_count: int
+    gc_total_s: float
+    gc_max_s: float
+    gc_max_by_gen_s: list[float]
+    gc_count_by_gen: list[int]

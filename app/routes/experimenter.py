@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import io
 import json
 import tempfile
@@ -30,7 +31,9 @@ from ..pages import STATIC
 from ..deps import (ExperimenterDep, ReplaysDep, RowId, SessionsDep, StateDep, StoreDep,
                     WriterDep, check_token, has_session)
 from ..auth import SESSION_COOKIE
-from ..schemas import LoginIn, ReasonIn, SeekIn, StudyCreate, SubjectCreate
+from ..schemas import (AnalysisOut, CreatedOut, LiveOut, LoginIn, OkOut, ReasonIn, ReplayOut,
+                       RestartOut, RunOut, SamplesOut, SeekIn, StudyCreate, StudyOut,
+                       SubjectCreate, SubjectRowOut)
 
 router = APIRouter()
 
@@ -63,7 +66,7 @@ async def login_page(request: Request, state: StateDep, token: str | None = None
     return FileResponse(STATIC / "login.html", media_type="text/html")
 
 
-@router.post("/login")
+@router.post("/login", response_model=OkOut)
 async def login(body: LoginIn, request: Request, state: StateDep):
     wait = check_token(state, request, body.token)
     if wait is not None:
@@ -74,7 +77,7 @@ async def login(body: LoginIn, request: Request, state: StateDep):
                     state, request)
 
 
-@router.post("/logout")
+@router.post("/logout", response_model=OkOut)
 async def logout(request: Request, state: StateDep):
     """Ends this browser's session on the server: the cookie's value no longer works."""
     state.logins.close(request.cookies.get(SESSION_COOKIE))
@@ -90,14 +93,14 @@ async def dashboard(request: Request, state: StateDep):
     return FileResponse(STATIC / "dashboard.html", media_type="text/html")
 
 
-@router.get("/api/x/studies")
+@router.get("/api/x/studies", response_model=list[StudyOut])
 def studies(_: ExperimenterDep, store: StoreDep):
     return [{"id": s.id, "name": s.name, "created_at": s.created_at,
              "controllers": s.controllers["source"]}
             for s in st.list_studies(store=store)]
 
 
-@router.post("/api/x/studies")
+@router.post("/api/x/studies", response_model=CreatedOut)
 def new_study(body: StudyCreate, _: ExperimenterDep, store: StoreDep):
     try:
         cfg = parse_config(tomllib.loads(body.config_toml or ""))
@@ -142,14 +145,14 @@ def _subject_row(s, study, sessions):
             "withdrawn_reason": s.withdrawn_reason}
 
 
-@router.get("/api/x/studies/{study_id}/subjects")
+@router.get("/api/x/studies/{study_id}/subjects", response_model=list[SubjectRowOut])
 def subjects(study_id: RowId, _: ExperimenterDep, state: StateDep):
     study = state.study(study_id)
     return [_subject_row(s, study, state.sessions)
             for s in st.list_subjects(store=state.store, study_id=study_id)]
 
 
-@router.post("/api/x/studies/{study_id}/subjects")
+@router.post("/api/x/studies/{study_id}/subjects", response_model=SubjectRowOut)
 def add_subject(study_id: RowId, body: SubjectCreate, _: ExperimenterDep, state: StateDep):
     if state.sessions.db_lost:
         raise HTTPException(503, f"no new subjects: {state.sessions.db_lost}")
@@ -158,12 +161,12 @@ def add_subject(study_id: RowId, body: SubjectCreate, _: ExperimenterDep, state:
     return _subject_row(s, study, state.sessions)
 
 
-@router.get("/api/x/studies/{study_id}/runs")
+@router.get("/api/x/studies/{study_id}/runs", response_model=list[RunOut])
 def runs(study_id: RowId, _: ExperimenterDep, store: StoreDep):
-    return st.list_runs(store=store, study_id=study_id)
+    return [dataclasses.asdict(r) for r in st.list_runs(store=store, study_id=study_id)]
 
 
-@router.get("/api/x/subjects/{subject_id}/live")
+@router.get("/api/x/subjects/{subject_id}/live", response_model=LiveOut)
 async def live(subject_id: RowId, _: ExperimenterDep, sessions: SessionsDep):
     # On the loop (async def): it reads a live run, which only the loop writes.
     rows = sessions.recent(subject_id, 25 * 20)
@@ -176,7 +179,7 @@ async def live(subject_id: RowId, _: ExperimenterDep, sessions: SessionsDep):
 
 # Pause and resume run on the event loop (async def): they change a live run's state, which
 # only the loop may touch; the audit event goes through the writer's queue.
-@router.post("/api/x/subjects/{subject_id}/pause")
+@router.post("/api/x/subjects/{subject_id}/pause", response_model=OkOut)
 async def pause(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, sessions: SessionsDep,
                 writer: WriterDep):
     lr = sessions.live_run(subject_id)
@@ -186,20 +189,20 @@ async def pause(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, sessions:
     return {"ok": True}
 
 
-@router.post("/api/x/subjects/{subject_id}/resume")
+@router.post("/api/x/subjects/{subject_id}/resume", response_model=OkOut)
 async def resume(subject_id: RowId, _: ExperimenterDep, sessions: SessionsDep):
     sessions.live_run(subject_id).clear_pause("experimenter")
     return {"ok": True}
 
 
-@router.post("/api/x/subjects/{subject_id}/abort")
+@router.post("/api/x/subjects/{subject_id}/abort", response_model=OkOut)
 async def abort(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, sessions: SessionsDep):
     if not await sessions.stop_run(subject_id, RunStatus.ABORTED, body.reason):
         raise NoActiveRun(subject_id)
     return {"ok": True}
 
 
-@router.post("/api/x/subjects/{subject_id}/restart")
+@router.post("/api/x/subjects/{subject_id}/restart", response_model=RestartOut)
 async def restart(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, state: StateDep,
                   store: StoreDep):
     # The database calls run in threads: this route runs on the loop every run ticks on.
@@ -216,7 +219,7 @@ async def restart(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, state: 
     return {"ok": True, "step": step.kind}
 
 
-@router.post("/api/x/subjects/{subject_id}/withdraw")
+@router.post("/api/x/subjects/{subject_id}/withdraw", response_model=OkOut)
 async def withdraw(subject_id: RowId, body: ReasonIn, _: ExperimenterDep,
                    sessions: SessionsDep, store: StoreDep):
     """The subject drops out: a live run is aborted, their data stay but enter no test, and
@@ -229,7 +232,7 @@ async def withdraw(subject_id: RowId, body: ReasonIn, _: ExperimenterDep,
     return {"ok": True}
 
 
-@router.get("/api/x/studies/{study_id}/analysis")
+@router.get("/api/x/studies/{study_id}/analysis", response_model=AnalysisOut)
 def analysis(study_id: RowId, _: ExperimenterDep, store: StoreDep):
     try:
         return analyze(store=store, study_id=study_id).to_dict()
@@ -261,14 +264,14 @@ def export(study_id: RowId, _: ExperimenterDep, store: StoreDep):
                              f'attachment; filename="lisc-export-{study_id}.zip"'})
 
 
-@router.get("/api/x/runs/{run_id}/samples")
+@router.get("/api/x/runs/{run_id}/samples", response_model=SamplesOut)
 def samples(run_id: RowId, _: ExperimenterDep, store: StoreDep):
     run = st.get_run(store=store, run_id=run_id)
     arr = st.get_samples(store=store, run_id=run_id)
-    return {"run": run, "columns": list(st.SAMPLE_COLUMNS), "rows": arr.tolist()}
+    return {"run": dataclasses.asdict(run), "columns": list(st.SAMPLE_COLUMNS), "rows": arr.tolist()}
 
 
-@router.post("/api/x/runs/{run_id}/replay")
+@router.post("/api/x/runs/{run_id}/replay", response_model=ReplayOut)
 def replay(run_id: RowId, _: ExperimenterDep, replays: ReplaysDep, store: StoreDep):
     """Open a viser replay of a recorded run: returns the viewer key for the iframe."""
     run = st.get_run(store=store, run_id=run_id)
@@ -276,14 +279,14 @@ def replay(run_id: RowId, _: ExperimenterDep, replays: ReplaysDep, store: StoreD
 
 
 # Seek and close run on the loop (async def), where the replay's view is drawn.
-@router.post("/api/x/replay/{key}/seek")
+@router.post("/api/x/replay/{key}/seek", response_model=OkOut)
 async def seek(key: str, body: SeekIn, _: ExperimenterDep, replays: ReplaysDep):
     if not replays.seek(key, body.k):
         raise HTTPException(404, "no such replay, or its viewer is not connected yet")
     return {"ok": True}
 
 
-@router.post("/api/x/replay/{key}/close")
+@router.post("/api/x/replay/{key}/close", response_model=OkOut)
 async def close_replay(key: str, _: ExperimenterDep, replays: ReplaysDep):
     """Give the replay's viewer key back (the dashboard closes one when it opens another)."""
     if not replays.close(key):

@@ -226,5 +226,5 @@ async def _start_run(state, subject_id: int, ch: SubjectChannel) -> None:
     if state.sessions.runs.get(subject_id) is not None:
         return
     lr = state.sessions.start(subject, run, step, study)
-    ch.send({"type": "viewer", "key": lr.viewer_key})
+    ch.send({"type": "viewer", "key": lr.view.key})
     ch.send(lr.public_state())

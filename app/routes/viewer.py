@@ -148,10 +148,10 @@ async def subject_viewer_socket(websocket: WebSocket, token: str, state: StateDe
         return
     s = await asyncio.to_thread(st.get_subject_by_token, store=state.store, token=token)
     live = state.sessions.runs.get(s.id) if s is not None else None
-    if live is None or live.viewer_key is None:
+    if live is None or live.view.key is None:
         await websocket.close(code=1008, reason="no run to show")
         return
-    await viewer_socket(websocket, live.viewer_key, state)
+    await viewer_socket(websocket, live.view.key, state)
 
 
 #: a flooded view's key is refused for this long (doubling with each further flood)

@@ -84,6 +84,33 @@ def test_blinded_sessions_end_in_the_analysis_report_and_export(client):
     assert sorted({r["label"] for r in runs_csv}) == ["Controller A", "Controller B",
                                                       "Controller C", "Practice"]
     assert study_json["name"] == "bots"
+    # the experimenter's read routes answer in their declared shapes (a drift is a 500)
+    for path in ("/api/x/studies", "/api/x/studies/1/subjects", "/api/x/studies/1/runs",
+                 f"/api/x/runs/{runs[-1].id}/samples", "/api/x/health", "/api/x/ticks",
+                 f"/api/x/subjects/{runs[-1].subject_id}/live"):
+        r = client.get(path, headers=AUTH)
+        assert r.status_code == 200, (path, r.text)
+    rows = client.get("/api/x/studies/1/subjects", headers=AUTH).json()
+    assert [r["step"] for r in rows] == ["done"] * 3 and not any(r["can"]["abort"] for r in rows)
+    assert client.get("/api/x/health", headers=AUTH).json()["writer"]["error"] is None
+
+
+def test_every_experimenter_route_declares_its_response(client):
+    """Issue 25 §4: every JSON route of the API has a response model (its schema is in
+    the OpenAPI document); the report and the export are files."""
+    spec = client.app.openapi()
+    files = {"/api/x/studies/{study_id}/report", "/api/x/studies/{study_id}/export"}
+    bare, checked = [], 0
+    for path, ops in spec["paths"].items():
+        if not path.startswith("/api/") or path in files:
+            continue
+        for method, op in ops.items():
+            schema = op["responses"].get("200", {}).get("content", {}) \
+                .get("application/json", {}).get("schema", {})
+            checked += 1
+            if not (schema.get("$ref") or schema.get("items", {}).get("$ref")):
+                bare.append(f"{method.upper()} {path}")
+    assert bare == [] and checked >= 20, (bare, checked)
 
 
 def test_the_session_scan_catches_a_planted_leak(client, monkeypatch):

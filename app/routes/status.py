@@ -1,0 +1,28 @@
+"""The server's own state for the experimenter and for load tests: health and tick counts."""
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from ..deps import ExperimenterDep, SessionsDep, WriterDep
+from ..schemas import HealthOut, TicksOut
+
+router = APIRouter()
+
+
+@router.get("/api/x/health", response_model=HealthOut)
+def health(_: ExperimenterDep, writer: WriterDep, sessions: SessionsDep):
+    w = writer.status()
+    return {"ok": w["error"] is None, "writer": w, "active_runs": len(sessions.snapshots),
+            "ticks": sessions.stats.ticks, "missed": sessions.stats.missed,
+            "skipped": sessions.stats.skipped,
+            "rejected_messages": sessions.rejected_messages}
+
+
+@router.get("/api/x/ticks", response_model=TicksOut)
+def ticks(_: ExperimenterDep, sessions: SessionsDep):
+    """Tick counts and the lateness histogram since the server started (for load tests:
+    the difference of two snapshots is a window)."""
+    return {**sessions.stats.snapshot(), "gc_count": sessions.gc.count,
+            "gc_total_s": sessions.gc.total_s, "gc_max_s": sessions.gc.max_s,
+            "gc_max_by_gen_s": sessions.gc.max_by_gen,
+            "gc_count_by_gen": sessions.gc.count_by_gen}
