@@ -119,12 +119,11 @@ class SessionManager:
             self._release(old)
         lr = LiveRun(self.context, subject, run, step, study)
         prev = self.last.get(subject.id)
-        if lr.view_choice and prev is not None and prev.view != lr.view:
+        if prev is not None and lr.view.switch(prev.view.mode):
             # the subject's own choice of view holds for their session, not only the drive
             # (audited like a switch, at the run's first sample)
-            lr.view = prev.view
             self.writer.event("view_changed", subject_id=subject.id, run_id=run.id,
-                              detail={"view": lr.view, "k": 0, "kept": True})
+                              detail={"view": lr.view.mode, "k": 0, "kept": True})
         self.runs[subject.id] = lr
         self.last[subject.id] = lr
         self.snapshots[subject.id] = lr.snapshot()
@@ -156,8 +155,8 @@ class SessionManager:
             self.finish(lr, "interrupted", f"internal error: {exc!r}"))
 
     def _release(self, lr: LiveRun) -> None:
-        if self.viewer is not None and lr.viewer_key:
-            self.viewer.drop_key(lr.viewer_key)
+        if self.viewer is not None and lr.view.key:
+            self.viewer.drop_key(lr.view.key)
 
     async def _in_thread(self, fn, timeout: float | None):
         """``fn()`` off the loop. With a timeout, in a daemon thread: a shutdown must not

@@ -6,7 +6,10 @@ runs and hands the row to the sample writer (never waits on the database); after
 has ticked, it updates that subject's viser scene and returns a state message for their
 socket.
 
-A run pauses when the subject's socket or their viewer drops, when no input message has
+A run is composed of small parts, each the one owner of its state: its :class:`Pauses`
+(why it does not tick, and for how long), its :class:`InputGate` (the held input, the
+sequence numbers, the page's silence) and its :class:`RunView` (the viewer and the view
+mode). A run pauses when the subject's socket or their viewer drops, when no input message has
 arrived for the study's ``input_timeout_s`` (a frozen page, a sleeping laptop, a network
 stall without FIN or RST), when the database is lost, or when the experimenter pauses it; it
 resumes after a countdown once every reason has cleared. Pauses are recorded in the audit
@@ -18,11 +21,9 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import math
 import time
 from typing import Awaitable, Callable
 
-from controllers.human_input import HeldInput
 from controllers.loop import ClosedLoop
 from controllers.plant import Plant
 from controllers.runtime import make_controller
@@ -32,13 +33,12 @@ from study.storage.rows import RunRow, SubjectRow
 from study.protocol.runs import Phase, RunOutcome, RunQuality, RunStatus, StepKind
 
 from ..scheduler import TickInfo, TickStats
+from .input_gate import InputGate
+from .pauses import Pauses
 from .ports import SampleSink, TickScheduler, ViewerRegistry
+from .run_view import VIEW_CODES, RunView
 
 __all__ = ["LiveRun", "RunContext", "LiveSnapshot", "VIEW_CODES"]
-
-#: The ``view`` column of a sample: what the subject's display showed.
-VIEW_CODES = {"top": 0, "chase": 1}
-
 
 @dataclasses.dataclass(frozen=True)
 class LiveSnapshot:
@@ -79,8 +79,8 @@ class RunContext:
 
 
 class LiveRun:
-    """One subject's run: its closed loop, held input, pause reasons and view. It reaches
-    the rest of the server only through its :class:`RunContext`."""
+    """One subject's run: its closed loop and its parts (pauses, input gate, view). It
+    reaches the rest of the server only through its :class:`RunContext`."""
 
     def __init__(self, ctx: RunContext, subject: SubjectRow, run: RunRow, step: Step,
                  study: LoadedStudy):
@@ -95,34 +95,19 @@ class LiveRun:
         # Familiarisation is driven with the plain vehicle controller (free practice).
         self.loop = ClosedLoop(self.track, make_controller(step.controller, study.controllers),
                                Plant.make(study.params))
-        self.held = HeldInput()
-        self._seq_in = None            # the newest input's sequence number (optional)
-        self.ack = None                # the one applied in the last tick
-        self.input_timeout = cfg.input_timeout_s
         self.max_stale_fraction = cfg.max_stale_fraction
-        self._last_input = -math.inf   # perf_counter of the newest input message
-        self._running_since = -math.inf
-        self._paused_at: float | None = None
-        self.paused_s = 0.0
+        self.input = InputGate(cfg.input_timeout_s)
+        self.pauses = Pauses()
+        # Every switch of the view is audited and every sample records the view it was
+        # driven in.
+        self.view = RunView(cfg.view)
         self.missed_ticks = 0
-        self.dropped_inputs = 0
         self.phase = Phase.WAITING
         self.countdown = 0
-        self.pause_reasons: set = set()
-        self._resume = asyncio.Event()
-        self._resume.set()
-        self._interrupt = asyncio.Event()
-        self._flag_pause = False
+        self._interrupt = asyncio.Event()   # set by a pause or by the last tick
+        self._flag_pause = False            # the next sample is the first after a pause
         self._every = max(1, ctx.state_every)
-        self.group = None
         self.task: asyncio.Task | None = None
-        self.viewer_key: str | None = None
-        self.viewer_client = None      # the viser client showing this run (set on the loop)
-        self.scene = None
-        # Who chooses the view is the study's (cfg.view); every switch is audited and every
-        # sample records the view it was driven in.
-        self.view_choice = cfg.view == "subject-choice"
-        self.view = "chase" if cfg.view == "chase" else "top"
         self.ended: RunStatus | None = None
         self.outcome: RunOutcome | None = None   # set with ``ended`` by the manager
         self.label = step.label(subject.labels)
@@ -130,23 +115,23 @@ class LiveRun:
         self.n_runs = n_runs(subject)
         if ctx.viewer is not None:
             # The hub calls these on the event loop (it schedules them from viser's thread).
-            self.viewer_key = ctx.viewer.new_key(self._viewer_connected, self._viewer_gone,
-                                                 subject_id=subject.id, run_id=run.id)
+            self.view.key = ctx.viewer.new_key(self._viewer_connected, self._viewer_gone,
+                                               subject_id=subject.id, run_id=run.id)
 
     def _viewer_connected(self, client) -> None:
-        self.viewer_client = client
+        self.view.client = client
         self.clear_pause("viewer")
 
     def _viewer_gone(self) -> None:
-        self.viewer_client = None
+        self.view.client = None
         self.set_pause("viewer")
 
     # -- the event loop ---------------------------------------------------------------
     def snapshot(self) -> LiveSnapshot:
         return LiveSnapshot(run_id=self.run.id, phase=self.phase, k=self.loop.k,
                             n_ticks=self.track.n_ticks, dt=self.loop.dt,
-                            paused_for=tuple(sorted(self.pause_reasons)),
-                            viewer_key=self.viewer_key)
+                            paused_for=tuple(self.pauses.sorted()),
+                            viewer_key=self.view.key)
 
     def _changed(self) -> None:
         """Hand other threads a fresh :class:`LiveSnapshot` (called on every change)."""
@@ -157,23 +142,22 @@ class LiveRun:
                 "t": round(self.loop.k * self.loop.dt, 2), "duration": self.track.n_ticks *
                 self.loop.dt, "run": self.run_number, "n_runs": self.n_runs, "label": self.label,
                 "practice": self.step.kind == StepKind.FAMILIARISATION,
-                "paused_for": sorted(self.pause_reasons), "ack": self.ack,
-                "view": self.view, "view_choice": self.view_choice,
+                "paused_for": self.pauses.sorted(), "ack": self.input.ack,
+                "view": self.view.mode, "view_choice": self.view.choice,
                 # What the subject sees in the view: d_m, d_alpha, d_v, d_theta.
                 "x": [round(float(v), 4) for v in self.loop.x]}
+
+    def _event(self, kind: str, **detail) -> None:
+        self.ctx.writer.event(kind, subject_id=self.subject_id, run_id=self.run.id,
+                              detail=detail)
 
     def set_pause(self, reason: str) -> None:
         if self.phase in (Phase.FINISHED, Phase.ENDED) or self.loop.done:
             return
-        if not self.pause_reasons:
+        if self.pauses.add(reason):
             # Leaves its tick group at once; after the countdown it rejoins at the group's
             # next deadline, so the pause is not counted as missed ticks.
-            self._resume.clear()
-            if self._paused_at is None:
-                self._paused_at = time.perf_counter()
-            self.ctx.writer.event("run_paused", subject_id=self.subject_id, run_id=self.run.id,
-                                detail={"reason": reason, "k": self.loop.k})
-        self.pause_reasons.add(reason)
+            self._event("run_paused", reason=reason, k=self.loop.k)
         self.ctx.ticker.remove(self)    # no tick between now and the resume
         self._interrupt.set()
         self.phase = Phase.PAUSED
@@ -181,97 +165,73 @@ class LiveRun:
         self.ctx.push(self.subject_id, self.public_state())
 
     def clear_pause(self, reason: str) -> None:
-        if reason not in self.pause_reasons:
+        if reason not in self.pauses:
             return
-        self.pause_reasons.discard(reason)
+        if self.pauses.discard(reason):
+            self._event("run_resumed", reason=reason, k=self.loop.k)
         self._changed()
-        if not self.pause_reasons:
-            self.ctx.writer.event("run_resumed", subject_id=self.subject_id, run_id=self.run.id,
-                                detail={"reason": reason, "k": self.loop.k})
-            self._resume.set()
 
     def feed(self, axes, seq=None) -> None:
-        """A new input message. A ``seq`` not above the last one (a reordered or repeated
-        message) is dropped and counted, never applied."""
-        if seq is not None and self._seq_in is not None and seq <= self._seq_in:
-            self.dropped_inputs += 1
-            return
-        now = time.perf_counter()
-        self.held.set(axes, now)
-        self._last_input = now
-        self._seq_in = seq
-        if "input" in self.pause_reasons:
+        """A new input message (see :class:`InputGate`: a reordered or repeated one is
+        dropped and counted, never applied); it clears an input pause."""
+        if self.input.feed(axes, seq, time.perf_counter()) and "input" in self.pauses:
             self.clear_pause("input")
 
     def new_connection(self) -> None:
         """The subject's socket was (re)opened: its sequence numbers start afresh."""
-        self._seq_in = None
+        self.input.new_connection()
 
     def quality(self) -> RunQuality:
         """The run's data-quality figures so far (what its row records at its end)."""
-        paused = self.paused_s
-        if self._paused_at is not None:
-            paused += time.perf_counter() - self._paused_at
         return RunQuality(stale_samples=int(self.loop.column("stale").sum()),
-                          paused_s=round(paused, 3), missed_ticks=self.missed_ticks,
-                          dropped_inputs=self.dropped_inputs)
+                          paused_s=round(self.pauses.total_s(), 3),
+                          missed_ticks=self.missed_ticks, dropped_inputs=self.input.dropped)
 
     def set_view(self, mode: str) -> bool:
         """The subject switched the view (only where the study lets them): True if it
         changed. Recorded in the audit log with the sample it took effect at."""
-        if not self.view_choice or mode not in VIEW_CODES or mode == self.view:
+        if not self.view.switch(mode):
             return False
-        self.view = mode
-        self.ctx.writer.event("view_changed", subject_id=self.subject_id, run_id=self.run.id,
-                            detail={"view": mode, "k": self.loop.k})
+        self._event("view_changed", view=mode, k=self.loop.k)
         if self.phase != Phase.RUNNING:
             self.draw()
         return True
 
     def draw(self) -> None:
-        """Show the run's current sample in the subject's view (building the scene for a
-        new viewer client): after each tick, and at every countdown, so the subject sees
-        where the run starts or resumes before it moves."""
-        client = self.viewer_client
-        if client is None:
-            return
-        if self.scene is None or self.scene.client is not client:
-            from ..scene import SceneView
-            self.scene = SceneView(client, self.track, view=self.view)
-        self.scene.view = self.view
-        self.scene.update(self.loop.k, self.loop.x)
+        """Show the run's current sample in the subject's view: after each tick, and at
+        every countdown, so the subject sees where the run starts or resumes before it
+        moves."""
+        self.view.draw(self.track, self.loop.k, self.loop.x)
 
     async def _countdown(self) -> None:
         n = self.ctx.countdown_s
         try:
             self.draw()
         except Exception as exc:  # a broken view must not stop the run's states
-            self.ctx.writer.event("viewer_error", subject_id=self.subject_id,
-                                run_id=self.run.id, detail={"error": repr(exc)})
+            self._event("viewer_error", error=repr(exc))
         steps_ = max(0, int(round(n)))
         for i in range(steps_, 0, -1):
             self.phase, self.countdown = Phase.COUNTDOWN, i
             self._changed()
             self.ctx.push(self.subject_id, self.public_state())
             await asyncio.sleep(n / steps_ if steps_ else 0)
-            if self.pause_reasons:
+            if self.pauses:
                 return
         self.countdown = 0
 
     async def _wait_until_clear(self) -> None:
         """Wait for every pause reason to clear, then count down (again if one came back)."""
         while True:
-            await self._resume.wait()
+            await self.pauses.wait_clear()
             await self._countdown()
-            if not self.pause_reasons:
+            if not self.pauses:
                 return
 
     async def main(self) -> None:
         """The run's states: wait for every pause reason to clear, count down, then hand the
         run to the tick groups until it pauses or ends; finish it."""
-        if self.viewer_key is not None and self.viewer_client is None:
-            self.pause_reasons.add("viewer")
-            self._resume.clear()
+        if self.view.key is not None and self.view.client is None:
+            self.pauses.add("viewer", timed=False)   # not yet a pause of the run
         first = True
         while not self.loop.done:
             await self._wait_until_clear()
@@ -279,10 +239,8 @@ class LiveRun:
             self._flag_pause = not first
             first = False
             now = time.perf_counter()
-            self._running_since = now   # the page has input_timeout_s from now to send
-            if self._paused_at is not None:
-                self.paused_s += now - self._paused_at
-                self._paused_at = None
+            self.input.ticking_from(now)
+            self.pauses.resumed(now)
             self._changed()
             self.ctx.push(self.subject_id, self.public_state())
             self._interrupt.clear()
@@ -294,6 +252,11 @@ class LiveRun:
         self.phase = Phase.FINISHED
         await self.ctx.finish(self, RunStatus.COMPLETE)
 
+    @property
+    def ticking(self) -> bool:
+        """May a tick group tick this run now (not paused, not ended)?"""
+        return not self.pauses and self.ended is None
+
     def tick(self, deadline: float, group_missed: bool, skipped: int) -> bool:
         """One 25 Hz tick of this run (called by its tick group): read the held input, step
         the loop, hand the row to the writer; False if the run did not tick (it is over, or
@@ -302,7 +265,7 @@ class LiveRun:
         if self.loop.done:
             return False
         now = time.perf_counter()
-        if now - max(self._last_input, self._running_since) > self.input_timeout:
+        if self.input.silent(now):
             self.set_pause("input")
             return False
         late = now - deadline
@@ -310,11 +273,10 @@ class LiveRun:
                         group_missed or late > self.loop.dt, skipped)
         if info.missed:
             self.missed_ticks += 1
-        axes, stale = self.held.read(now)
-        self.ack = self._seq_in
+        axes, stale = self.input.read(now)
         k, samples = self.loop.k, self.loop.samples
         self.loop.tick(axes, stale=stale, paused=self._flag_pause, lateness=info.lateness,
-                       view=VIEW_CODES[self.view])
+                       view=self.view.code)
         self._flag_pause = False
         self.ctx.writer.submit(self.run.id, samples[k: k + 1], copy=False)
         self.ctx.stats.record(info)

@@ -35,24 +35,25 @@ class TickGroups:
         self.dt = float(dt)
         self.n = int(n_groups)
         self.members: list[dict] = [{} for _ in range(self.n)]
+        self._group_of: dict[int, int] = {}    # id(run) -> its group (runs hold nothing of it)
         self.tasks: list = [None] * self.n
         self._wake = [None] * self.n
         self._t0 = time.perf_counter()
 
     def add(self, lr: LiveRun) -> None:
+        self.remove(lr)
         g = min(range(self.n), key=lambda i: len(self.members[i]))
         self.members[g][id(lr)] = lr
-        lr.group = g
+        self._group_of[id(lr)] = g
         if self.tasks[g] is None or self.tasks[g].done():
             self._wake[g] = asyncio.Event()
             self.tasks[g] = asyncio.get_running_loop().create_task(self._run(g))
         self._wake[g].set()
 
     def remove(self, lr: LiveRun) -> None:
-        g = lr.group
+        g = self._group_of.pop(id(lr), None)
         if g is not None:
             self.members[g].pop(id(lr), None)
-            lr.group = None
 
     def _anchor(self, g: int) -> float:
         """The next deadline of group g on its fixed phase."""
@@ -83,7 +84,7 @@ class TickGroups:
                     await asyncio.sleep(0)
             ticked = []
             for lr in list(members.values()):
-                if lr.pause_reasons or lr.ended or lr.group != g:
+                if not lr.ticking or self._group_of.get(id(lr)) != g:
                     continue
                 try:
                     if lr.tick(info.deadline, info.missed, info.skipped):

@@ -37,7 +37,8 @@ def env(tmp_path):
         study.protocol.consent(subj.id)
         study.protocol.instructions_done(subj.id)
         return study, subj
-    writer = SampleWriter(db, flush_interval=0.05, store=store)
+    writer = SampleWriter(db, flush_interval=0.05, lock=store.lock,
+                          on_moved=store.reopen)
     yield store, writer, make
     writer.close()
     store.close()
@@ -116,7 +117,7 @@ def test_silent_input_pauses_the_run_and_input_resumes_it(env):
             await asyncio.sleep(0.02)
         k_stall = lr.loop.k
         await asyncio.sleep(0.8)                 # the page freezes
-        paused = (lr.phase, sorted(lr.pause_reasons), lr.loop.k)
+        paused = (lr.phase, lr.pauses.sorted(), lr.loop.k)
         while not lr.loop.done:                  # and comes back
             lr.feed((0.5, 0.0))
             await asyncio.sleep(0.02)
@@ -146,7 +147,7 @@ def test_older_or_repeated_seq_is_dropped_and_counted(env):
         lr.feed((0.5, 0.0), seq=10)
         lr.feed((-0.9, 0.9), seq=9)     # older: dropped
         lr.feed((-0.9, 0.9), seq=10)    # repeated: dropped
-        held = lr.held.axes
+        held = lr.input.held.axes
         seq = 11
         while not lr.loop.done:
             lr.feed((0.5, 0.0), seq=seq)
@@ -154,7 +155,7 @@ def test_older_or_repeated_seq_is_dropped_and_counted(env):
             await asyncio.sleep(0.02)
         lr.new_connection()             # a new socket numbers from 0 again
         lr.feed((0.1, 0.0), seq=0)
-        after = lr.held.axes
+        after = lr.input.held.axes
         await asyncio.wait_for(lr.task, 10)
         return held, after
     held, after = asyncio.run(go())
@@ -240,13 +241,13 @@ def test_the_subjects_view_choice_holds_for_the_session(env):
 
     async def go():
         m, lr, _ = await _start(store, writer, study, subj)
-        assert lr.view == "top" and lr.set_view("chase")
+        assert lr.view.mode == "top" and lr.set_view("chase")
         while not lr.task.done():
             lr.feed((0.0, 0.0))
             await asyncio.sleep(0.02)
         run, step = study.protocol.start_run(subj.id)
         lr2 = m.start(st.get_subject(store=store, subject_id=subj.id), run, step, study)
-        view = lr2.view
+        view = lr2.view.mode
         while not lr2.task.done():
             lr2.feed((0.0, 0.0))
             await asyncio.sleep(0.02)
@@ -302,7 +303,7 @@ def test_a_stalled_server_loop_does_not_read_as_silent_input(env):
         _time.sleep(0.7)             # the loop stalls (a long GC, a starved core)
         await asyncio.sleep(0.5)
         reasons = [e.detail["reason"] for e in st.list_events(store=store, subject_id=subj.id)
-                   if e.kind == "run_paused"] + sorted(lr.pause_reasons)
+                   if e.kind == "run_paused"] + lr.pauses.sorted()
         k1 = lr.loop.k
         stop.set()
         rd.cancel()
