@@ -4,18 +4,23 @@ from __future__ import annotations
 
 import sqlite3
 
-from controllers.loop import COLUMNS
 from study.storage.errors import StoreError
 
 __all__ = ["SCHEMA_VERSION", "SAMPLE_COLUMNS", "MIGRATIONS", "migrate"]
 
-SAMPLE_COLUMNS = tuple(c for c in COLUMNS)
 SCHEMA_VERSION = 4
 
-#: Columns a later schema version added to the samples table (not in v1's CREATE TABLE).
+#: The samples table's columns in v1, written out: a stored schema is history and is not
+#: derived from the code of the day. (The closed loop's record, ``controllers.loop.COLUMNS``,
+#: must equal :data:`SAMPLE_COLUMNS`; a test says so, so a new column needs a migration.)
+_V1_SAMPLE_COLUMNS = ("k", "t", "s", "d_m", "d_alpha", "d_v", "d_theta", "r_m", "kappa",
+                      "u_a", "uh_a", "uh_alpha", "axis_0", "axis_1", "stale", "paused",
+                      "lateness")
+#: Columns a later schema version added to the samples table, with that version.
 _ADDED_SAMPLE_COLUMNS = {"view": 3}
-_SAMPLE_COLS_SQL = ", ".join(f'"{c}" REAL' for c in SAMPLE_COLUMNS
-                             if c != "k" and c not in _ADDED_SAMPLE_COLUMNS)
+#: The samples table's columns at :data:`SCHEMA_VERSION`, in the order rows are written.
+SAMPLE_COLUMNS = _V1_SAMPLE_COLUMNS + tuple(_ADDED_SAMPLE_COLUMNS)
+_SAMPLE_COLS_SQL = ", ".join(f'"{c}" REAL' for c in _V1_SAMPLE_COLUMNS if c != "k")
 
 MIGRATIONS = {
     1: f"""

@@ -15,8 +15,9 @@ The database file removed or replaced under the server (``rm``, ``mv other.db li
 copy over it in place) is noticed at the next commit interval: the path no longer names the
 file the writer opened (device + inode), or SQLite finds the file is not the database it was.
 The writer then saves everything its open connection still sees (``VACUUM INTO``) and the
-rows in its buffer into a new file beside the path, ``<name>.rescued-<UTC time>.db``, moves the
-study's store there (if it was given one) and from then on writes there; the error, which
+rows in its buffer into a new file beside the path, ``<name>.rescued-<UTC time>.db``, tells
+the owner of the other connection (``on_moved``, under that connection's ``lock``) and from
+then on writes there; the error, which
 names that file, stays in ``status()`` until the server is restarted, and ``on_fatal`` is
 called once (the server pauses every run and starts no new ones).
 """
@@ -46,10 +47,14 @@ class SampleWriter:
 
     def __init__(self, path: str, *, flush_interval: float = 0.5,
                  max_buffer_rows: int = 100 * 25 * 600, connect=connect,
-                 max_events: int = 100_000, store=None, on_fatal=None):
+                 max_events: int = 100_000, lock=None, on_moved=None, on_fatal=None):
         # Default bound: 10 minutes of 100 sessions at 25 Hz (1.5 M rows, ~200 MB).
         self.path = str(path)
-        self.store = store               # moved to the rescue file with the writer
+        # The writer owns only its own connection. Whoever owns another connection to the
+        # file (the app's Store) hands in its lock, held while the writer moves to a rescue
+        # file, and ``on_moved(path)``, called under that lock so it can follow.
+        self._others_lock = lock
+        self._on_moved = on_moved
         self.on_fatal = on_fatal         # called once, from this thread, with the message
         self.fatal: str | None = None    # the database file was lost: sticky until restart
         self.rescue_path: str | None = None
@@ -212,7 +217,7 @@ class SampleWriter:
         """The database file is gone (see the module docstring): save everything to a new
         file and carry on there. Returns the connection to that file."""
         target = self._stamped("rescued")
-        lock = self.store.lock if self.store is not None else None
+        lock = self._others_lock
         got = lock.acquire(timeout=15.0) if lock is not None else False
         try:
             saved = False
@@ -231,8 +236,8 @@ class SampleWriter:
             self.path, self.rescue_path = str(target), str(target)
             new = self._fresh(target) if not saved else self._connect(str(target))
             self._identity = file_identity(str(target))
-            if self.store is not None:
-                self.store.reopen(str(target))
+            if self._on_moved is not None:
+                self._on_moved(str(target))
         finally:
             if got:
                 lock.release()

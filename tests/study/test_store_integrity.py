@@ -110,7 +110,8 @@ def test_writer_notices_a_removed_file_and_saves_everything(tmp_path):
                   "attempt, status, started_at) VALUES (1, 1, 2, 'familiarisation', NULL, "
                   "'step', 1, 'running', 0)")
     fatal = []
-    w = SampleWriter(db, flush_interval=0.05, store=store, on_fatal=fatal.append)
+    w = SampleWriter(db, flush_interval=0.05, lock=store.lock, on_moved=store.reopen,
+                     on_fatal=fatal.append)
     rows = np.zeros((50, len(st.SAMPLE_COLUMNS)))
     rows[:, 0] = np.arange(50)
     try:
@@ -189,3 +190,22 @@ def test_a_transaction_that_cannot_begin_leaves_the_store_usable(tmp_path):
     finally:
         other.close()
         store.close(timeout=1)
+
+
+def test_the_stored_schema_is_written_out_and_matches_the_loops_record(tmp_path):
+    """The schema is history, not derived from the code of the day (issue 25): the samples
+    table a fresh database gets is the written-out v1 columns plus each migration's, and
+    the closed loop's record has exactly those columns in that order (a new column in
+    ``controllers.loop.COLUMNS`` fails here until a migration adds it)."""
+    from controllers.loop import COLUMNS
+    from study.storage import migrations
+    src = open(migrations.__file__).read()
+    assert "from controllers" not in src and "import controllers" not in src
+    assert tuple(COLUMNS) == st.SAMPLE_COLUMNS
+    store = st.open_store(str(tmp_path / "s.db"))
+    try:
+        with store.lock:
+            cols = [r[1] for r in store.conn.execute("PRAGMA table_info(samples)")]
+    finally:
+        store.close()
+    assert cols == ["run_id", *st.SAMPLE_COLUMNS]
