@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CHROMIUM ?= /usr/bin/chromium
 
-.PHONY: run test lint install chromium clean
+.PHONY: run test test-fast lint install chromium clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -28,8 +28,19 @@ chromium:
 run: $(STAMP)
 	$(BIN)/lisc serve --db data/lisc.db
 
+# Every test, in two layers: the fast layer (no server process, no browser) on every core,
+# then the e2e layer alone (its real-time servers and Chromium must not share the cores with
+# other tests). Both always run; the exit status fails if either did.
+FAST := -m 'not e2e' -n auto --dist loadscope
+
 test: $(STAMP) chromium
-	$(BIN)/python -m pytest
+	@rc=0; \
+	$(BIN)/python -m pytest $(FAST) || rc=$$?; \
+	$(BIN)/python -m pytest -m e2e || rc=$$?; \
+	exit $$rc
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest $(FAST)
 
 # pyflakes and a few pycodestyle/bugbear rules (pyproject.toml [tool.ruff]); run by .ci/run
 lint: $(STAMP)

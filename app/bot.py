@@ -29,7 +29,7 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-__all__ = ["SubjectBot", "BotError", "InProcess", "OverNetwork", "Transport", "Socket",
+__all__ = ["SubjectBot", "BotError", "expect_ok", "InProcess", "OverNetwork", "Transport", "Socket",
            "condition_names_in", "CONDITION_NAMES"]
 
 #: The words that name a condition (SPEC: nothing the subject receives may contain them).
@@ -44,6 +44,18 @@ def condition_names_in(texts) -> list:
 
 class BotError(AssertionError):
     """The server did not do what the subject's page expects (the message says what)."""
+
+
+def expect_ok(transport: "Transport", method: str, path: str, body=None,
+              seen: list | None = None) -> dict:
+    """``method path`` through ``transport`` succeeds (2xx): its JSON body; else
+    :class:`BotError` with the status and the server's words. ``seen`` collects the body."""
+    code, text = transport.request(method, path, body)
+    if seen is not None:
+        seen.append(text)
+    if not 200 <= code < 300:
+        raise BotError(f"{method} {path}: expected success, got HTTP {code} {text[:300]}")
+    return json.loads(text)
 
 
 class Socket(Protocol):
@@ -179,10 +191,7 @@ class SubjectBot:
 
     def expect(self, method: str, path: str, body=None) -> dict:
         """The request succeeds (2xx); its JSON body."""
-        code, text = self._call(method, path, body)
-        if not 200 <= code < 300:
-            raise BotError(f"{method} {path}: expected success, got HTTP {code} {text[:300]}")
-        return json.loads(text)
+        return expect_ok(self.t, method, path, body, seen=self.received)
 
     def must_fail(self, method: str, path: str, body=None, *, status: int = 409) -> str:
         """The server refuses the request with ``status``; its message."""
@@ -227,7 +236,7 @@ class SubjectBot:
                             p.endswith("/questionnaire") for p, _, _ in self.refusals):
                         self.must_fail("POST", f"{api}/questionnaire",   # none due yet
                                        {"answers": {}, "notes": ""})
-                    self.drives.append(self._drive(ws, step))
+                    self.drives.append(self.drive(ws, step))
                 elif step == "questionnaire":
                     self.expect("POST", f"{api}/questionnaire",
                                 {"answers": self._answers(s["items"]),
@@ -248,8 +257,10 @@ class SubjectBot:
         return QUESTIONNAIRE.answers(its, rmse=rmse, effort=effort, leniency=self.leniency,
                                      rng=self.rng)
 
-    def _drive(self, ws: Socket, step: str) -> DriveResult:
-        """Start the drive and steer until the step moves on."""
+    def drive(self, ws: Socket, step: str) -> DriveResult:
+        """Start the drive on the open socket ``ws`` and steer, at :attr:`hz` off the
+        frames' rhythm as a page does, until the step moves on; every frame goes to
+        :attr:`received`."""
         from controllers import PAPER_PARAMS
         from controllers.human_input import InputMap
         from study.simulation.virtual_subject import VirtualSubject

@@ -8,7 +8,6 @@ time, every questionnaire, the final notes), ``concurrency`` of them at a time.
 """
 from __future__ import annotations
 
-import json
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -16,7 +15,7 @@ import numpy as np
 
 from study.simulation.virtual_subject import draw_cohort
 
-from .bot import BotError, OverNetwork, SubjectBot
+from .bot import BotError, OverNetwork, SubjectBot, expect_ok
 
 __all__ = ["ServerPilotError", "run_server_pilot"]
 
@@ -27,12 +26,9 @@ class ServerPilotError(RuntimeError):
 
 def _experimenter(net: OverNetwork, method: str, path: str, body=None):
     try:
-        code, text = net.request(method, path, body)
+        return expect_ok(net, method, path, body)
     except BotError as exc:
         raise ServerPilotError(str(exc)) from None
-    if not 200 <= code < 300:
-        raise ServerPilotError(f"{method} {path}: HTTP {code} {text[:300]}")
-    return json.loads(text)
 
 
 def run_server_pilot(base: str, *, token: str, n_subjects: int, study_id: int | None = None,

@@ -8,6 +8,17 @@ settings.register_profile("lisc", derandomize=True, database=None, deadline=None
 settings.load_profile("lisc")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _one_blas_thread():
+    """Tiny-matrix numerics run on one BLAS thread (as the CLI's design does): a second
+    thread only adds synchronisation, and beside the other test worker on a 2-core machine
+    it made the hard-game Nash set 3 × slower (56 s → 168 s). A test about threads sets its
+    own limit inside this one."""
+    from threadpoolctl import threadpool_limits
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(20261214)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import sqlite3
 import threading
 
@@ -199,7 +198,7 @@ class SessionManager:
         n = lr.loop.k
         outcome = judge_end(lr.run.id, status, step_kind=lr.step.kind,
                             samples_done=lr.loop.done, n_samples=n,
-                            rmse=lr.loop.rmse() if n else math.nan, quality=lr.quality(),
+                            rmse=lr.loop.rmse() if n else None, quality=lr.quality(),
                             max_stale_fraction=lr.max_stale_fraction, reason=reason)
         lr.ended, lr.outcome = outcome.status, outcome
         self.ticker.remove(lr)
@@ -244,8 +243,8 @@ class SessionManager:
             self.runs.pop(lr.subject_id, None)
             self.snapshots.pop(lr.subject_id, None)
         msg = {"type": "step_changed"}
-        if outcome.notice_key in RUN_NOTICES:   # the page says what happened, neutrally
-            msg["notice"] = RUN_NOTICES[outcome.notice_key]
+        if outcome.status in RUN_NOTICES:   # the page says what happened, neutrally
+            msg["notice"] = RUN_NOTICES[outcome.status]
         self.push(lr.subject_id, msg)
         return outcome
 

@@ -73,24 +73,21 @@ def _same_origin(websocket: WebSocket) -> bool:
     return bool(origin and host) and urlsplit(origin).netloc == host
 
 
-class _Camera:
+def clean_camera(raw: bytes) -> bytes | None:
     """The one client message relayed, validated field by field (a malformed one passed the
-    type check and made viser log a traceback) and sent on re-encoded, so nothing but these
-    fields ever reaches viser."""
-
-    @staticmethod
-    def clean(raw: bytes) -> bytes | None:
-        import msgspec
-        try:
-            m = msgspec.msgpack.decode(raw, type=_camera_type())
-        except (msgspec.DecodeError, msgspec.ValidationError, ValueError):
-            return None
-        nums = [*m.wxyz, *m.position, m.fov, m.near, m.far, *m.look_at, *m.up_direction]
-        if not all(math.isfinite(x) for x in nums) or not (0 < m.fov < math.pi) \
-                or not (0 < m.near < m.far) or not (1 <= m.image_width <= 16384) \
-                or not (1 <= m.image_height <= 16384):
-            return None
-        return msgspec.msgpack.encode(m)
+    type check and made viser log a traceback) and re-encoded, so nothing but these fields
+    ever reaches viser; None if it is not a valid camera message."""
+    import msgspec
+    try:
+        m = msgspec.msgpack.decode(raw, type=_camera_type())
+    except (msgspec.DecodeError, msgspec.ValidationError, ValueError):
+        return None
+    nums = [*m.wxyz, *m.position, m.fov, m.near, m.far, *m.look_at, *m.up_direction]
+    if not all(math.isfinite(x) for x in nums) or not (0 < m.fov < math.pi) \
+            or not (0 < m.near < m.far) or not (1 <= m.image_width <= 16384) \
+            or not (1 <= m.image_height <= 16384):
+        return None
+    return msgspec.msgpack.encode(m)
 
 
 @functools.cache
@@ -209,7 +206,7 @@ async def _relay(state, hub, websocket: WebSocket, key: str, closing: asyncio.Ev
                 return
             raw = msg.get("bytes")
             t = message_type(raw) if raw is not None else None
-            clean = _Camera.clean(raw) if t in ALLOWED_CLIENT_MESSAGES else None
+            clean = clean_camera(raw) if t in ALLOWED_CLIENT_MESSAGES else None
             if clean is not None:
                 # viser's client sends its camera at most every 20 ms; a burst closer than
                 # that is coalesced (the next one carries the newest pose), so a flood of

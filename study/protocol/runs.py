@@ -114,21 +114,17 @@ class RunOutcome:
     rmse: float | None
     quality: RunQuality
 
-    @property
-    def notice_key(self) -> str | None:
-        """The status whose neutral notice the subject's page shows, None for complete."""
-        return None if self.status == RunStatus.COMPLETE else str(self.status)
-
 
 def judge_end(run_id: int, asked: str, *, step_kind: str, samples_done: bool, n_samples: int,
-              rmse: float, quality: RunQuality, max_stale_fraction: float,
+              rmse: float | None, quality: RunQuality, max_stale_fraction: float,
               reason: str | None = None) -> RunOutcome:
     """The status a run ends with, given what asked to end it (``asked``).
 
     A run that has all its samples (``samples_done``) is ``complete`` whatever asked to end
     it (an abort, a crash report or a shutdown racing the last tick). A complete trial run
     with stale input in more than ``max_stale_fraction`` of its ``n_samples`` is ``invalid``
-    (SPEC §5: the run is repeated). ``rmse`` is kept for complete and invalid runs only.
+    (SPEC §5: the run is repeated). ``rmse`` (m; None for a run without samples) is kept
+    for complete and invalid runs only.
     """
     status = RunStatus(asked)
     if samples_done and status in ENDED_EARLY:
@@ -139,7 +135,8 @@ def judge_end(run_id: int, asked: str, *, step_kind: str, samples_done: bool, n_
         status = RunStatus.INVALID
         reason = (f"stale input in {stale} of {n_samples} samples ({stale / n_samples:.1%}, "
                   f"limit {max_stale_fraction:.1%}): the run is repeated")
-    keep = status in (RunStatus.COMPLETE, RunStatus.INVALID) and math.isfinite(rmse)
+    keep = status in (RunStatus.COMPLETE, RunStatus.INVALID) and rmse is not None \
+        and math.isfinite(rmse)
     return RunOutcome(run_id=run_id, status=status, reason=reason, n_samples=n_samples,
                       rmse=float(rmse) if keep else None, quality=quality)
 
@@ -155,8 +152,8 @@ def end_run(protocol, outcome: RunOutcome):
     if outcome.status == RunStatus.RESTARTED:
         raise ValueError("a restart is recorded by Protocol.restart_run (with its reason)")
     if outcome.status == RunStatus.COMPLETE:
-        return protocol.complete_run(outcome.run_id, rmse=outcome.rmse if outcome.rmse
-                                     is not None else math.nan, n_samples=outcome.n_samples,
+        return protocol.complete_run(outcome.run_id, rmse=outcome.rmse,
+                                     n_samples=outcome.n_samples,
                                      quality=outcome.quality.as_dict())
     st.finish_run(store=protocol.store, run_id=outcome.run_id, status=str(outcome.status),
                   rmse=outcome.rmse, n_samples=outcome.n_samples, reason=outcome.reason,

@@ -135,15 +135,17 @@ class Protocol:
                             condition=cur.condition, trajectory=cur.trajectory or "step")
         return run, cur
 
-    def complete_run(self, run_id: int, *, rmse: float, n_samples: int,
+    def complete_run(self, run_id: int, *, rmse: float | None, n_samples: int,
                      quality: dict | None = None) -> Step:
-        """The run is complete: record it and advance the subject, in one transaction."""
+        """The run is complete: record it and advance the subject, in one transaction
+        (``rmse`` in m; None or NaN is stored as NULL)."""
         run = st.get_run(store=self.store, run_id=run_id)
         s = self.subject(run.subject_id)
         if run.step != s.step:
             raise ProtocolError("this run is not the subject's current step")
         st.complete_run(store=self.store, run_id=run_id, subject_id=s.id, step=s.step,
-                        rmse=None if not math.isfinite(rmse) else float(rmse),
+                        rmse=None if rmse is None or not math.isfinite(rmse)
+                        else float(rmse),
                         n_samples=n_samples, quality=quality)
         return steps(s)[s.step + 1]
 

@@ -247,7 +247,7 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
                     writer.flush()
                     end_run(proto, judge_end(
                         run.id, RunStatus.INTERRUPTED, step_kind=step.kind,
-                        samples_done=False, n_samples=cut, rmse=math.nan,
+                        samples_done=False, n_samples=cut, rmse=None,
                         quality=RunQuality(stale_samples=int(loop.samples[:cut, STALE].sum())),
                         max_stale_fraction=cfg.max_stale_fraction,
                         reason="(pilot) simulated crash"))

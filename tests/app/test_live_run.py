@@ -12,8 +12,7 @@ from app import live as sess
 import app.live.ticks  # noqa: F401  (sess.ticks: the module the test patches)
 from app.scheduler import FixedRateScheduler, VirtualClock
 from study import storage as st
-from study.protocol.config import StudyConfig
-from study.protocol.service import create_study, enrol, load_study
+from tests.studies import subject_ready_to_drive
 from study.storage.writer import SampleWriter
 
 
@@ -31,12 +30,7 @@ def env(tmp_path):
     store = st.open_store(db)
 
     def make(**cfg):
-        sid = create_study(store=store, config=StudyConfig(**cfg))
-        study = load_study(store=store, study_id=sid)
-        subj = enrol(store=store, study=study, code=f"S{sid}")
-        study.protocol.consent(subj.id)
-        study.protocol.instructions_done(subj.id)
-        return study, subj
+        return subject_ready_to_drive(store, **cfg)
     writer = SampleWriter(db, flush_interval=0.05, lock=store.lock,
                           on_moved=store.reopen)
     yield store, writer, make

@@ -5,10 +5,11 @@ modules test what only a real process and a browser can show."""
 import json
 import time
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from app.bot import InProcess, condition_names_in
+from app.bot import InProcess, SubjectBot, condition_names_in
 from app.config import Settings
 from app.deps import get_replays, require_experimenter
 from app.main import create_app
@@ -129,34 +130,17 @@ def test_replays_are_refused_without_a_viewer_and_reach_the_registry_with_one(cl
         client.app.dependency_overrides.clear()
 
 
-def _drive_one(ws, frames: list, seq: list) -> None:
-    """Start the current run over the socket and hold an input, sent 30 times a second as a
-    page does (not in step with the frames: a late frame must not make the input late);
-    collect every frame until the step moves on."""
-    ws.send(json.dumps({"type": "start"}))
-    deadline = time.monotonic() + 20
-    t_next = time.monotonic()
-    while time.monotonic() < deadline:
-        msg = ws.recv(max(0.0, t_next - time.monotonic()))
-        if msg is not None:
-            frames.append(msg)
-            if json.loads(msg)["type"] == "step_changed":
-                return
-            continue
-        t_next += 1 / 30
-        seq[0] += 1
-        ws.send(json.dumps({"type": "input", "axes": [0.5, 0.0], "seq": seq[0]}))
-    pytest.fail(f"the run did not end: {frames[-3:]}")
-
-
 def _practice_and_first_trial(client, tok) -> list:
+    """Through the practice and the first trial run as a page does (the bot sends its
+    input 30 times a second, not in step with the frames: a late frame must not make the
+    input late); every frame the subject's side received."""
+    bot = SubjectBot(InProcess(client), tok, hz=30.0, max_drive_s=20.0)
     for step in ("consent", "instructions"):
-        client.post(f"/api/s/{tok}/{step}", json={})
-    frames, seq = [], [0]
+        bot.expect("POST", f"/api/s/{tok}/{step}", {})
     with InProcess(client).socket(f"/ws/s/{tok}") as ws:
-        _drive_one(ws, frames, seq)          # the familiarisation (condition None)
-        _drive_one(ws, frames, seq)          # the first trial run: a real condition
-    return frames
+        bot.drive(ws, "familiarisation")      # condition None
+        bot.drive(ws, "run")                  # the first trial run: a real condition
+    return [f for f in bot.received if f.startswith("{")]
 
 
 def test_a_familiarisation_and_a_trial_run_over_the_socket(client):
@@ -171,7 +155,10 @@ def test_a_familiarisation_and_a_trial_run_over_the_socket(client):
         ("familiarisation", "complete", 25), ("trial", "complete", 25)]
     assert runs[1].condition in ("NC", "FISC", "LISC")
     x = st.get_samples(store=store, run_id=runs[0].id)
-    assert len(x) == 25 and (x[1:, st.SAMPLE_COLUMNS.index("axis_0")] == 0.5).all()
+    col = st.SAMPLE_COLUMNS.index
+    # the bot's steering arrived and was applied: no stale input after the first sample
+    assert len(x) == 25 and not x[1:, col("stale")].any()
+    assert np.abs(x[1:, col("axis_0")]).max() > 0.01
     assert sum('"phase":"running"' in f.replace(" ", "") for f in frames) >= 40
     assert condition_names_in(frames) == [], condition_names_in(frames)
 

@@ -1,6 +1,9 @@
 """Child process for the crash test: a 25 Hz real-time run writing samples until killed."""
 import sys
 import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))   # the checkout: tests.studies
 
 from app.scheduler import FixedRateScheduler
 from controllers import published_controller_set
@@ -9,18 +12,13 @@ from controllers.plant import Plant
 from controllers.references import TrackConfig, make_track
 from controllers.runtime import make_controller
 from study import storage as st
-from study.protocol.config import StudyConfig
-from study.protocol.service import create_study, enrol, load_study
 from study.storage.writer import SampleWriter
+from tests.studies import subject_ready_to_drive
 
 
 def main(db: str) -> None:
     store = st.open_store(db)
-    sid = create_study(store=store, config=StudyConfig(familiarisation_s=60, run_s=60))
-    study = load_study(store=store, study_id=sid)
-    subj = enrol(store=store, study=study, code="K1")
-    study.protocol.consent(subj.id)
-    study.protocol.instructions_done(subj.id)
+    study, subj = subject_ready_to_drive(store, code="K1", familiarisation_s=60, run_s=60)
     run, _ = study.protocol.start_run(subj.id)
     writer = SampleWriter(db, flush_interval=0.5)
     track = make_track(TrackConfig(kind="step", duration=60))

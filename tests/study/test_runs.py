@@ -7,10 +7,9 @@ from pathlib import Path
 import pytest
 
 from study import storage as st
-from study.protocol.config import StudyConfig
 from study.protocol.runs import (Phase, RunQuality, RunStatus, StepKind, controller_of,
                                  end_run, judge_end, label_of, run_kind)
-from study.protocol.service import create_study, enrol, load_study
+from tests.studies import subject_ready_to_drive
 from study.protocol.steps import steps
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -43,6 +42,9 @@ def test_too_much_stale_input_makes_a_trial_run_invalid_but_never_the_practice()
                       step_kind=StepKind.FAMILIARISATION)
     assert practice.status == RunStatus.COMPLETE
     assert _judge(RunStatus.COMPLETE, samples_done=True, rmse=math.nan).rmse is None
+    # a run stopped before its first sample has no RMSE: None in, None recorded
+    empty = _judge(RunStatus.ABORTED, samples_done=False, rmse=None, n_samples=0)
+    assert empty.status == RunStatus.ABORTED and empty.rmse is None
 
 
 def test_the_names_equal_their_stored_text_and_the_practice_rules_live_once():
@@ -58,11 +60,7 @@ def test_the_names_equal_their_stored_text_and_the_practice_rules_live_once():
 def test_end_run_records_the_outcome_and_advances_only_a_complete_run(tmp_path):
     store = st.open_store(str(tmp_path / "runs.db"))
     try:
-        sid = create_study(store=store, config=StudyConfig(familiarisation_s=1.0, run_s=1.0))
-        study = load_study(store=store, study_id=sid)
-        s = enrol(store=store, study=study, code="P1")
-        study.protocol.consent(s.id)
-        study.protocol.instructions_done(s.id)
+        study, s = subject_ready_to_drive(store, code="P1", familiarisation_s=1.0, run_s=1.0)
         run, step = study.protocol.start_run(s.id)
         assert step.kind == StepKind.FAMILIARISATION and step.controller == "NC"
         cut = judge_end(run.id, RunStatus.INTERRUPTED, step_kind=step.kind, samples_done=False,
