@@ -16,7 +16,7 @@ from study.analysis.tables import runs_frame
 
 __all__ = ["collect", "CollectedStudy", "CollectedSubject", "Exclusion",
            "analyze", "Analysis", "OutcomeResult", "FamilyResult", "AnalysisError",
-           "data_quality"]
+           "data_quality", "DataQuality", "NotCounted"]
 
 
 class AnalysisError(ValueError):
@@ -190,7 +190,7 @@ class Analysis:
     rmse: OutcomeResult
     questionnaire: dict
     families: tuple
-    data_quality: dict
+    data_quality: DataQuality
     tests_note: str | None
     #: the collected data the tests were run on (the report reads these, not the store again)
     data: CollectedStudy | None = dataclasses.field(default=None, repr=False, compare=False)
@@ -216,7 +216,7 @@ class Analysis:
             "alpha_h1_corrected": cfg.alpha_h1_corrected, "alpha_h2": cfg.alpha_h2,
             "tost_bounds": {"rmse": list(cfg.tost_rmse), "items": list(cfg.tost_items)},
             "bounds_justification": cfg.bounds_justification,
-            "descriptives": self.rmse.descriptives, "data_quality": self.data_quality,
+            "descriptives": self.rmse.descriptives, "data_quality": self.data_quality.to_dict(),
             "H1": None if self.H1 is None else self.H1.to_dict(),
             "H2": None if self.H2 is None else self.H2.to_dict(),
             "tests_note": self.tests_note,
@@ -353,9 +353,42 @@ def _counterbalancing(cfg, analysed) -> dict:
     return {"sequences": 6, **b, "note": note}
 
 
-def data_quality(*, store: st.Store, study_id: int, max_stale_fraction: float) -> dict:
+@dataclasses.dataclass(frozen=True)
+class NotCounted:
+    """A trial attempt that does not count (interrupted, restarted, aborted, invalid)."""
+    subject: str
+    condition: str | None
+    trajectory: str
+    attempt: int
+    status: str
+    reason: str | None
+    samples: int | None
+    stale_samples: int | None
+
+
+@dataclasses.dataclass(frozen=True)
+class DataQuality:
     """Trial attempts by status (only 'complete' ones enter the analysis), the attempts that
-    do not count with their reasons, and the stale, paused and missed figures of all."""
+    do not count with their reasons, and the stale, paused (s), missed and dropped figures
+    of all attempts."""
+    attempts: int
+    by_status: dict
+    not_counted: tuple[NotCounted, ...]
+    stale_samples: int
+    samples: int
+    paused_s: float
+    missed_ticks: int
+    dropped_inputs: int
+    max_stale_fraction: float
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["not_counted"] = [dataclasses.asdict(n) for n in self.not_counted]
+        return d
+
+
+def data_quality(*, store: st.Store, study_id: int, max_stale_fraction: float) -> DataQuality:
+    """The study's :class:`DataQuality` (trial runs only)."""
     runs = [r for r in st.list_runs(store=store, study_id=study_id) if r.kind == "trial"]
     by = {}
     for r in runs:
@@ -363,17 +396,14 @@ def data_quality(*, store: st.Store, study_id: int, max_stale_fraction: float) -
 
     def total(key):
         return sum(getattr(r, key) or 0 for r in runs)
-    return {
-        "attempts": len(runs), "by_status": by,
-        "not_counted": [{"subject": r.subject_code, "condition": r.condition,
-                         "trajectory": r.trajectory, "attempt": r.attempt,
-                         "status": r.status, "reason": r.reason,
-                         "samples": r.n_samples, "stale_samples": r.stale_samples}
-                        for r in runs if r.status not in ("complete", "running")],
-        "stale_samples": total("stale_samples"), "samples": total("n_samples"),
-        "paused_s": round(total("paused_s"), 3), "missed_ticks": total("missed_ticks"),
-        "dropped_inputs": total("dropped_inputs"), "max_stale_fraction": max_stale_fraction,
-    }
+    return DataQuality(
+        attempts=len(runs), by_status=by,
+        not_counted=tuple(NotCounted(r.subject_code, r.condition, r.trajectory, r.attempt,
+                                     r.status, r.reason, r.n_samples, r.stale_samples)
+                          for r in runs if r.status not in ("complete", "running")),
+        stale_samples=total("stale_samples"), samples=total("n_samples"),
+        paused_s=round(total("paused_s"), 3), missed_ticks=total("missed_ticks"),
+        dropped_inputs=total("dropped_inputs"), max_stale_fraction=max_stale_fraction)
 
 
 def _finite(o):

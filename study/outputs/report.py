@@ -1,6 +1,7 @@
 """``lisc report``: one self-contained HTML file (inline SVG, no external resources)."""
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import functools
 import math
@@ -330,7 +331,7 @@ def build_report(*, store: st.Store, study_id: int | None = None,
             q_figs.append(Markup(svg(paired_figure(vals, conds, ylabel="answer (0–10)",
                                                    title=it.id))))
     dq = res.data_quality
-    counts = ", ".join(f"{k} {v}" for k, v in sorted(dq["by_status"].items()))
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(dq.by_status.items()))
     example_note, example_figs = _examples(store, sid, study, subs, conds)
     from study.analysis.mixed_model import fit_mixed_model
     from study.analysis.tables import runs_frame
@@ -393,17 +394,15 @@ def build_report(*, store: st.Store, study_id: int | None = None,
         "q_header": ["item", *[f"{c} mean (SD)" for c in conds], "paper means", "H1 p",
                      "H2 p (lower, upper)"],
         "q_rows": q_rows, "q_figs": q_figs,
-        "quality": (f"{dq['attempts']} trial attempts ({counts}); only complete attempts enter "
+        "quality": (f"{dq.attempts} trial attempts ({counts}); only complete attempts enter "
                     "the analysis (the latest of each subject, condition and track). A run with "
-                    f"stale input in more than {dq['max_stale_fraction']:.1%} of its samples is "
-                    f"invalid and was repeated. Over all attempts: {dq['stale_samples']} of "
-                    f"{dq['samples']} samples had stale input, {_f(dq['paused_s'], 1)} s paused, "
-                    f"{dq['missed_ticks']} missed ticks, {dq['dropped_inputs']} out-of-order "
+                    f"stale input in more than {dq.max_stale_fraction:.1%} of its samples is "
+                    f"invalid and was repeated. Over all attempts: {dq.stale_samples} of "
+                    f"{dq.samples} samples had stale input, {_f(dq.paused_s, 1)} s paused, "
+                    f"{dq.missed_ticks} missed ticks, {dq.dropped_inputs} out-of-order "
                     "input messages dropped."),
-        "not_counted": [[r[k] if r[k] is not None else "–"
-                         for k in ("subject", "condition", "trajectory", "attempt", "status",
-                                   "reason", "samples", "stale_samples")]
-                        for r in dq["not_counted"]],
+        "not_counted": [[v if v is not None else "–" for v in dataclasses.astuple(r)]
+                        for r in dq.not_counted],
         "example_note": example_note, "example_figs": example_figs,
         "results_json": json.dumps(res.to_dict(), indent=1),
         "synthetic": (None if not n_virtual else

@@ -44,7 +44,7 @@ def _track_orders(seed: int, block: int, ci: int, trajectories, n_slots: int) ->
     return [int(pattern[i]) for i in rng.permutation(n_slots)]
 
 
-def allocate(config, slot: int, idx: int) -> tuple:
+def allocate(config, slot: int, idx: int) -> tuple[int, list, dict, dict]:
     """``(sequence_index, order, labels, trajectories)`` of the subject in ``slot``
     (enrolment index ``idx``, which seeds the labels)."""
     conds = list(config.conditions)

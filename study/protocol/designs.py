@@ -12,7 +12,8 @@ class DesignFileError(ValueError):
     """The design file is missing, unreadable or malformed (the message says which)."""
 
 
-def load_controller_set(spec: str | None, *, v: float | None = None) -> tuple:
+def load_controller_set(spec: str | None, *,
+                        v: float | None = None) -> tuple[ControllerSet, VMParams]:
     """``(ControllerSet, VMParams)`` from ``spec``.
 
     ``spec`` is ``None`` or ``"published"`` (the paper's printed gains at the paper set,

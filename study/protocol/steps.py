@@ -14,6 +14,7 @@ import dataclasses
 import math
 
 from study import storage as st
+from study.storage.rows import QuestionnaireRow, RunRow
 from study.protocol.config import StudyConfig
 from study.protocol.runs import RunStatus, StepKind, controller_of, label_of, run_kind
 
@@ -123,7 +124,7 @@ class Protocol:
     def instructions_done(self, subject_id: int) -> Step:
         return self._advance(self.subject(subject_id), "instructions", "instructions_read")
 
-    def start_run(self, subject_id: int) -> tuple:
+    def start_run(self, subject_id: int) -> tuple[RunRow, Step]:
         """Open a new attempt of the current run (or familiarisation); ``(run, step)``."""
         s = self.subject(subject_id)
         self._active(s)
@@ -204,7 +205,8 @@ class Protocol:
             out[k] = v
         return out
 
-    def submit_questionnaire(self, subject_id: int, answers: dict, notes: str = "") -> tuple:
+    def submit_questionnaire(self, subject_id: int, answers: dict,
+                             notes: str = "") -> tuple[QuestionnaireRow, bool]:
         """Store the answers for the current condition; ``(row, created)``.
 
         A repeat of the same submission (a double click, a resent request) after the step

@@ -154,8 +154,8 @@ def test_pilot_faults_exercise_the_data_quality_paths(tmp_path, capsys):
     res = analyze(store=store)
     assert res.n == 6
     dq = res.data_quality
-    assert dq["by_status"]["interrupted"] == f["interrupted"] and dq["paused_s"] > 0
-    assert {r["status"] for r in dq["not_counted"]} == {"interrupted", "invalid"}
+    assert dq.by_status["interrupted"] == f["interrupted"] and dq.paused_s > 0
+    assert {r.status for r in dq.not_counted} == {"interrupted", "invalid"}
     paused_events = [e for e in st.list_events(store=store) if e.kind == "run_paused"]
     assert len(paused_events) == f["paused"]
     store.close()
