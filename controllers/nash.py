@@ -6,6 +6,7 @@ feedback-Nash conditions (Engwerda 2005, ch. 8; SPEC erratum 2).
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Sequence
 
 import numpy as np
@@ -365,6 +366,10 @@ def feedback_nash(A, B: Sequence, Q: Sequence, R: Sequence, *, K0: Sequence | No
                       f"{restarts} random stabilising starts")
 
 
+#: Gauss-Seidel sweeps without a 0.1 % better residual after which they stop (see below).
+_STALL_SWEEPS = 20
+
+
 def _feedback_nash_from(A, B, Q, R, *, K0, max_sweeps, tol, margin) -> NashResult:
     """One attempt of :func:`feedback_nash` from ``K0`` (None: the team LQR)."""
     A, B, Q, R = _validate(A, B, Q, R)
@@ -434,6 +439,7 @@ def _feedback_nash_from(A, B, Q, R, *, K0, max_sweeps, tol, margin) -> NashResul
     # Gauss-Seidel best-response sweeps, stopped once the coupled residual is well below tol.
     P = [None] * N
     converged = False
+    best, since_best = math.inf, 0
     for sweep in range(max_sweeps):
         iterations += 1
         try:
@@ -447,6 +453,14 @@ def _feedback_nash_from(A, B, Q, R, *, K0, max_sweeps, tol, margin) -> NashResul
             break
         if res < 1e-2:  # close enough for Newton's quadratic convergence
             break
+        # Sweeps that cycle or drift (the hard games' unsolved starts) made no progress in
+        # their last _STALL_SWEEPS: Newton from here decides, as after max_sweeps.
+        if res < best * (1 - 1e-3):
+            best, since_best = res, 0
+        else:
+            since_best += 1
+            if since_best >= _STALL_SWEEPS:
+                break
     if any(Pi is None for Pi in P):
         raise DesignError(f"no stabilising feedback Nash equilibrium found from the {start} "
                           "start: a best response has no stabilising solution")

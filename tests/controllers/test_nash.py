@@ -175,8 +175,10 @@ def test_hard_games_cold_start_never_returns_a_wrong_root():
     strong cross-weights). Measured: 83/100 solved on an Intel Xeon (76 with the team-LQR
     start alone, 7 more by the fallbacks), 82/100 on an AMD EPYC (OpenBLAS picks its kernels
     per CPU and a borderline game flips), 0 of them wrong by an independent best-response
-    check on either. The floor is the lower count less two: no CPU fails it, a regression of
-    the fallbacks does."""
+    check on either. Since sweeps that stall go to Newton at once (20 sweeps without a 0.1 %
+    better residual): 84/100 on the Xeon, in 34 % less CPU time (49 s against 75 s). The
+    floor is the lowest count less two: no CPU fails it, a regression of the fallbacks
+    does."""
     from tests.controllers.hard_games import hard_games, is_stabilising_nash
     solved = 0
     for A, B, Q, R in hard_games():
