@@ -6,6 +6,7 @@ feedback-Nash conditions (Engwerda 2005, ch. 8; SPEC erratum 2).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Sequence
 
@@ -188,14 +189,19 @@ def evaluate_policy(A, B, Q, R, K):
     return P
 
 
+@functools.cache
+def _triu(n: int):
+    # Newton packs and unpacks every iterate: the indices were 10 % of a hard game's time
+    return np.triu_indices(n)
+
+
 def _pack(P):
-    n = P[0].shape[0]
-    iu = np.triu_indices(n)
+    iu = _triu(P[0].shape[0])
     return np.concatenate([Pi[iu] for Pi in P])
 
 
 def _unpack(z, N, n):
-    iu = np.triu_indices(n)
+    iu = _triu(n)
     k = len(iu[0])
     out = []
     for i in range(N):

@@ -25,11 +25,25 @@ run_s = 4.0
 
 
 def http(url, *, method="GET", data: bytes | None = None, token: str | None = None,
-         timeout: float = 10):
-    """``(status, body)`` of one request; HTTP errors are returned, not raised."""
+         timeout: float = 10, source: str | None = None):
+    """``(status, body)`` of one request; HTTP errors are returned, not raised. ``source``:
+    send it from that loopback address (the token backoff is per address)."""
     headers = {"Content-Type": "application/json"}
     if token:
         headers["Authorization"] = f"Bearer {token}"
+    if source is not None:
+        import http.client as hc
+        from urllib.parse import urlsplit
+        u = urlsplit(url)
+        c = hc.HTTPConnection(u.hostname, u.port, timeout=timeout,
+                                       source_address=(source, 0))
+        try:
+            c.request(method, u.path + (f"?{u.query}" if u.query else ""), body=data,
+                      headers=headers)
+            r = c.getresponse()
+            return r.status, r.read()
+        finally:
+            c.close()
     req = urllib.request.Request(url, method=method, data=data, headers=headers)
     try:
         with urllib.request.urlopen(req, timeout=timeout) as r:

@@ -317,10 +317,14 @@ def _refuse_without_token(server, create_app):
     assert len(paths) >= 14
     code, _ = _get(server.url + "/api/x/studies", TOKEN)
     assert code == 200
-    for method, path in paths:
+    for i, (method, path) in enumerate(paths):
         body = {"reason": "x", "k": 0, "code": "Z9"} if method == "POST" else None
         for tok in (None, "wrong-token-wrong-token", subject_token):
-            code, _ = _get(server.url + path, tok, method, body)
+            # each route's wrong tokens from their own address: this test is about the
+            # 401, not the backoff (test_security's), which made it 34 s
+            code, _ = http(server.url + path, method=method, token=tok,
+                           data=None if body is None else json.dumps(body).encode(),
+                           source=f"127.0.1.{10 + i}")
             assert code == 401, (method, path, tok, code)
     # Brute force is slowed (issue 11 §5), never turned into a lockout of the right token.
     code, body = _get(server.url + "/api/x/studies", "another-wrong-token-value")
