@@ -20,7 +20,7 @@ import secrets
 import time
 from urllib.parse import urlsplit
 
-__all__ = ["ExperimenterSessions", "SameOrigin", "SESSION_COOKIE"]
+__all__ = ["ExperimenterSessions", "SameOrigin", "SESSION_COOKIE", "AuthLimiter"]
 
 SESSION_COOKIE = "lisc_session"
 
@@ -144,3 +144,36 @@ class SameOrigin:
                     "headers": [(b"content-type", b"application/json"),
                                 (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
+
+
+class AuthLimiter:
+    """Failed experimenter-token attempts per client address, for a backoff.
+
+    Never a lockout: the right token is always accepted at once (a lockout let anyone on the
+    same NAT or proxy keep the experimenter out). Past ``free`` failures within ``window``
+    seconds, each further failure from that address is answered only after
+    ``min(base · 2^(n − free − 1), cap)`` seconds (n failures so far); the token is 32 random
+    bytes, so the backoff limits noise and load, not a realistic search.
+    """
+
+    def __init__(self, free: int = 10, window: float = 60.0, base: float = 0.05,
+                 cap: float = 1.0):
+        self.free, self.window, self.base, self.cap = free, window, base, cap
+        self.fails: dict = {}
+
+    def _recent(self, addr: str) -> list:
+        now = time.monotonic()
+        hits = [t for t in self.fails.get(addr, []) if now - t < self.window]
+        if hits:
+            self.fails[addr] = hits
+        else:
+            self.fails.pop(addr, None)   # bounded: addresses without recent failures go
+        return hits
+
+    def fail(self, addr: str) -> float:
+        """Record a failure; the seconds to wait before answering it."""
+        hits = self._recent(addr)
+        hits.append(time.monotonic())
+        self.fails[addr] = hits
+        n = len(hits)
+        return 0.0 if n <= self.free else min(self.base * 2 ** (n - self.free - 1), self.cap)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import hmac
-import time
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Path, Request
@@ -21,7 +20,7 @@ from .replay import Replays
 from .state import AppState
 
 __all__ = ["get_state", "StateDep", "StoreDep", "SettingsDep", "WriterDep", "SessionsDep",
-           "ReplaysDep", "RowId", "require_experimenter", "ExperimenterDep", "AuthLimiter",
+           "ReplaysDep", "RowId", "require_experimenter", "ExperimenterDep",
            "check_token", "bearer_token", "has_session"]
 
 
@@ -63,39 +62,6 @@ ReplaysDep = Annotated[Replays, Depends(get_replays)]
 
 #: A row id in a path: SQLite's integers end at 2**63 - 1 (larger ones raised a 500).
 RowId = Annotated[int, Path(ge=1, le=2**63 - 1)]
-
-
-class AuthLimiter:
-    """Failed experimenter-token attempts per client address, for a backoff.
-
-    Never a lockout: the right token is always accepted at once (a lockout let anyone on the
-    same NAT or proxy keep the experimenter out). Past ``free`` failures within ``window``
-    seconds, each further failure from that address is answered only after
-    ``min(base · 2^(n − free − 1), cap)`` seconds (n failures so far); the token is 32 random
-    bytes, so the backoff limits noise and load, not a realistic search.
-    """
-
-    def __init__(self, free: int = 10, window: float = 60.0, base: float = 0.05,
-                 cap: float = 1.0):
-        self.free, self.window, self.base, self.cap = free, window, base, cap
-        self.fails: dict = {}
-
-    def _recent(self, addr: str) -> list:
-        now = time.monotonic()
-        hits = [t for t in self.fails.get(addr, []) if now - t < self.window]
-        if hits:
-            self.fails[addr] = hits
-        else:
-            self.fails.pop(addr, None)   # bounded: addresses without recent failures go
-        return hits
-
-    def fail(self, addr: str) -> float:
-        """Record a failure; the seconds to wait before answering it."""
-        hits = self._recent(addr)
-        hits.append(time.monotonic())
-        self.fails[addr] = hits
-        n = len(hits)
-        return 0.0 if n <= self.free else min(self.base * 2 ** (n - self.free - 1), self.cap)
 
 
 def check_token(state, request: Request, given: str | None) -> float | None:

@@ -22,7 +22,7 @@ from study.storage.writer import SampleWriter
 
 from .auth import ExperimenterSessions, SameOrigin
 from .config import Settings, experimenter_token
-from .deps import AuthLimiter
+from .auth import AuthLimiter
 from .limits import BodyLimit
 from .pages import STATIC
 from .replay import Replays

@@ -10,13 +10,12 @@ from study import storage as st
 from study.protocol.service import LoadedStudy, load_study
 from study.storage.writer import SampleWriter
 
-from .auth import ExperimenterSessions
+from .auth import AuthLimiter, ExperimenterSessions
 from .config import Settings
 from .live import SessionManager
 from .replay import Replays
 
-if TYPE_CHECKING:   # the viewer and the limiter import the app's heavier parts
-    from .deps import AuthLimiter
+if TYPE_CHECKING:   # the viewer imports the app's heavier parts (viser)
     from .scene import ViewerHub
 
 __all__ = ["AppState"]

@@ -15,6 +15,7 @@ the clients' CPU. A level passes with 0 missed ticks and p99 lateness < 5 ms.
 
 Run: .venv/bin/python bench/load.py [--duration 120] [--sessions 1,10,50,100,200,300]
          [--modes state,3d,bare-orjson,bare-json] [--procs 2] [--out bench-load.json]
+         [--profile]   (py-spy: where the server's CPU goes in each window)
 """
 from __future__ import annotations
 
@@ -118,7 +119,27 @@ def hist_diff(a, b) -> dict:
     return out
 
 
-def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10) -> dict:
+def top_frames(raw: Path, n: int = 15) -> list:
+    """The ``n`` functions with the most samples in a py-spy ``--format raw`` profile (one
+    collapsed stack and its count per line): ``(share of samples as leaf, inclusive share,
+    function)``."""
+    own, incl, total = {}, {}, 0
+    for line in raw.read_text().splitlines():
+        stack, _, count = line.rpartition(" ")
+        if not stack or not count.isdigit():
+            continue
+        c = int(count)
+        total += c
+        frames = stack.split(";")
+        own[frames[-1]] = own.get(frames[-1], 0) + c
+        for f in set(frames):
+            incl[f] = incl.get(f, 0) + c
+    top = sorted(own, key=own.get, reverse=True)[:n]
+    return [(own[f] / total, incl[f] / total, f) for f in top] if total else []
+
+
+def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
+              profile: bool = False) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix=f"lisc-load-{mode}-{n}-"))
     proc, port, fh = start_server(mode, tmp, duration)
     try:
@@ -157,6 +178,16 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10) ->
         s0, c0 = ticks(mode, port), cpu_seconds(proc.pid)
         cc0 = sum(cpu_seconds(c.pid) for c, _ in clients if c.poll() is None)
         w0 = time.time()
+        spy = None
+        if profile:
+            # py-spy samples the server from outside (no change to its timing but the
+            # sampling's own ~1 % of a core): where the window's CPU goes
+            raw = tmp / "profile.raw"
+            spy = subprocess.Popen([str(Path(sys.executable).with_name("py-spy")), "record",
+                                    "--pid", str(proc.pid), "--duration",
+                                    str(max(1, int(duration) - 2)), "--rate", "200",
+                                    "--format", "raw", "--nonblocking", "--output", str(raw)],
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         time.sleep(max(0.0, t_end - time.time()))
         s1, c1 = ticks(mode, port), cpu_seconds(proc.pid)
         cc1 = sum(cpu_seconds(c.pid) for c, _ in clients if c.poll() is None)
@@ -165,6 +196,8 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10) ->
         for c, op in clients:
             c.wait(timeout=120)
             results.extend(json.loads(op.read_text()))
+        if spy is not None:
+            spy.wait(60)
         health = None
         if not mode.startswith("bare"):
             health = http(f"http://127.0.0.1:{port}/api/x/health")
@@ -198,6 +231,10 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10) ->
         "gc_ms_per_s": 1e3 * (s1.get("gc_total_s", 0.0) - s0.get("gc_total_s", 0.0)) / window,
         "viewer_MB_s": sum(r["viewer_bytes"] for r in results) / 1e6 / max(window, 1e-9),
     }
+    if profile:
+        out["profile_top"] = [[round(a, 4), round(b, 4), f] for a, b, f in
+                              top_frames(tmp / "profile.raw")] \
+            if (tmp / "profile.raw").exists() else []
     if health is not None:
         out["writer"] = {k: health["writer"][k] for k in ("error", "pending_rows",
                                                           "dropped_rows", "committed_rows")}
@@ -227,6 +264,9 @@ def main() -> None:
     ap.add_argument("--stop-after", type=int, default=2,
                     help="stop a mode after this many failing levels in a row")
     ap.add_argument("--out", default=None, help="append the results as JSON lines")
+    ap.add_argument("--profile", action="store_true",
+                    help="sample the server with py-spy during each window and print the "
+                         "functions with the most samples (pip install py-spy)")
     a = ap.parse_args()
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}, window {a.duration:.0f} s per level, "
@@ -234,8 +274,10 @@ def main() -> None:
     for mode in a.modes.split(","):
         fails = 0
         for n in [int(v) for v in a.sessions.split(",")]:
-            r = run_level(mode, n, a.duration, a.procs, a.nice)
+            r = run_level(mode, n, a.duration, a.procs, a.nice, a.profile)
             print(fmt(r), flush=True)
+            for own, incl, f in r.get("profile_top", []):
+                print(f"    {100 * own:5.1f} % own {100 * incl:5.1f} % incl  {f}")
             if a.out:
                 with open(a.out, "a") as f:
                     f.write(json.dumps(r) + "\n")

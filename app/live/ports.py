@@ -3,18 +3,16 @@ the run is written against these, and the tests hand it fakes that satisfy them.
 
 =====================  ===============================================================
 :class:`SampleSink`     where a run's rows and audit events go (the sample writer)
-:class:`TickScheduler`  who ticks it at 25 Hz (the tick groups)
+:class:`TickScheduler`  who ticks it at 25 Hz (the tick groups), and :class:`Tickable`,
+                        what the tick groups need of a run
 :class:`ViewerRegistry` who gives it a viewer key and tells it when its view connects
 =====================  ===============================================================
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Callable, Protocol
+from typing import Any, Callable, Protocol
 
-if TYPE_CHECKING:
-    from .run import LiveRun
-
-__all__ = ["SampleSink", "TickScheduler", "ViewerRegistry"]
+__all__ = ["SampleSink", "TickScheduler", "ViewerRegistry", "Tickable"]
 
 
 class SampleSink(Protocol):
@@ -30,11 +28,26 @@ class SampleSink(Protocol):
         """Block (off the loop) until everything queued is committed."""
 
 
+class Tickable(Protocol):
+    """What a tick group ticks (a :class:`~app.live.run.LiveRun`)."""
+    subject_id: int
+
+    @property
+    def ticking(self) -> bool:
+        """May it be ticked now (not paused, not ended)?"""
+
+    def tick(self, deadline: float, group_missed: bool, skipped: int) -> bool:
+        """One tick at ``deadline`` (perf_counter); False if it did not tick."""
+
+    def publish(self) -> dict | None:
+        """After its group ticked: its view, and a state message or None."""
+
+
 class TickScheduler(Protocol):
-    def add(self, lr: LiveRun) -> None:
+    def add(self, lr: Tickable) -> None:
         """Tick ``lr`` from its group's next deadline on."""
 
-    def remove(self, lr: LiveRun) -> None:
+    def remove(self, lr: Tickable) -> None:
         """No further tick of ``lr`` (idempotent)."""
 
 

@@ -7,7 +7,7 @@ import time
 from typing import Callable
 
 from ..scheduler import FixedRateScheduler
-from .run import LiveRun
+from .ports import Tickable
 
 __all__ = ["TickGroups", "DRAIN_TURNS"]
 
@@ -40,7 +40,7 @@ class TickGroups:
         self._wake = [None] * self.n
         self._t0 = time.perf_counter()
 
-    def add(self, lr: LiveRun) -> None:
+    def add(self, lr: Tickable) -> None:
         self.remove(lr)
         g = min(range(self.n), key=lambda i: len(self.members[i]))
         self.members[g][id(lr)] = lr
@@ -50,7 +50,7 @@ class TickGroups:
             self.tasks[g] = asyncio.get_running_loop().create_task(self._run(g))
         self._wake[g].set()
 
-    def remove(self, lr: LiveRun) -> None:
+    def remove(self, lr: Tickable) -> None:
         g = self._group_of.pop(id(lr), None)
         if g is not None:
             self.members[g].pop(id(lr), None)
