@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal, Union
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from study.protocol.service import AGE_RANGE, CODE_MAX, GENDER_MAX
+from study.storage.rows import RunRow
 
 __all__ = ["InputMessage", "StartMessage", "PingMessage", "ClientMessage", "QuestionnaireIn",
            "FinalIn", "SubjectCreate", "StudyCreate", "ReasonIn", "LoginIn", "SeekIn",
@@ -210,30 +211,8 @@ class RestartOut(OkOut):
     step: str
 
 
-class RunOut(_Out):
-    id: int
-    subject_id: int
-    step: int
-    kind: str
-    condition: str | None
-    trajectory: str
-    attempt: int
-    status: str
-    reason: str | None
-    started_at: float
-    ended_at: float | None
-    n_samples: int | None
-    rmse: float | None
-    stale_samples: int | None
-    paused_s: float | None
-    missed_ticks: int | None
-    dropped_inputs: int | None
-    subject_code: str | None = None
-    subject_idx: int | None = None
-
-
 class SamplesOut(_Out):
-    run: RunOut
+    run: RunRow                  # the store's own row type is the response's
     columns: list[str]
     rows: list[list[float]]
 

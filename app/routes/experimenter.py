@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import io
 import json
 import tempfile
@@ -32,7 +31,7 @@ from ..deps import (ExperimenterDep, ReplaysDep, RowId, SessionsDep, StateDep, S
                     WriterDep, check_token, has_session)
 from ..auth import SESSION_COOKIE
 from ..schemas import (AnalysisOut, CreatedOut, LiveOut, LoginIn, OkOut, ReasonIn, ReplayOut,
-                       RestartOut, RunOut, SamplesOut, SeekIn, StudyCreate, StudyOut,
+                       RestartOut, SamplesOut, SeekIn, StudyCreate, StudyOut,
                        SubjectCreate, SubjectRowOut)
 
 router = APIRouter()
@@ -161,9 +160,9 @@ def add_subject(study_id: RowId, body: SubjectCreate, _: ExperimenterDep, state:
     return _subject_row(s, study, state.sessions)
 
 
-@router.get("/api/x/studies/{study_id}/runs", response_model=list[RunOut])
+@router.get("/api/x/studies/{study_id}/runs", response_model=list[st.RunRow])
 def runs(study_id: RowId, _: ExperimenterDep, store: StoreDep):
-    return [dataclasses.asdict(r) for r in st.list_runs(store=store, study_id=study_id)]
+    return st.list_runs(store=store, study_id=study_id)
 
 
 @router.get("/api/x/subjects/{subject_id}/live", response_model=LiveOut)
@@ -268,7 +267,7 @@ def export(study_id: RowId, _: ExperimenterDep, store: StoreDep):
 def samples(run_id: RowId, _: ExperimenterDep, store: StoreDep):
     run = st.get_run(store=store, run_id=run_id)
     arr = st.get_samples(store=store, run_id=run_id)
-    return {"run": dataclasses.asdict(run), "columns": list(st.SAMPLE_COLUMNS), "rows": arr.tolist()}
+    return {"run": run, "columns": list(st.SAMPLE_COLUMNS), "rows": arr.tolist()}
 
 
 @router.post("/api/x/runs/{run_id}/replay", response_model=ReplayOut)
