@@ -427,16 +427,7 @@ def _check_the_bystander_and_the_database(env):
 def get_from(url, path, token=TOKEN, source="127.0.0.2"):
     """``(status, body)`` of a GET sent from another loopback address (the token backoff is
     per address, so these tests cannot slow the others, whatever the order)."""
-    import http.client
-    from urllib.parse import urlsplit
-    u = urlsplit(url)
-    c = http.client.HTTPConnection(u.hostname, u.port, timeout=10, source_address=(source, 0))
-    try:
-        c.request("GET", path, headers={"Authorization": f"Bearer {token}"} if token else {})
-        r = c.getresponse()
-        return r.status, r.read()
-    finally:
-        c.close()
+    return http(url + path, token=token, source=source)
 
 
 def test_no_experimenter_data_from_a_subject_link(env):
