@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CHROMIUM ?= /usr/bin/chromium
 
-.PHONY: run test test-fast lint install chromium clean
+.PHONY: run test test-fast lint install chromium postgresql clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -25,6 +25,14 @@ chromium:
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq chromium; \
 	fi
 
+# The shared store's tests start throwaway clusters of Debian's PostgreSQL server.
+postgresql:
+	@if ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then \
+	  echo "installing Debian's postgresql for the shared store's tests"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq postgresql; \
+	fi
+
 run: $(STAMP)
 	$(BIN)/lisc serve --db data/lisc.db
 
@@ -33,13 +41,13 @@ run: $(STAMP)
 # other tests). Both always run; the exit status fails if either did.
 FAST := -m 'not e2e' -n auto --dist loadscope
 
-test: $(STAMP) chromium
+test: $(STAMP) chromium postgresql
 	@rc=0; \
 	$(BIN)/python -m pytest $(FAST) || rc=$$?; \
 	$(BIN)/python -m pytest -m e2e || rc=$$?; \
 	exit $$rc
 
-test-fast: $(STAMP)
+test-fast: $(STAMP) postgresql
 	$(BIN)/python -m pytest $(FAST)
 
 # pyflakes and a few pycodestyle/bugbear rules (pyproject.toml [tool.ruff]); run by .ci/run

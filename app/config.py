@@ -30,8 +30,10 @@ class Settings:
 
 
 def token_file(db: str) -> Path:
-    """Where the experimenter token of a SQLite database is kept (beside it)."""
-    return Path(db).with_name("lisc-token.txt")
+    """Where the experimenter token of a database is kept: beside an SQLite file; for a
+    PostgreSQL URL, ``data/<database name>.lisc-token.txt``."""
+    from study.storage import beside
+    return beside(db, "lisc-token.txt")
 
 
 def experimenter_token(settings: Settings, *, rotate: bool = False) -> str:

@@ -10,7 +10,7 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Path, Request
 from starlette.requests import HTTPConnection
 
-from study.storage.sqlite import Store
+from study.storage import Store
 from study.storage.writer import SampleWriter
 
 from .auth import SESSION_COOKIE

@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import sqlite3
 import threading
 from pathlib import Path
 
@@ -48,7 +47,10 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
             cfg = load_config(settings.study) if settings.study else StudyConfig()
             create_study(store=store, config=cfg,
                          config_toml=Path(settings.study).read_text() if settings.study else None)
-        writer = SampleWriter(settings.db, lock=store.lock, on_moved=store.reopen)
+        # The SQLite writer follows the store to a rescue file (it holds the store's lock
+        # meanwhile); PostgreSQL has no file to lose.
+        writer = SampleWriter(settings.db, lock=store.lock, on_moved=store.reopen) \
+            if store.kind == "sqlite" else SampleWriter(settings.db)
         hub = None
         if settings.viewer:
             from .scene import ViewerHub
@@ -101,12 +103,16 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
                    "type": str(e.get("type", ""))} for e in exc.errors()]
         return JSONResponse({"detail": errors}, status_code=422)
 
-    @app.exception_handler(sqlite3.Error)
-    async def _db_busy(request: Request, exc: sqlite3.Error):
-        # Locked by another program for longer than the busy timeout, read-only, full: the
-        # request can be repeated; nothing of it was half-written (each is one transaction).
-        return JSONResponse({"detail": f"the database cannot be used right now ({exc}); "
+    # Locked by another program for longer than the busy timeout, read-only, full,
+    # unreachable: the request can be repeated; nothing of it was half-written (each is one
+    # transaction).
+    async def _db_busy(request: Request, exc: Exception):
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        return JSONResponse({"detail": f"the database cannot be used right now ({first}); "
                                        "try again in a moment"}, status_code=503)
+
+    for driver_error in st.DRIVER_ERRORS:
+        app.add_exception_handler(driver_error, _db_busy)
 
     # Errors are mapped here, one way for every route: an unknown id is 404, a request the
     # data or the protocol does not allow is 409 (the message says which).

@@ -53,3 +53,27 @@ def _leaves_the_work_tree_as_it_was():
     after = _work_tree_status()
     if before is not None and after is not None and after - before:
         pytest.fail(f"the tests left files in the work tree: {sorted(after - before)}")
+
+
+@pytest.fixture(scope="session")
+def pg_cluster():
+    """One throwaway PostgreSQL cluster per test process (:mod:`tests.pgcluster`)."""
+    from tests.pgcluster import PgCluster
+    cluster = PgCluster().start()
+    yield cluster
+    cluster.stop()
+
+
+@pytest.fixture
+def pg_url(pg_cluster):
+    """The URL of a new, empty PostgreSQL database."""
+    return pg_cluster.new_database()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def any_db(request, tmp_path):
+    """A new database of each kind: an SQLite path, then a PostgreSQL URL (the store's
+    contract holds on both)."""
+    if request.param == "sqlite":
+        return str(tmp_path / "contract.db")
+    return request.getfixturevalue("pg_url")

@@ -1,5 +1,5 @@
 """The ``lisc`` command: a thin shell over library calls, one module per command family
-(:mod:`.design`, :mod:`.simulate`, :mod:`.analysis`, :mod:`.serve`; shared helpers in
+(:mod:`.design`, :mod:`.simulate`, :mod:`.analysis`, :mod:`.serve`, :mod:`.db`; shared helpers in
 :mod:`.common`).
 
 Every failure a user can cause (a bad option, an unreadable or malformed file, a model with
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 
-from . import analysis, design, serve, simulate
+from . import analysis, db, design, serve, simulate
 from .common import CLIError, Parser
 from .design import BLAS_THREADS
 
@@ -20,7 +20,7 @@ def build_parser() -> Parser:
     p = Parser(prog="lisc", description="Limited information shared control: design, "
                "simulation and user studies.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
-    for family in (design, serve, analysis, simulate):
+    for family in (design, serve, analysis, simulate, db):
         family.register(sub)
     p.commands = sub.choices
     return p

@@ -64,7 +64,7 @@ def _study_errors(out: str | None = None):
     """What reading a study can raise, as the one-line errors of the CLI: no such study names
     ``--study-id``, an unwritable output names ``--out``, the rest (too few subjects, a bad
     value) is said as it is."""
-    from study.storage.sqlite import StoreError
+    from study.storage import StoreError
     try:
         yield
     except StoreError as exc:
@@ -80,8 +80,11 @@ def _study_errors(out: str | None = None):
 def cmd_analyze(args) -> int:
     from study.analysis.analyze import analyze
     store = existing_store(args.db)
-    with _study_errors():
-        res = analyze(store=store, study_id=args.study_id)
+    try:
+        with _study_errors():
+            res = analyze(store=store, study_id=args.study_id)
+    finally:
+        store.close()
     if args.json:
         print(json.dumps(res.to_dict(), indent=1))
     else:
@@ -92,8 +95,11 @@ def cmd_analyze(args) -> int:
 def cmd_report(args) -> int:
     from study.outputs.report import build_report
     store = existing_store(args.db)
-    with _study_errors():
-        text = build_report(store=store, study_id=args.study_id)
+    try:
+        with _study_errors():
+            text = build_report(store=store, study_id=args.study_id)
+    finally:
+        store.close()
     write_text(args.out, text, "--out")
     print(f"wrote {args.out} ({len(text) // 1024} KiB)")
     return 0
@@ -102,12 +108,15 @@ def cmd_report(args) -> int:
 def cmd_export(args) -> int:
     from study.outputs.export import ExportTargetError, export_csv
     store = existing_store(args.db)
-    with _study_errors(out=args.out):
-        try:
-            paths = export_csv(store=store, out_dir=args.out, study_id=args.study_id,
-                               force=args.force)
-        except ExportTargetError as exc:
-            raise CLIError(f"--out: {exc}") from None
+    try:
+        with _study_errors(out=args.out):
+            try:
+                paths = export_csv(store=store, out_dir=args.out, study_id=args.study_id,
+                                   force=args.force)
+            except ExportTargetError as exc:
+                raise CLIError(f"--out: {exc}") from None
+    finally:
+        store.close()
     for p in paths:
         print(f"wrote {p}")
     return 0
@@ -125,17 +134,11 @@ def cmd_plan(args) -> int:
     if args.source == "paper":
         inputs = inputs_from_paper()
     else:
-        if not Path(args.source).is_file():
+        from study.storage import is_url
+        if not is_url(args.source) and not Path(args.source).is_file():
             raise CLIError(f"--from: expected 'paper' or a pilot database, no such file: "
                              f"{args.source}")
-        from study.storage.sqlite import StoreError, lisc_database_problem, open_store
-        problem = lisc_database_problem(args.source)
-        if problem is not None:
-            raise CLIError(f"--from: {problem}")
-        try:
-            store = open_store(args.source)
-        except StoreError as exc:
-            raise CLIError(f"--from: {exc}") from None
+        store = existing_store(args.source, "--from")
         try:
             inputs = inputs_from_pilot(store=store)
         except AnalysisError as exc:

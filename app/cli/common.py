@@ -93,8 +93,8 @@ def write_text(path, text: str, option: str) -> Path:
 
 def existing_store(path, option: str = "--db"):
     """An existing study database (never creates one at a mistyped path)."""
-    from study.storage.sqlite import StoreError, lisc_database_problem, open_store
-    problem = lisc_database_problem(path)
+    from study.storage import StoreError, database_problem, open_store
+    problem = database_problem(path)
     if problem is not None:
         raise CLIError(f"{option}: {problem}")
     try:

@@ -13,7 +13,7 @@ __all__ = ["register", "tune_process"]
 
 def cmd_serve(args) -> int:
     import uvicorn
-    from app.config import Settings, experimenter_token
+    from app.config import Settings, experimenter_token, token_file
     from app.main import create_app
     from study.protocol.config import load_config
     from study.protocol.fields import ConfigError
@@ -27,17 +27,19 @@ def cmd_serve(args) -> int:
             raise CLIError(f"--study: {exc}") from None
         except DesignFileError as exc:
             raise CLIError(f"--study {args.study}: controllers: {exc}") from None
+    from study import storage as st
     parent = Path(args.db).parent
-    if parent.exists() and not parent.is_dir():
+    if not st.is_url(args.db) and parent.exists() and not parent.is_dir():
         raise CLIError(f"--db: {parent} is a file, not a folder; the database goes in a "
                          "folder (it is created if missing)")
-    from study.storage.sqlite import DatabaseInUse, lock_database
     try:
-        # Held until the process ends (the kernel drops it on kill -9): a second server on
-        # the same database would mark this one's live runs interrupted under it.
-        db_lock = lock_database(args.db)
-    except DatabaseInUse as exc:
+        # Held until the process ends (the kernel, or PostgreSQL, drops it on kill -9): a
+        # second server on the same database would mark this one's live runs interrupted.
+        db_lock = st.lock_for_server(args.db)
+    except st.DatabaseInUse as exc:
         raise CLIError(str(exc)) from None
+    except st.StoreError as exc:
+        raise CLIError(f"--db: {exc}") from None
     except OSError as exc:
         raise CLIError(f"--db: cannot use {args.db}: {exc.strerror}") from None
     if (args.tls_cert is None) != (args.tls_key is None):
@@ -61,7 +63,7 @@ def cmd_serve(args) -> int:
     shown = "localhost" if args.host in ("127.0.0.1", "0.0.0.0", "::") else args.host
     scheme = "https" if args.tls_cert else "http"
     print(f"lisc: dashboard {scheme}://{shown}:{args.port}/login?token={token}", flush=True)
-    print(f"lisc: database {args.db} (token in {Path(args.db).with_name('lisc-token.txt')} "
+    print(f"lisc: database {st.describe(args.db)} (token in {token_file(args.db)} "
           f"unless LISC_TOKEN is set)", flush=True)
     # uvicorn re-raises a captured SIGTERM after its graceful shutdown, with the handler
     # found at start: that one exits 0, so a stop that was asked for and done exits 0; a
@@ -124,7 +126,7 @@ def _check_same_study(db: str, path: str, cfg) -> None:
 
     from study import storage as st
     from study.protocol.config import StudyConfig
-    if not Path(db).is_file():
+    if st.database_problem(db) is not None:
         return
     store = st.open_store(db)
     try:
@@ -135,7 +137,8 @@ def _check_same_study(db: str, path: str, cfg) -> None:
         return
     for r in rows:
         if StudyConfig.from_dict(r.config) == cfg:
-            print(f"lisc: --study {path} is study #{r.id} {r.name!r} in {db}", flush=True)
+            print(f"lisc: --study {path} is study #{r.id} {r.name!r} in {st.describe(db)}",
+                  flush=True)
             return
     last = rows[-1]
     raise CLIError(f"--study: {path} differs from the study already in {db} "

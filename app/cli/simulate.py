@@ -144,7 +144,7 @@ def _pilot_db(args) -> int:
     from study.protocol.designs import DesignFileError
     from study.simulation.pilot import run_pilot_db
     from study.protocol.service import create_study, load_study
-    from study.storage.sqlite import StoreError, open_store
+    from study.storage import StoreError, describe, open_store
     import numpy as np
     config, toml_text = _study_config(args)
     try:
@@ -184,12 +184,12 @@ def _pilot_db(args) -> int:
         from study.simulation.virtual_subject import COHORT
         print(json.dumps({"n_subjects": args.subjects, "conditions": table,
                           "cohort": {"seed": args.seed, "traits": COHORT.to_dict()},
-                          "elapsed_s": elapsed, "db": args.db, "study_id": sid,
+                          "elapsed_s": elapsed, "db": describe(args.db), "study_id": sid,
                           "faults": out["faults"]}))
         return 0
-    _print_rmse_table(table, f"study #{sid} in {args.db}: {args.subjects} virtual subjects "
+    _print_rmse_table(table, f"study #{sid} in {describe(args.db)}: {args.subjects} virtual subjects "
                              f"({study.controllers.source} controllers, v = {study.params.v} m/s)")
-    print(f"{elapsed:.1f} s; next: lisc analyze --db {args.db}")
+    print(f"{elapsed:.1f} s; next: lisc analyze --db {describe(args.db)}")
     return 0
 
 

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import sqlite3
 import threading
 
+from study import storage as st
 from study.protocol.service import LoadedStudy
 from study.protocol.steps import Step
 from study.storage.rows import RunRow, SubjectRow
@@ -224,7 +224,7 @@ class SessionManager:
             if record is not None and flushed:
                 try:
                     await self._in_thread(record, left())
-                except (asyncio.TimeoutError, sqlite3.Error) as exc:
+                except (asyncio.TimeoutError, *st.DRIVER_ERRORS) as exc:
                     log.warning("run %s left 'running' for the next start to mark "
                                 "interrupted (%r)", lr.run.id, exc)
             return outcome
@@ -234,7 +234,7 @@ class SessionManager:
             try:
                 await asyncio.to_thread(record)
                 break
-            except sqlite3.Error:
+            except st.DRIVER_ERRORS:
                 self.push(lr.subject_id, {"type": "error", "message":
                                           "Saving the run; please wait a moment."})
                 await asyncio.sleep(2.0)

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import sqlite3
 import time
 
 from typing import Annotated
@@ -219,7 +218,7 @@ async def _start_run(state, subject_id: int, ch: SubjectChannel) -> None:
     except ProtocolError as exc:
         ch.send({"type": "error", "message": str(exc)})
         return
-    except sqlite3.Error:
+    except st.DRIVER_ERRORS:
         ch.send({"type": "error", "message": "The run cannot start right now; please tell "
                                              "the experimenter."})
         return

@@ -395,7 +395,7 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None,
     except PackageNotFoundError:
         ver = "not installed"
     p = out / "README.md"
-    p.write_text(README.format(sid=sid, name=study.name, version=ver, db=store.path,
+    p.write_text(README.format(sid=sid, name=study.name, version=ver, db=store.where,
                                when=iso_utc(datetime.datetime.now().timestamp())))
     paths.append(p)
     p = out / "manifest.sha256"

@@ -147,15 +147,15 @@ def _git_commit() -> str | None:
 
 
 def _db_sha256(store) -> str:
-    """SHA-256 of the database file, after folding its write-ahead log in when nothing
-    else holds it (a live server may keep writing: the hash is of this moment)."""
-    import sqlite3
-    try:
-        with store.lock:
-            store.conn.execute("PRAGMA wal_checkpoint(PASSIVE)")
-    except sqlite3.Error:
-        pass
-    return file_sha256(store.path)
+    """SHA-256 of the database: of an SQLite file, after folding its write-ahead log in when
+    nothing else holds it (a live server may keep writing: the hash is of this moment); of
+    a PostgreSQL database's contents (:func:`study.storage.copy.content_digest`), which has
+    no file of its own."""
+    if store.kind != "sqlite":
+        from study.storage.copy import content_digest
+        return content_digest(store)
+    store.checkpoint()
+    return file_sha256(store.db)
 
 
 def file_sha256(path: str) -> str:
@@ -188,23 +188,6 @@ def _flow(res, subs) -> list:
             ["every questionnaire (questionnaire tests)", q_ok, ""],
             ["complete", both, ""],
             *[[f"excluded: {e.subject}", "", e.text()] for e in res.excluded]]
-
-
-def _lateness_p99(store, run_ids) -> dict:
-    """Each run's 99th percentile of tick lateness (s), by SQLite's own sort."""
-    out = {}
-    with store.lock:
-        for rid in run_ids:
-            n = store.conn.execute("SELECT COUNT(*) FROM samples WHERE run_id = ?",
-                                   (rid,)).fetchone()[0]
-            if not n:
-                continue
-            off = max(0, int(n * 0.01) - 1)
-            row = store.conn.execute("SELECT lateness FROM samples WHERE run_id = ? "
-                                     "ORDER BY lateness DESC LIMIT 1 OFFSET ?",
-                                     (rid, off)).fetchone()
-            out[rid] = row[0] if row else None
-    return out
 
 
 def _quality_rows(runs, p99, limit: int = 400) -> tuple:
@@ -336,7 +319,7 @@ def build_report(*, store: st.Store, study_id: int | None = None,
     from study.analysis.mixed_model import fit_mixed_model
     from study.analysis.tables import runs_frame
     runs = runs_frame(store=store, study_id=sid)
-    p99 = _lateness_p99(store, runs[runs.kind == "trial"].run_id.tolist())
+    p99 = st.lateness_p99(store=store, run_ids=runs[runs.kind == "trial"].run_id.tolist())
     quality_rows, quality_note = _quality_rows(runs, p99)
     counted = runs[runs.counted]
     mm = fit_mixed_model(counted, trajectories=cfg.trajectories) if len(counted) else None
@@ -416,7 +399,8 @@ def build_report(*, store: st.Store, study_id: int | None = None,
         "assumption_rows": _assumption_rows(res),
         "mixed": mm, "mixed_rows": _mixed_rows(mm) if mm else None,
         "versions": _versions(), "commit": _git_commit(), "db_sha256": _db_sha256(store),
-        "db_path": store.path,
+        "db_path": store.where,
+        "db_hash_of": "file" if store.kind == "sqlite" else "contents",
     }
     return _env().get_template("report.html").render(**ctx)
 

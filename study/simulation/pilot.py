@@ -202,7 +202,7 @@ def run_pilot_db(*, store, study, n_subjects: int, seed: int = 0, writer=None,
         raise ValueError(f"subjects: expected ≥ 1, got {n_subjects}")
     t0 = time.perf_counter()
     own_writer = writer is None
-    writer = writer or SampleWriter(store.path)
+    writer = writer or SampleWriter(store.db)
     cfg, cs, params, proto = study.config, study.controllers, study.params, study.protocol
     rng = np.random.default_rng(seed)
     cohort = draw_cohort(n_subjects, rng)

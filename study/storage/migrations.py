@@ -6,7 +6,7 @@ import sqlite3
 
 from study.storage.errors import StoreError
 
-__all__ = ["SCHEMA_VERSION", "SAMPLE_COLUMNS", "MIGRATIONS", "migrate"]
+__all__ = ["SCHEMA_VERSION", "SAMPLE_COLUMNS", "TABLES", "MIGRATIONS", "migrate"]
 
 SCHEMA_VERSION = 4
 
@@ -20,6 +20,24 @@ _V1_SAMPLE_COLUMNS = ("k", "t", "s", "d_m", "d_alpha", "d_v", "d_theta", "r_m", 
 _ADDED_SAMPLE_COLUMNS = {"view": 3}
 #: The samples table's columns at :data:`SCHEMA_VERSION`, in the order rows are written.
 SAMPLE_COLUMNS = _V1_SAMPLE_COLUMNS + tuple(_ADDED_SAMPLE_COLUMNS)
+#: Every table at :data:`SCHEMA_VERSION`: its columns in their stored order and the key its
+#: rows are ordered by (both backends; a test reads the fresh databases' own lists).
+TABLES = {
+    "studies": (("id", "name", "seed", "config_json", "config_toml", "controllers_json",
+                 "params_json", "created_at"), ("id",)),
+    "subjects": (("id", "study_id", "code", "idx", "sequence_index", "order_json",
+                  "labels_json", "trajectories_json", "token", "age", "gender", "step",
+                  "final_notes", "created_at", "slot", "withdrawn_at", "withdrawn_reason"),
+                 ("id",)),
+    "runs": (("id", "subject_id", "step", "kind", "condition", "trajectory", "attempt",
+              "status", "reason", "started_at", "ended_at", "n_samples", "rmse",
+              "stale_samples", "paused_s", "missed_ticks", "dropped_inputs"), ("id",)),
+    "questionnaires": (("id", "subject_id", "condition", "answers_json", "notes",
+                        "submitted_at"), ("id",)),
+    "events": (("id", "study_id", "subject_id", "run_id", "kind", "detail_json", "at"),
+               ("id",)),
+    "samples": (("run_id",) + SAMPLE_COLUMNS, ("run_id", "k")),
+}
 _SAMPLE_COLS_SQL = ", ".join(f'"{c}" REAL' for c in _V1_SAMPLE_COLUMNS if c != "k")
 
 MIGRATIONS = {

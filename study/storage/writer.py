@@ -20,6 +20,12 @@ the owner of the other connection (``on_moved``, under that connection's ``lock`
 then on writes there; the error, which
 names that file, stays in ``status()`` until the server is restarted, and ``on_fatal`` is
 called once (the server pauses every run and starts no new ones).
+
+Given a PostgreSQL URL instead of a path, the writer keeps its own connection to that
+database and sends each commit's rows in one ``COPY``; a server that is down or refuses is
+a database that cannot be written (rows buffered, retried each interval, as above). There
+is no file to lose; rows the database still refuses at stop go to an SQLite file,
+``data/<database name>.db.unsaved-<UTC time>.db``.
 """
 from __future__ import annotations
 
@@ -32,8 +38,12 @@ from pathlib import Path
 
 import numpy as np
 
-from study import storage as _store
-from study.storage import connect, file_identity, insert_samples, migrate
+from study.storage import queries as _q
+from study.storage.base import beside, describe, is_url
+from study.storage.errors import StoreError
+from study.storage.lock import file_identity
+from study.storage.migrations import migrate
+from study.storage.sqlite import connect, insert_samples
 
 log = logging.getLogger("lisc.writer")
 
@@ -46,10 +56,15 @@ class SampleWriter:
     BUSY_MS = 250
 
     def __init__(self, path: str, *, flush_interval: float = 0.5,
-                 max_buffer_rows: int = 100 * 25 * 600, connect=connect,
+                 max_buffer_rows: int = 100 * 25 * 600, connect=None,
                  max_events: int = 100_000, lock=None, on_moved=None, on_fatal=None):
         # Default bound: 10 minutes of 100 sessions at 25 Hz (1.5 M rows, ~200 MB).
         self.path = str(path)
+        self._pg = is_url(self.path)
+        if connect is None and self._pg:
+            from study.storage.postgres import pg_connect as connect
+        elif connect is None:
+            connect = globals()["connect"]
         # The writer owns only its own connection. Whoever owns another connection to the
         # file (the app's Store) hands in its lock, held while the writer moves to a rescue
         # file, and ``on_moved(path)``, called under that lock so it can follow.
@@ -60,10 +75,11 @@ class SampleWriter:
         self.rescue_path: str | None = None
         self.unsaved_path: str | None = None
         self._identity = None            # (device, inode) of the file first opened
-        self._origin = Path(path)        # rescue files are named after it
+        # rescue and unsaved files are named after the database
+        self._origin = Path(path) if not self._pg else beside(self.path, "db")
         self._lost: str | None = None    # why the file is no longer the database (thread)
         self._stop_deadline: float | None = None   # set by close()
-        self._connect = connect          # path -> sqlite3.Connection (tests inject faults)
+        self._connect = connect          # path or URL -> connection (tests inject faults)
         self.max_events = int(max_events)
         self._events: list = []          # audit events not yet committed
         self.dropped_events = 0
@@ -144,26 +160,26 @@ class SampleWriter:
         if not (self._pending or self._events or self._dropped_by_run):
             self.last_commit = time.monotonic()
             return True
+        d = _dialect(conn)
         try:
-            conn.execute("BEGIN IMMEDIATE")
-            for run_id, rows in self._pending:
-                insert_samples(conn, run_id, rows)
+            conn.execute(d.begin)
+            d.insert(conn, self._pending)
             for kind, study_id, subject_id, run_id, detail, at in self._events:
-                _store.append_event(conn, kind, study_id=study_id, subject_id=subject_id,
-                                    run_id=run_id, detail=detail, at=at)
+                _q.append_event(conn, kind, study_id=study_id, subject_id=subject_id,
+                                run_id=run_id, detail=detail, at=at)
             for run_id, n in self._dropped_by_run.items():
                 row = conn.execute("SELECT subject_id FROM runs WHERE id = ?", (run_id,)).fetchone()
-                _store.append_event(conn, "samples_dropped", run_id=run_id,
-                                    subject_id=row[0] if row else None,
-                                    detail={"rows": n, "bound_rows": self.max_buffer_rows,
-                                            "error": self.error})
+                _q.append_event(conn, "samples_dropped", run_id=run_id,
+                                subject_id=row[0] if row else None,
+                                detail={"rows": n, "bound_rows": self.max_buffer_rows,
+                                        "error": self.error})
             conn.execute("COMMIT")
-        except sqlite3.Error as exc:
+        except d.errors as exc:
             try:
                 conn.execute("ROLLBACK")
-            except sqlite3.Error:
+            except d.errors:
                 pass
-            self.error = f"cannot write samples to {self.path}: {exc}"
+            self.error = f"cannot write samples to {describe(self.path)}: {exc}"
             # Not a lock, a full disk or a read-only file, but a file that is no longer this
             # database (overwritten in place): the same fault as a removed one.
             if type(exc) is sqlite3.DatabaseError:
@@ -186,13 +202,16 @@ class SampleWriter:
             return None
         try:
             conn = self._connect(self.path)
-            try:
-                conn.execute(f"PRAGMA busy_timeout={self.BUSY_MS}")
-            except (sqlite3.Error, AttributeError):
-                pass
-        except sqlite3.Error as exc:
-            self.error = f"cannot open {self.path}: {exc}"
+            if not self._pg:
+                try:
+                    conn.execute(f"PRAGMA busy_timeout={self.BUSY_MS}")
+                except (sqlite3.Error, AttributeError):
+                    pass
+        except (sqlite3.Error, StoreError) as exc:
+            self.error = f"cannot open {describe(self.path)}: {exc}"
             return None
+        if self._pg:
+            return conn
         if self._identity is None:
             self._identity = file_identity(self.path)
         return conn
@@ -295,7 +314,7 @@ class SampleWriter:
                 else:
                     self._take((kind, payload))
             if waiters or stop or time.monotonic() >= next_commit:
-                if stop and conn is not None:
+                if stop and conn is not None and not self._pg:
                     # A shutdown must end in time whatever holds the database's lock.
                     left = (self._stop_deadline or time.monotonic() + 1) - time.monotonic()
                     try:
@@ -313,7 +332,7 @@ class SampleWriter:
                     # remounted or replaced; an old handle would keep failing.
                     try:
                         conn.close()
-                    except sqlite3.Error:
+                    except _dialect(conn).errors:
                         pass
                     conn = None
                 if self._lost is not None and self.fatal is None:
@@ -329,3 +348,28 @@ class SampleWriter:
                 if conn is not None:
                     conn.close()
                 return
+
+
+class _Dialect:
+    """What a commit does differently on each backend's connection."""
+
+    def __init__(self, begin: str, errors: tuple, insert):
+        self.begin, self.errors, self.insert = begin, errors, insert
+
+
+def _sqlite_insert(conn, pending) -> None:
+    for run_id, rows in pending:
+        insert_samples(conn, run_id, rows)
+
+
+_SQLITE = _Dialect("BEGIN IMMEDIATE", (sqlite3.Error,), _sqlite_insert)
+
+
+def _dialect(conn) -> _Dialect:
+    """SQLite's, or PostgreSQL's for a :class:`~study.storage.postgres.PgConn`: a
+    PostgreSQL writer's unsaved rows at stop go to an SQLite file, through the same commit."""
+    if isinstance(conn, sqlite3.Connection):
+        return _SQLITE
+    from study.storage.postgres import PG_DIALECT
+    return PG_DIALECT
+

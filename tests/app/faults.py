@@ -45,12 +45,14 @@ async def _drive_until_kill(srv: Server, tok: str, kill_at_s: float) -> dict:
     return {"state": last, "t_kill": t_kill, "during": during}
 
 
-def kill_cycle(tmp: Path, kill_at_s: float, code: str = "K1") -> dict:
-    """One kill -9 and restart. Returns the figures and every check's outcome (no asserts:
-    the test asserts them, the benchmark counts them)."""
+def kill_cycle(tmp: Path, kill_at_s: float, code: str = "K1", db=None) -> dict:
+    """One kill -9 and restart, on ``db`` (an SQLite file in ``tmp`` by default, or a
+    PostgreSQL URL). Returns the figures and every check's outcome (no asserts: the test
+    asserts them, the benchmark counts them)."""
     tmp.mkdir(parents=True, exist_ok=True)
     study = "familiarisation_s = 1.0\nrun_s = 30.0\n"
-    srv = Server(tmp, viewer=False, study_text=study, extra_args=["--state-every", "1"])
+    srv = Server(tmp, viewer=False, study_text=study, extra_args=["--state-every", "1"],
+                 db=db)
     try:
         sid, tok = new_subject(srv.url, code)
         store = st.open_store(str(srv.db))

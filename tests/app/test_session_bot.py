@@ -34,13 +34,14 @@ def client(tmp_path):
         yield c
 
 
-def _sessions(client, n: int) -> list:
+def _sessions(client, n: int, prefix: str = "B", seed: int = 7) -> list:
+    """``n`` headless subjects added by the experimenter, each through a whole session."""
     bots = []
     for i in range(n):
-        row = client.post("/api/x/studies/1/subjects", json={"code": f"B{i + 1:02d}"},
+        row = client.post("/api/x/studies/1/subjects", json={"code": f"{prefix}{i + 1:02d}"},
                           headers=AUTH).json()
         bot = SubjectBot(InProcess(client), row["link"].rsplit("/", 1)[-1],
-                         rng=np.random.default_rng([7, i]), code=row["code"], hz=30.0,
+                         rng=np.random.default_rng([seed, i]), code=row["code"], hz=30.0,
                          max_drive_s=30.0)
         assert bot.run_session() == {"subject": row["code"], "runs": 4, "step": "done"}
         bots.append(bot)

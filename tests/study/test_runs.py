@@ -90,7 +90,7 @@ def test_end_run_records_the_outcome_and_advances_only_a_complete_run(tmp_path):
 
 #: The only modules that may write a run's end (the store's functions themselves, the
 #: protocol's restart and complete, and the one owner).
-_OWNERS = {"study/storage/sqlite.py", "study/storage/__init__.py", "study/protocol/steps.py",
+_OWNERS = {"study/storage/queries.py", "study/storage/__init__.py", "study/protocol/steps.py",
            "study/protocol/runs.py"}
 
 

@@ -1,0 +1,214 @@
+"""The store's contract on both backends (issue 23 §2): the same calls give the same typed
+rows on SQLite and on PostgreSQL (a throwaway cluster, :mod:`tests.pgcluster`), the same
+errors for what the data does not allow, and the sample writer's rows read back alike."""
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from study import storage as st
+from study.protocol.config import StudyConfig
+from study.protocol.service import create_study, enrol, load_study
+from study.storage.migrations import TABLES
+from study.storage.writer import SampleWriter
+
+
+@pytest.fixture
+def study_store(any_db):
+    store = st.open_store(any_db)
+    study = load_study(store=store, study_id=create_study(store=store, config=StudyConfig()))
+    yield store, study
+    store.close()
+
+
+def _rows(k0, n, ncols=len(st.SAMPLE_COLUMNS)):
+    r = np.zeros((n, ncols))
+    r[:, 0] = np.arange(k0, k0 + n)
+    r[:, 1] = 0.04 * r[:, 0]
+    r[:, 2] = np.sin(r[:, 0]) / 3.0   # not representable in 4 bytes: a float4 column fails
+    return r
+
+
+def test_the_schema_is_the_same_on_both(any_db):
+    store = st.open_store(any_db)
+    try:
+        with store.read() as c:
+            for table, (cols, _key) in TABLES.items():
+                if store.kind == "sqlite":
+                    have = tuple(r[1] for r in c.execute(f"PRAGMA table_info({table})"))
+                else:
+                    have = tuple(r[0] for r in c.execute(
+                        "SELECT column_name FROM information_schema.columns WHERE "
+                        "table_name = ? ORDER BY ordinal_position", (table,)))
+                assert have == cols, table
+            if store.kind == "postgresql":
+                types = {r[0] for r in c.execute(
+                    "SELECT DISTINCT data_type FROM information_schema.columns WHERE "
+                    "table_schema = 'public'")}
+                assert "real" not in types and "double precision" in types
+                assert c.execute("SELECT version FROM lisc_schema").fetchone()[0] == \
+                    st.SCHEMA_VERSION
+    finally:
+        store.close()
+
+
+def test_subjects_runs_and_questionnaires_behave_alike(study_store):
+    store, study = study_store
+    a = enrol(store=store, study=study, code="A1", age=31, gender="f")
+    b = enrol(store=store, study=study, code="B2")
+    assert (a.idx, a.slot, b.idx, b.slot) == (0, 0, 1, 1)
+    assert isinstance(a.order, list) and set(a.labels) == {"NC", "FISC", "LISC"}
+    with pytest.raises(st.StoreError, match="already exists"):
+        enrol(store=store, study=study, code="A1")
+    with pytest.raises(st.NotFound):
+        st.get_subject(store=store, subject_id=999)
+    assert st.get_subject_by_token(store=store, token=a.token) == a
+    assert st.get_subject_by_token(store=store, token="nope") is None
+    w = st.withdraw_subject(store=store, subject_id=b.id, reason="  ill ")
+    assert w.withdrawn and w.withdrawn_reason == "ill"
+    c = enrol(store=store, study=study, code="C3")
+    assert (c.idx, c.slot) == (2, 1)            # the withdrawn subject's slot is reused
+    st.set_subject_step(store=store, subject_id=a.id, expected=0, step=2, event="consented")
+    with pytest.raises(st.StoreError, match="not at step 0"):
+        st.set_subject_step(store=store, subject_id=a.id, expected=0, step=1, event="x")
+    r1 = st.create_run(store=store, subject_id=a.id, step=2, kind="trial", condition="NC",
+                       trajectory="step")
+    r2 = st.create_run(store=store, subject_id=a.id, step=2, kind="trial", condition="NC",
+                       trajectory="step")
+    assert (r1.attempt, r2.attempt) == (1, 2)
+    assert st.get_run(store=store, run_id=r1.id).status == "interrupted"
+    st.complete_run(store=store, run_id=r2.id, subject_id=a.id, step=2, rmse=0.1234567890123,
+                    n_samples=25, quality={"stale_samples": 1, "paused_s": 0.5})
+    done = st.get_run(store=store, run_id=r2.id)
+    assert done.status == "complete" and done.rmse == 0.1234567890123
+    assert done.quality() == {"stale_samples": 1, "paused_s": 0.5, "missed_ticks": None,
+                              "dropped_inputs": None}
+    assert st.get_subject(store=store, subject_id=a.id).step == 3
+    with pytest.raises(st.StoreError, match="not running"):
+        st.finish_run(store=store, run_id=r2.id, status="aborted")
+    listed = st.list_runs(store=store, study_id=study.id)
+    assert [(r.id, r.subject_code, r.subject_idx) for r in listed] == \
+        [(r1.id, "A1", 0), (r2.id, "A1", 0)]
+    q, created = st.save_questionnaire(store=store, subject_id=a.id, condition="NC",
+                                       answers={"q1": 3}, notes="ok")
+    q2, again = st.save_questionnaire(store=store, subject_id=a.id, condition="NC",
+                                      answers={"q1": 5}, notes="no")
+    assert created and not again and q2 == q and q.answers == {"q1": 3}
+    assert [x.subject_code for x in st.list_questionnaires(store=store, study_id=study.id)] \
+        == ["A1"]
+    kinds = [e.kind for e in st.list_events(store=store, subject_id=a.id)]
+    assert kinds[:2] == ["subject_added", "consented"] and "run_complete" in kinds
+    assert all(e.detail is not None for e in st.list_events(store=store))
+
+
+def test_the_writer_s_rows_and_the_startup_recovery(study_store):
+    store, study = study_store
+    a = enrol(store=store, study=study, code="W1")
+    run = st.create_run(store=store, subject_id=a.id, step=2, kind="trial", condition="LISC",
+                        trajectory="v")
+    w = SampleWriter(store.db, flush_interval=0.05)
+    try:
+        rows = _rows(0, 100)
+        rows[5, -2] = np.nan                 # a NaN reads back as NaN on both
+        for i in range(4):
+            w.submit(run.id, rows[25 * i:25 * (i + 1)])
+        w.submit(run.id, rows[:25])           # sent twice: kept once
+        w.event("run_paused", subject_id=a.id, run_id=run.id, detail={"reason": "socket"})
+        assert w.flush() and w.status()["error"] is None
+    finally:
+        w.close()
+    got = st.get_samples(store=store, run_id=run.id)
+    assert got.shape == (100, len(st.SAMPLE_COLUMNS))
+    assert np.array_equal(got[:, :3], rows[:, :3])       # bit for bit (float8 on both)
+    assert np.isnan(got[5, -2]) and np.isnan(got[:, -2]).sum() == 1
+    frame = st.samples_frame(store=store, run_id=run.id)
+    assert list(frame.columns) == list(st.SAMPLE_COLUMNS) and frame["k"].dtype.kind == "i"
+    ev = [e for e in st.list_events(store=store, run_id=run.id) if e.kind == "run_paused"]
+    assert ev and ev[0].subject_id == a.id and ev[0].study_id == study.id
+    assert st.lateness_p99(store=store, run_ids=[run.id]) == {run.id: 0.0}
+    # a server that died: its running run is interrupted, its samples counted
+    assert st.interrupt_running_runs(store=store) == [run.id]
+    r = st.get_run(store=store, run_id=run.id)
+    assert (r.status, r.n_samples) == ("interrupted", 100)
+
+
+def test_concurrent_enrolments_from_several_processes_never_share_an_index(pg_url):
+    """Eight stores (as eight workers would have) enrol at once: one writer at a time."""
+    first = st.open_store(pg_url)
+    study = load_study(store=first, study_id=create_study(store=first, config=StudyConfig()))
+    stores = [st.open_store(pg_url) for _ in range(8)]
+    got, errors = [], []
+    go = threading.Barrier(8)
+
+    def one(i):
+        try:
+            go.wait()
+            got.append(enrol(store=stores[i], study=study, code=f"P{i}"))
+        except Exception as exc:   # the assertion below shows it
+            errors.append(exc)
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    for s in stores + [first]:
+        s.close()
+    assert errors == []
+    assert sorted(s.idx for s in got) == list(range(8))
+    assert sorted(s.slot for s in got) == list(range(8))
+
+
+def test_one_server_per_postgresql_database(pg_url):
+    st.open_store(pg_url).close()
+    held = st.lock_for_server(pg_url)
+    try:
+        with pytest.raises(st.DatabaseInUse, match="in use by another lisc server"):
+            st.lock_for_server(pg_url)
+    finally:
+        held.release()
+    st.lock_for_server(pg_url).release()       # free again once released
+
+
+def test_a_url_is_never_taken_for_a_path(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    url = "postgresql://nobody@127.0.0.1:1/none"
+    problem = st.database_problem(url)
+    assert problem is not None and "cannot connect" in problem
+    with pytest.raises(st.StoreError, match="cannot connect to postgresql://nobody@"):
+        st.open_store(url)
+    assert list(tmp_path.iterdir()) == []
+    assert st.describe("postgresql://u:secret@h:5/db") == "postgresql://u:***@h:5/db"
+
+
+def test_the_writer_buffers_while_postgresql_is_down_and_flushes_when_it_is_up(tmp_path,
+                                                                               monkeypatch):
+    from tests.pgcluster import PgCluster
+    monkeypatch.chdir(tmp_path)
+    cluster = PgCluster()
+    url = f"postgresql://lisc@127.0.0.1:{cluster.port}/lisc"
+    w = SampleWriter(url, flush_interval=0.1)
+    try:
+        w.submit(1, _rows(0, 50))
+        t0 = time.time()
+        while w.status()["error"] is None and time.time() - t0 < 10:
+            time.sleep(0.05)
+        s = w.status()
+        assert "cannot open postgresql://lisc@" in s["error"] and s["pending_rows"] == 50
+        cluster.start()
+        cluster.new_database("lisc")
+        store = st.open_store(url)
+        study = load_study(store=store, study_id=create_study(store=store,
+                                                              config=StudyConfig()))
+        a = enrol(store=store, study=study, code="D1")
+        run = st.create_run(store=store, subject_id=a.id, step=2, kind="trial",
+                            condition="NC", trajectory="step")
+        assert run.id == 1                      # the buffered rows' run
+        assert w.flush(15.0), w.status()
+        assert st.get_samples(store=store, run_id=1).shape[0] == 50
+        store.close()
+    finally:
+        w.close()
+        cluster.stop()
+    assert list(tmp_path.iterdir()) == []       # nothing was left unsaved
