@@ -180,7 +180,8 @@ def register(sub) -> None:
                           ("report", cmd_report, "a self-contained HTML report"),
                           ("export", cmd_export, "CSV files of the whole study")):
         a = sub.add_parser(name, help=hlp)
-        a.add_argument("--db", required=True)
+        a.add_argument("--db", required=True, help="the study database: an SQLite file or "
+                       "postgresql://user@host:port/db")
         a.add_argument("--study-id", type=int, default=None, help="default: the newest study")
         if name == "analyze":
             a.add_argument("--json", action="store_true")
@@ -195,7 +196,8 @@ def register(sub) -> None:
     pl = sub.add_parser("plan", help="subjects needed for H1 and H2, before the study")
     pl.add_argument("--study", default=None, help="study config TOML (default: the defaults)")
     pl.add_argument("--from", dest="source", default="paper", metavar="paper|PILOT.db",
-                    help="the effects to plan with: the paper's results, or a pilot database")
+                    help="the effects to plan with: the paper's results, or a pilot database "
+                         "(a file or postgresql://…)")
     pl.add_argument("--power", type=float, default=0.8,
                     help="the power to plan for (0.5 ≤ power < 1)")
     pl.add_argument("--json", action="store_true")

@@ -169,7 +169,8 @@ def register(sub) -> None:
     sv = sub.add_parser("serve", help="the web app: subject pages, dashboard, 3D view")
     sv.add_argument("--host", default="127.0.0.1")
     sv.add_argument("--port", type=int, default=8000)
-    sv.add_argument("--db", default="data/lisc.db")
+    sv.add_argument("--db", default="data/lisc.db",
+                    help="an SQLite file (default data/lisc.db) or postgresql://user@host:port/db")
     sv.add_argument("--study", default=None, help="study TOML to create if the db has none")
     sv.add_argument("--viewer-port", type=int, default=8081,
                     help="the 3D view's internal port, on 127.0.0.1 only (the app relays it)")

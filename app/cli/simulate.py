@@ -210,7 +210,8 @@ def register(sub) -> None:
     p.add_argument("--design", default=None, help="design JSON (default: the published set)")
     p.add_argument("--duration", type=positive_float, default=100.0, help="run length in s")
     p.add_argument("--out", default=None, help="write CSV files into DIR")
-    p.add_argument("--db", default=None, help="write into a study database (SQLite)")
+    p.add_argument("--db", default=None, help="write into a study database: an SQLite file or "
+                                                    "postgresql://user@host:port/db")
     p.add_argument("--study", default=None, help="study config TOML (with --db)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--server", default=None, metavar="URL",

@@ -212,3 +212,47 @@ def test_the_writer_buffers_while_postgresql_is_down_and_flushes_when_it_is_up(t
         w.close()
         cluster.stop()
     assert list(tmp_path.iterdir()) == []       # nothing was left unsaved
+
+
+def test_a_v1_postgresql_database_migrates_with_every_row(pg_url):
+    """The PostgreSQL migrations are SQLite's versions: a v1 database (its rows written with
+    v1's columns) opens at the current version with every row, as SQLite's does."""
+    import psycopg
+    from study.storage.postgres import PG_MIGRATIONS
+    v1 = [x for x in st.SAMPLE_COLUMNS if x != "view"]
+    with psycopg.connect(pg_url, autocommit=True) as c:
+        for stmt in PG_MIGRATIONS[1].split(";"):
+            if stmt.strip():
+                c.execute(stmt)
+        c.execute("CREATE TABLE lisc_schema (version INTEGER NOT NULL)")
+        c.execute("INSERT INTO lisc_schema VALUES (1)")
+        c.execute("INSERT INTO studies VALUES (1, 'old', 1, '{}', NULL, '{}', '{}', 0)")
+        c.execute("INSERT INTO subjects (id, study_id, code, idx, sequence_index, order_json, "
+                  "labels_json, trajectories_json, token, created_at) "
+                  "VALUES (1, 1, 'S1', 0, 0, '[]', '{}', '{}', 'tok', 0)")
+        c.execute("INSERT INTO runs (id, subject_id, step, kind, condition, trajectory, "
+                  "attempt, status, started_at, n_samples, rmse) VALUES "
+                  "(7, 1, 3, 'trial', 'NC', 'step', 1, 'complete', 0, 2, 0.25)")
+        cols = ", ".join(f'"{x}"' for x in v1)
+        for k in range(2):
+            c.execute(f"INSERT INTO samples (run_id, {cols}) VALUES (7, {k}"
+                      + ", 0" * (len(v1) - 1) + ")")
+    store = st.open_store(pg_url)
+    try:
+        with store.read() as c:
+            assert c.execute("SELECT version FROM lisc_schema").fetchone()[0] == \
+                st.SCHEMA_VERSION
+        run = st.get_run(store=store, run_id=7)
+        assert (run.status, run.n_samples, run.rmse) == ("complete", 2, 0.25)
+        assert st.get_subject(store=store, subject_id=1).slot == 0      # v4: slot = idx
+        samples = st.get_samples(store=store, run_id=7)
+        assert len(samples) == 2 and np.isnan(samples[:, st.SAMPLE_COLUMNS.index("view")]).all()
+        with store.tx() as c:
+            c.execute("UPDATE runs SET status = 'invalid' WHERE id = 7")
+        with pytest.raises(psycopg.errors.CheckViolation):
+            with store.tx() as c:
+                c.execute("UPDATE runs SET status = 'whatever' WHERE id = 7")
+    finally:
+        store.close()
+    # a second open migrates nothing again
+    st.open_store(pg_url).close()
