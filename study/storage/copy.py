@@ -92,24 +92,28 @@ def _select(table: str, study_ids) -> tuple[str, tuple]:
 def table_digests(store: Store, study_ids=None) -> tuple:
     """A :class:`TableDigest` per table (in :data:`TABLES` order), of every row or of those
     belonging to ``study_ids``, read in one snapshot."""
-    out = []
     with store.snapshot() as c:
-        for table in TABLES:
-            sql, args = _select(table, study_ids)
-            h, n = hashlib.sha256(), 0
-            cur = c.execute(sql, args)
-            while True:
-                batch = cur.fetchmany(_BATCH)
-                if not batch:
-                    break
-                if table == "samples":
-                    h.update(_samples_bytes(batch))
-                else:
-                    for r in batch:
-                        h.update(json.dumps([_value(v) for v in r]).encode())
-                        h.update(b"\n")
-                n += len(batch)
-            out.append(TableDigest(table, n, h.hexdigest()))
+        return _digests(c, study_ids)
+
+
+def _digests(c, study_ids) -> tuple:
+    out = []
+    for table in TABLES:
+        sql, args = _select(table, study_ids)
+        h, n = hashlib.sha256(), 0
+        cur = c.execute(sql, args)
+        while True:
+            batch = cur.fetchmany(_BATCH)
+            if not batch:
+                break
+            if table == "samples":
+                h.update(_samples_bytes(batch))
+            else:
+                for r in batch:
+                    h.update(json.dumps([_value(v) for v in r]).encode())
+                    h.update(b"\n")
+            n += len(batch)
+        out.append(TableDigest(table, n, h.hexdigest()))
     return tuple(out)
 
 
@@ -160,6 +164,7 @@ def copy_database(src: Store, dst: Store, *, study_ids=None) -> CopyResult:
                              "a whole database is copied into an empty one; give the studies "
                              "to copy into one that has others")
     with src.snapshot() as s, dst.tx() as d:
+        source = _digests(s, study_ids)       # the moment that is copied
         for table, (cols, key) in TABLES.items():
             sql, args = _select(table, study_ids)
             names = ", ".join(f'"{c}"' for c in cols)
@@ -191,7 +196,7 @@ def copy_database(src: Store, dst: Store, *, study_ids=None) -> CopyResult:
                               f"COALESCE((SELECT MAX(id) FROM {table}), 1), "
                               f"(SELECT MAX(id) FROM {table}) IS NOT NULL)")
     return CopyResult(study_ids=study_ids if study_ids is not None else study_ids_all,
-                      source=table_digests(src, study_ids), copied=table_digests(dst, study_ids))
+                      source=source, copied=table_digests(dst, study_ids))
 
 
 def _copy_samples_pg(d, batch) -> None:

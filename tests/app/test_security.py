@@ -373,16 +373,21 @@ def test_stored_scripts_do_not_run_in_any_page(srv, browser):
         sp.wait_for_selector("#questionnaire.on", state="hidden", timeout=10000)
         # hostile reasons: the subject's next drive aborted (its attempt is in the report's
         # data-quality table), a second subject withdrawn (shown on the dashboard). A drive is
-        # 2 s: one that ended before the abort arrived (409) is followed by the next.
+        # 2 s: one that ended before the abort arrived (409) is followed by the next. A live
+        # run is aborted in any phase, as the dashboard's button allows (under the suite's
+        # load the page's input can lag past the input timeout: the run is then paused, and
+        # waiting for "running" waited out the deadline twice in CI).
         sp.wait_for_selector("#run.on", timeout=10000)
         deadline = time.time() + 90
-        aborted, tried = False, []
+        aborted, tried, row = False, [], None
         while not aborted:
-            assert time.time() < deadline, f"no drive could be aborted: {tried[-5:]}"
+            assert time.time() < deadline, \
+                (f"no drive could be aborted: {tried[-5:]}, last row {row}, the page: "
+                 f"{sp.evaluate('document.body.innerText.slice(0, 300)')!r}")
             # the server's own view of the drive (the page's may lag a state message)
             row = next(r for r in api(srv.url, f"/api/x/studies/{study}/subjects")
                        if r["id"] == s["id"])
-            if row["live"] is not None and row["live"]["phase"] == "running":
+            if row["can"]["abort"]:
                 code, body = http(f"{srv.url}/api/x/subjects/{s['id']}/abort", method="POST",
                                   data=json.dumps({"reason": PAYLOAD}).encode(), token=TOKEN)
                 tried.append((code, body[:120]))

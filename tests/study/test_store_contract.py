@@ -256,3 +256,43 @@ def test_a_v1_postgresql_database_migrates_with_every_row(pg_url):
         store.close()
     # a second open migrates nothing again
     st.open_store(pg_url).close()
+
+
+def test_a_copy_of_a_database_being_written_is_verified_as_of_one_moment(study_store, tmp_path):
+    """A live server keeps writing samples while ``lisc db copy`` reads: the copy and its
+    verification are of one snapshot of the source (the source's later rows are not in it)."""
+    from study.storage.copy import copy_database
+    store, study = study_store
+    a = enrol(store=store, study=study, code="L1")
+    run = st.create_run(store=store, subject_id=a.id, step=2, kind="trial", condition="NC",
+                        trajectory="step")
+    w = SampleWriter(store.db, flush_interval=0.02)
+    stop = threading.Event()
+    k0 = 30_000
+
+    def live():
+        k = k0
+        while not stop.is_set():
+            w.submit(run.id, _rows(k, 25))
+            k += 25
+            time.sleep(0.005)
+
+    try:
+        w.submit(run.id, _rows(0, k0))
+        assert w.flush()
+        t = threading.Thread(target=live)
+        t.start()
+        time.sleep(0.1)
+        dst = st.open_store(str(tmp_path / "copy.db"))
+        try:
+            res = copy_database(store, dst)
+        finally:
+            dst.close()
+            stop.set()
+            t.join(10)
+        assert w.flush()
+    finally:
+        w.close()
+    samples = {d.table: d.rows for d in res.copied}["samples"]
+    assert res.verified, res.text()
+    assert k0 < samples < len(st.get_samples(store=store, run_id=run.id))
