@@ -107,8 +107,8 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
     # unreachable: the request can be repeated; nothing of it was half-written (each is one
     # transaction).
     async def _db_busy(request: Request, exc: Exception):
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        return JSONResponse({"detail": f"the database cannot be used right now ({first}); "
+        return JSONResponse({"detail": f"the database cannot be used right now "
+                                       f"({st.first_line(exc)}); "
                                        "try again in a moment"}, status_code=503)
 
     for driver_error in st.DRIVER_ERRORS:

@@ -22,7 +22,7 @@ import sqlite3
 import psycopg
 
 from study.storage.base import Store, beside, describe, is_url
-from study.storage.errors import DatabaseInUse, NotFound, StoreError
+from study.storage.errors import DatabaseInUse, NotFound, StoreError, first_line
 from study.storage.lock import DatabaseLock, file_identity, lock_database
 from study.storage.migrations import MIGRATIONS, SAMPLE_COLUMNS, SCHEMA_VERSION, migrate
 from study.storage.queries import (add_subject, append_event, complete_run, create_run,
@@ -69,7 +69,7 @@ def lock_for_server(db: str):
 
 
 __all__ = ["Store", "beside", "describe", "is_url", "DatabaseInUse", "NotFound", "StoreError",
-           "DRIVER_ERRORS", "DatabaseLock", "file_identity", "lock_database", "MIGRATIONS",
+           "DRIVER_ERRORS", "first_line", "DatabaseLock", "file_identity", "lock_database", "MIGRATIONS",
            "SAMPLE_COLUMNS", "SCHEMA_VERSION", "migrate", "RUN_QUALITY", "EventRow",
            "QuestionnaireRow", "RunRow", "StudyRow", "SubjectRow", "DEFAULT_DB", "SqliteStore",
            "connect", "insert_samples", "lisc_database_problem", "open_sqlite", "open_store",

@@ -1,10 +1,11 @@
 """What every store gives the functions of :mod:`study.storage.queries`."""
 from __future__ import annotations
 
+import dataclasses
 from contextlib import AbstractContextManager
-from typing import Any, Protocol, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
-__all__ = ["Store", "Conn", "is_url", "describe", "beside"]
+__all__ = ["Store", "Conn", "CommitSteps", "is_url", "describe", "beside"]
 
 
 class Conn(Protocol):
@@ -14,6 +15,15 @@ class Conn(Protocol):
     def execute(self, sql: str, params: Sequence[Any] = ...) -> Any: ...
 
     def executemany(self, sql: str, params: Any) -> Any: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class CommitSteps:
+    """What the sample writer's commit does on one backend's connection: the statement that
+    begins it, the driver's errors, and ``insert(conn, [(run_id, rows), …])``."""
+    begin: str
+    errors: tuple
+    insert: Callable[[Any, list], None]
 
 
 class Store(Protocol):

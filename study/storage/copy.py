@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import json
 import math
 
@@ -151,9 +152,6 @@ def copy_database(src: Store, dst: Store, *, study_ids=None) -> CopyResult:
         missing = [s for s in study_ids if s not in have]
         if missing:
             raise StoreError(f"no study {missing[0]} in {src.where}")
-    else:
-        with src.read() as c:
-            study_ids_all = tuple(r[0] for r in c.execute("SELECT id FROM studies ORDER BY id"))
     if src.kind == dst.kind and src.db == dst.db:
         raise StoreError(f"{src.where} is both the source and the destination")
     if study_ids is None:
@@ -165,6 +163,8 @@ def copy_database(src: Store, dst: Store, *, study_ids=None) -> CopyResult:
                              "to copy into one that has others")
     with src.snapshot() as s, dst.tx() as d:
         source = _digests(s, study_ids)       # the moment that is copied
+        copied_ids = study_ids if study_ids is not None else tuple(
+            r[0] for r in s.execute("SELECT id FROM studies ORDER BY id"))
         for table, (cols, key) in TABLES.items():
             sql, args = _select(table, study_ids)
             names = ", ".join(f'"{c}"' for c in cols)
@@ -195,13 +195,12 @@ def copy_database(src: Store, dst: Store, *, study_ids=None) -> CopyResult:
                     d.execute(f"SELECT setval(pg_get_serial_sequence('{table}', 'id'), "
                               f"COALESCE((SELECT MAX(id) FROM {table}), 1), "
                               f"(SELECT MAX(id) FROM {table}) IS NOT NULL)")
-    return CopyResult(study_ids=study_ids if study_ids is not None else study_ids_all,
-                      source=source, copied=table_digests(dst, study_ids))
+    return CopyResult(study_ids=copied_ids, source=source,
+                      copied=table_digests(dst, study_ids))
 
 
 def _copy_samples_pg(d, batch) -> None:
     """Samples into PostgreSQL by COPY (the writer's path), NULLs kept."""
-    import itertools
     from study.storage.postgres import pg_insert_samples
     pg_insert_samples(d, [(rid, [tuple(r)[1:] for r in rows])
                           for rid, rows in itertools.groupby(batch, key=lambda r: r[0])])

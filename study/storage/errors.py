@@ -1,7 +1,7 @@
 """The storage's errors (every backend raises these; the web app maps them once)."""
 from __future__ import annotations
 
-__all__ = ["StoreError", "NotFound", "DatabaseInUse"]
+__all__ = ["StoreError", "NotFound", "DatabaseInUse", "first_line"]
 
 
 class StoreError(RuntimeError):
@@ -14,3 +14,8 @@ class NotFound(StoreError):
 
 class DatabaseInUse(StoreError):
     """Another lisc server holds the database."""
+
+
+def first_line(exc: BaseException) -> str:
+    """A driver error's first line (psycopg's messages go on with hints and context)."""
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]

@@ -18,18 +18,17 @@ from __future__ import annotations
 import contextlib
 import functools
 import re
-import threading
 
 import psycopg
 from psycopg import sql as _sql
 from psycopg_pool import ConnectionPool
 
-from study.storage.base import describe
-from study.storage.errors import DatabaseInUse, StoreError
+from study.storage.base import CommitSteps, describe
+from study.storage.errors import DatabaseInUse, StoreError, first_line
 from study.storage.migrations import MIGRATIONS, SAMPLE_COLUMNS, SCHEMA_VERSION
 
 __all__ = ["PostgresStore", "PG_MIGRATIONS", "pg_ddl", "pg_migrate", "pg_connect", "pg_database_problem",
-           "pg_insert_samples", "lock_pg_database", "PgConn", "PgServerLock", "PG_DIALECT"]
+           "pg_insert_samples", "lock_pg_database", "PgConn", "PgServerLock", "PG_COMMIT"]
 
 #: Advisory-lock keys (two 32-bit ints: 'lisc', purpose).
 _LOCK_SPACE = 0x6C697363
@@ -132,11 +131,7 @@ def pg_connect(url: str, **kw) -> PgConn:
         return PgConn(psycopg.connect(url, autocommit=True, row_factory=_row_factory,
                                       connect_timeout=10, **kw))
     except psycopg.Error as exc:
-        raise StoreError(f"cannot connect to {describe(url)}: {_first_line(exc)}") from None
-
-
-def _first_line(exc) -> str:
-    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise StoreError(f"cannot connect to {describe(url)}: {first_line(exc)}") from None
 
 
 def pg_migrate(conn: PgConn) -> int:
@@ -270,14 +265,8 @@ def pg_insert_samples(conn: PgConn, batches) -> None:
     raw.execute(_sql.SQL("TRUNCATE {}").format(_sql.Identifier(_STAGE)))
 
 
-class _PgDialect:
-    """What the sample writer's commit does on a PostgreSQL connection."""
-    begin = "BEGIN"
-    errors = (psycopg.Error,)
-    insert = staticmethod(pg_insert_samples)
-
-
-PG_DIALECT = _PgDialect()
+#: The sample writer's commit on a PostgreSQL connection.
+PG_COMMIT = CommitSteps("BEGIN", (psycopg.Error,), pg_insert_samples)
 
 
 class PgServerLock:
@@ -287,15 +276,11 @@ class PgServerLock:
 
     def __init__(self, conn: PgConn):
         self.conn = conn
-        self._lock = threading.Lock()
 
     def release(self) -> None:
-        with self._lock:
-            if self.conn is not None:
-                try:
-                    self.conn.close()
-                finally:
-                    self.conn = None
+        if self.conn is not None:
+            conn, self.conn = self.conn, None
+            conn.close()
 
 
 def lock_pg_database(url: str) -> PgServerLock:

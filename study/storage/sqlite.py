@@ -8,11 +8,12 @@ import sqlite3
 import threading
 from pathlib import Path
 
+from study.storage.base import CommitSteps
 from study.storage.errors import StoreError
 from study.storage.migrations import SAMPLE_COLUMNS, migrate
 
 __all__ = ["SqliteStore", "DEFAULT_DB", "connect", "lisc_database_problem", "open_sqlite",
-           "insert_samples"]
+           "insert_samples", "SQLITE_COMMIT"]
 
 DEFAULT_DB = "data/lisc.db"
 
@@ -176,3 +177,12 @@ def insert_samples(conn: sqlite3.Connection, run_id: int, rows) -> None:
     conn.executemany(_INSERT_SAMPLES, [(run_id, int(r[0]), *r[1:]) for r in listed])
 
 
+
+
+def _insert_batches(conn: sqlite3.Connection, batches) -> None:
+    for run_id, rows in batches:
+        insert_samples(conn, run_id, rows)
+
+
+#: The sample writer's commit on an SQLite connection.
+SQLITE_COMMIT = CommitSteps("BEGIN IMMEDIATE", (sqlite3.Error,), _insert_batches)

@@ -43,7 +43,7 @@ from study.storage.base import beside, describe, is_url
 from study.storage.errors import StoreError
 from study.storage.lock import file_identity
 from study.storage.migrations import migrate
-from study.storage.sqlite import connect, insert_samples
+from study.storage.sqlite import SQLITE_COMMIT, connect as sqlite_connect
 
 log = logging.getLogger("lisc.writer")
 
@@ -64,7 +64,7 @@ class SampleWriter:
         if connect is None and self._pg:
             from study.storage.postgres import pg_connect as connect
         elif connect is None:
-            connect = globals()["connect"]
+            connect = sqlite_connect
         # The writer owns only its own connection. Whoever owns another connection to the
         # file (the app's Store) hands in its lock, held while the writer moves to a rescue
         # file, and ``on_moved(path)``, called under that lock so it can follow.
@@ -160,7 +160,7 @@ class SampleWriter:
         if not (self._pending or self._events or self._dropped_by_run):
             self.last_commit = time.monotonic()
             return True
-        d = _dialect(conn)
+        d = _commit_steps(conn)
         try:
             conn.execute(d.begin)
             d.insert(conn, self._pending)
@@ -227,7 +227,7 @@ class SampleWriter:
 
     def _fresh(self, path: Path) -> sqlite3.Connection:
         """A new database file with the schema, for rows whose runs' rows may be missing."""
-        conn = connect(str(path))
+        conn = sqlite_connect(str(path))
         migrate(conn)
         conn.execute("PRAGMA foreign_keys=OFF")
         return conn
@@ -332,7 +332,7 @@ class SampleWriter:
                     # remounted or replaced; an old handle would keep failing.
                     try:
                         conn.close()
-                    except _dialect(conn).errors:
+                    except _commit_steps(conn).errors:
                         pass
                     conn = None
                 if self._lost is not None and self.fatal is None:
@@ -350,26 +350,11 @@ class SampleWriter:
                 return
 
 
-class _Dialect:
-    """What a commit does differently on each backend's connection."""
 
-    def __init__(self, begin: str, errors: tuple, insert):
-        self.begin, self.errors, self.insert = begin, errors, insert
-
-
-def _sqlite_insert(conn, pending) -> None:
-    for run_id, rows in pending:
-        insert_samples(conn, run_id, rows)
-
-
-_SQLITE = _Dialect("BEGIN IMMEDIATE", (sqlite3.Error,), _sqlite_insert)
-
-
-def _dialect(conn) -> _Dialect:
+def _commit_steps(conn):
     """SQLite's, or PostgreSQL's for a :class:`~study.storage.postgres.PgConn`: a
     PostgreSQL writer's unsaved rows at stop go to an SQLite file, through the same commit."""
     if isinstance(conn, sqlite3.Connection):
-        return _SQLITE
-    from study.storage.postgres import PG_DIALECT
-    return PG_DIALECT
-
+        return SQLITE_COMMIT
+    from study.storage.postgres import PG_COMMIT
+    return PG_COMMIT
