@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CHROMIUM ?= /usr/bin/chromium
 
-.PHONY: run test test-fast lint install chromium postgresql clean
+.PHONY: run test test-fast lint install chromium postgresql proxy clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -33,6 +33,16 @@ postgresql:
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq postgresql; \
 	fi
 
+# The several-workers tests put Debian's nginx in front of the workers (their own config, on
+# a free port; the package's own service is stopped and disabled: it would listen on :80).
+proxy:
+	@if [ ! -x /usr/sbin/nginx ] || [ ! -x /usr/bin/openssl ]; then \
+	  echo "installing Debian's nginx-light (and openssl, for its TLS test) for the several-workers tests"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq nginx-light openssl; \
+	  $$SUDO systemctl disable --now nginx >/dev/null 2>&1 || $$SUDO service nginx stop >/dev/null 2>&1 || true; \
+	fi
+
 run: $(STAMP)
 	$(BIN)/lisc serve --db data/lisc.db
 
@@ -41,13 +51,13 @@ run: $(STAMP)
 # other tests). Both always run; the exit status fails if either did.
 FAST := -m 'not e2e' -n auto --dist loadscope
 
-test: $(STAMP) chromium postgresql
+test: $(STAMP) chromium postgresql proxy
 	@rc=0; \
 	$(BIN)/python -m pytest $(FAST) || rc=$$?; \
 	$(BIN)/python -m pytest -m e2e || rc=$$?; \
 	exit $$rc
 
-test-fast: $(STAMP) postgresql
+test-fast: $(STAMP) postgresql proxy
 	$(BIN)/python -m pytest $(FAST)
 
 # pyflakes and a few pycodestyle/bugbear rules (pyproject.toml [tool.ruff]); run by .ci/run

@@ -27,6 +27,8 @@ class Settings:
     max_body: int = 1 << 20           # bytes of one HTTP request body (413 beyond)
     body_timeout_s: float = 10.0      # a body must arrive within this (408 beyond)
     session_hours: float = 12.0       # an experimenter's login lasts this long
+    worker: str | None = None         # this server's name among several on one PostgreSQL
+                                      # study (``--worker``); None: the database's one server
 
 
 def token_file(db: str) -> Path:

@@ -42,10 +42,14 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         store = st.open_store(settings.db)
-        recovered = st.interrupt_running_runs(store=store)
+        # A lone server's runs still 'running' were cut off by its last stop. Among several
+        # workers they may be another worker's live runs, or resumable ones whose worker
+        # died: the subject's next connection continues them (app.routes.subject).
+        recovered = [] if settings.worker else st.interrupt_running_runs(store=store)
         if not st.list_studies(store=store):
+            # decided in the writers' transaction: workers starting at once create one study
             cfg = load_config(settings.study) if settings.study else StudyConfig()
-            create_study(store=store, config=cfg,
+            create_study(store=store, config=cfg, only_if_none=True,
                          config_toml=Path(settings.study).read_text() if settings.study else None)
         # The SQLite writer follows the store to a rescue file (it holds the store's lock
         # meanwhile); PostgreSQL has no file to lose.
@@ -55,7 +59,12 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
         if settings.viewer:
             from .scene import ViewerHub
             hub = ViewerHub(settings.viewer_port, asyncio.get_running_loop())
-        sessions = SessionManager(store, writer, settings, hub)
+        cluster = None
+        if settings.worker:
+            from .live.cluster import Cluster
+            cluster = await asyncio.to_thread(Cluster, settings.db, settings.worker,
+                                              loop=asyncio.get_running_loop())
+        sessions = SessionManager(store, writer, settings, hub, cluster=cluster)
         sessions.bind(asyncio.get_running_loop())
         writer.on_fatal = lambda msg: sessions.call_soon(sessions.database_lost, msg)
         state = AppState(settings=settings, store=store, writer=writer, sessions=sessions,
@@ -65,6 +74,16 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
         if hub is not None:
             state.replays = Replays(store, hub, state.study)
         app.state.lisc = state
+        if cluster is not None:
+            from .controls import run_command
+            relayed: set = set()   # the loop keeps only weak references to its tasks
+
+            def on_command(*cmd):
+                task = asyncio.get_running_loop().create_task(run_command(state, *cmd))
+                relayed.add(task)
+                task.add_done_callback(relayed.discard)
+            cluster.start(states=sessions.live_states, on_lost=sessions.lease_lost,
+                          on_renewed=sessions.leases_renewed, on_command=on_command)
         if recovered:
             log.warning("%d run(s) cut off by the last stop marked interrupted (kept with "
                         "their samples; the subjects repeat them)", len(recovered))
@@ -79,6 +98,8 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
             if state.replays is not None:
                 state.replays.close_all()
             await asyncio.to_thread(writer.close, 0.6)
+            if cluster is not None:   # after the samples are in: the next worker replays them
+                await asyncio.to_thread(cluster.close)
             if hub is not None:
                 t = threading.Thread(target=hub.stop, name="lisc-viewer-stop", daemon=True)
                 t.start()

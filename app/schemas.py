@@ -192,6 +192,7 @@ class SubjectRowOut(_Out):
     slot: int | None
     withdrawn: bool
     withdrawn_reason: str | None
+    worker: str | None = None    # the worker driving the subject (several workers only)
 
 
 class LiveOut(_Out):
@@ -274,6 +275,8 @@ class HealthOut(_Out):
     missed: int
     skipped: int
     rejected_messages: int
+    worker: str | None = None        # this worker's name (several workers only)
+    cluster_error: str | None = None  # its lease thread's last database error
 
 
 class TicksOut(_Out):

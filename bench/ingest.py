@@ -101,6 +101,13 @@ def main() -> None:
                       f"{r['rows_per_s']:>9,.0f} rows/s  (headroom {r['rows_per_s'] / 2500:5.1f}"
                       f" x 100 sessions; submit max {r['submit_max_us']:.0f} µs)")
             (lite, rl), (pg, rp) = results.values()
+            import psycopg
+            with psycopg.connect(pg) as c:
+                size = c.execute("SELECT pg_total_relation_size('samples')").fetchone()[0]
+            per_row = size / rp["rows"]
+            print(f"PostgreSQL disk: {per_row:.0f} B per sample row (table and index) = "
+                  f"{per_row * 25 * 3600 / 1e6:.1f} MB per subject-hour driven (25 rows/s); "
+                  f"SQLite file: {os.path.getsize(lite) / rl['rows']:.0f} B per row")
             t, res = copy_time(pg, os.path.join(d, "back.db"))
             n = rp["rows"]
             print(f"lisc db copy PostgreSQL → SQLite: {n:,d} samples in {t:.1f} s "

@@ -13,9 +13,17 @@ p50/p99/max (server side, every tick of every session in the window), input-to-s
 latency p50/p99 (client side, seq → ack), server CPU (all its threads; 100 % = one core) and
 the clients' CPU. A level passes with 0 missed ticks and p99 lateness < 5 ms.
 
+Several workers (issue 23 §6): ``--workers N --db postgresql`` runs the lisc modes on N
+``lisc serve --worker`` processes sharing one PostgreSQL database (a throwaway durable
+cluster of Debian's server, as the tests start; or ``--db postgresql://admin@host/db``, on
+which a database is created per level and dropped after). The sessions go to the workers in
+turn (what the proxy's hash does), or through nginx with ``--proxy``. Ticks, misses and the
+lateness histogram are summed over the workers; server CPU is all workers' (and nginx's).
+
 Run: .venv/bin/python bench/load.py [--duration 120] [--sessions 1,10,50,100,200,300]
          [--modes state,3d,bare-orjson,bare-json] [--procs 2] [--out bench-load.json]
          [--profile]   (py-spy: where the server's CPU goes in each window)
+         [--workers 2 --db postgresql [--proxy]]
 """
 from __future__ import annotations
 
@@ -80,9 +88,49 @@ def wait_up(url, proc, log, timeout=60):
     raise RuntimeError("server did not start")
 
 
-def start_server(mode, tmp: Path, duration: float):
+class Database:
+    """Where the lisc modes keep their study: a fresh SQLite file per level, or a fresh
+    PostgreSQL database per level (a throwaway cluster, or one created on a given server)."""
+
+    def __init__(self, db: str):
+        self.kind, self.cluster, self.admin = db, None, None
+        if db == "postgresql":
+            from tests.pgcluster import PgCluster
+            self.cluster = PgCluster(durable=True).start()
+        elif db.startswith("postgresql://"):
+            self.admin = db
+        elif db != "sqlite":
+            raise SystemExit("--db: expected sqlite, postgresql or postgresql://…")
+        self.made = []
+
+    def new(self, tmp: Path) -> str:
+        if self.kind == "sqlite":
+            return str(tmp / "lisc.db")
+        if self.cluster is not None:
+            return self.cluster.new_database()
+        import uuid
+        import psycopg
+        from psycopg.conninfo import conninfo_to_dict, make_conninfo
+        name = f"lisc_load_{uuid.uuid4().hex[:10]}"
+        with psycopg.connect(self.admin, autocommit=True) as c:
+            c.execute(f'CREATE DATABASE "{name}"')
+        self.made.append(name)
+        return make_conninfo(**{**conninfo_to_dict(self.admin), "dbname": name})
+
+    def close(self) -> None:
+        if self.cluster is not None:
+            self.cluster.stop()
+        if self.made:
+            import psycopg
+            with psycopg.connect(self.admin, autocommit=True) as c:
+                for name in self.made:
+                    c.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def start_server(mode, tmp: Path, duration: float, db: str | None = None,
+                 worker: str | None = None):
     port = free_port()
-    log = tmp / f"server-{mode}.log"
+    log = tmp / f"server-{mode}{'-' + worker if worker else ''}.log"
     env = {**os.environ, "LISC_TOKEN": TOKEN}
     if mode.startswith("bare"):
         args = [sys.executable, str(ROOT / "bench" / "load_bare.py"), "--port", str(port),
@@ -93,8 +141,10 @@ def start_server(mode, tmp: Path, duration: float):
         study.write_text(f"name = \"load\"\nseed = 1\nfamiliarisation_s = 1.0\n"
                          f"run_s = {duration + 90:.0f}.0\n")
         args = [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--db",
-                str(tmp / "lisc.db"), "--study", str(study), "--countdown", "0.5",
+                db or str(tmp / "lisc.db"), "--study", str(study), "--countdown", "0.5",
                 "--state-every", "1", "--viewer-port", str(free_port())]
+        if worker:
+            args += ["--worker", worker, "--forwarded-allow-ips", "127.0.0.1"]
         if mode == "state":
             args.append("--no-viewer")
         probe = f"http://127.0.0.1:{port}/login"
@@ -108,6 +158,22 @@ def ticks(mode, port):
     if mode.startswith("bare"):
         return http(f"http://127.0.0.1:{port}/ticks")
     return http(f"http://127.0.0.1:{port}/api/x/ticks")
+
+
+def ticks_sum(mode, ports) -> dict:
+    """The workers' tick counters and lateness histograms, summed (gc figures: the worst)."""
+    snaps = [ticks(mode, p) for p in ports]
+    out = dict(snaps[0])
+    for k in ("ticks", "missed", "skipped", "gc_total_s"):
+        if k in out:
+            out[k] = sum(s.get(k, 0) for s in snaps)
+    out["gc_max_s"] = max(s.get("gc_max_s", 0.0) for s in snaps)
+    hist: dict = {}
+    for s in snaps:
+        for b, v in s["hist"].items():
+            hist[b] = hist.get(b, 0) + v
+    out["hist"] = hist
+    return out
 
 
 def hist_diff(a, b) -> dict:
@@ -139,11 +205,23 @@ def top_frames(raw: Path, n: int = 15) -> list:
 
 
 def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
-              profile: bool = False) -> dict:
+              profile: bool = False, workers: int = 1, database: Database | None = None,
+              proxy: bool = False) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix=f"lisc-load-{mode}-{n}-"))
-    proc, port, fh = start_server(mode, tmp, duration)
+    bare = mode.startswith("bare")
+    db = database.new(tmp) if database is not None and not bare else None
+    # on PostgreSQL the lisc servers are workers, one too (what it costs is measured)
+    several = not bare and db is not None and db.startswith("postgresql")
+    servers = [start_server(mode, tmp, duration, db, f"w{i}" if several else None)
+               for i in range(workers if several else 1)]
+    proc, port, fh = servers[0]
+    ports = [p for _, p, _ in servers]
+    nginx = None
+    if several and proxy:
+        from tests.proxy import Nginx
+        nginx = Nginx([f"127.0.0.1:{p}" for p in ports]).start()
     try:
-        if mode.startswith("bare"):
+        if bare:
             targets = [f"ws://127.0.0.1:{port}/ws/{i}" for i in range(n)]
         else:
             targets = []
@@ -153,7 +231,10 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
                 tok = s["link"].split("/")[-1]
                 for step in ("consent", "instructions"):
                     http(f"http://127.0.0.1:{port}/api/s/{tok}/{step}", {}, token="")
-                targets.append(f"ws://127.0.0.1:{port}/ws/s/{tok}")
+                # the workers in turn, or nginx's hash of the token
+                where = f"127.0.0.1:{nginx.port}" if nginx else \
+                    f"127.0.0.1:{ports[i % len(ports)]}"
+                targets.append(f"ws://{where}/ws/s/{tok}")
         per = max(1, procs)
         stagger = 0.01
         setup = 6.0 + stagger * n / per + (4.0 if mode == "3d" else 0.0) + 0.04 * n
@@ -175,7 +256,8 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
                                               str(ROOT / "bench" / "load_client.py"),
                                               str(sp), str(op)], cwd=ROOT), op))
         time.sleep(max(0.0, t_start - time.time()))
-        s0, c0 = ticks(mode, port), cpu_seconds(proc.pid)
+        pids = [pr.pid for pr, _, _ in servers] + ([nginx.proc.pid] if nginx else [])
+        s0, c0 = ticks_sum(mode, ports), sum(cpu_seconds(p) for p in pids)
         cc0 = sum(cpu_seconds(c.pid) for c, _ in clients if c.poll() is None)
         w0 = time.time()
         spy = None
@@ -189,7 +271,7 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
                                     "--format", "raw", "--nonblocking", "--output", str(raw)],
                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         time.sleep(max(0.0, t_end - time.time()))
-        s1, c1 = ticks(mode, port), cpu_seconds(proc.pid)
+        s1, c1 = ticks_sum(mode, ports), sum(cpu_seconds(p) for p in pids)
         cc1 = sum(cpu_seconds(c.pid) for c, _ in clients if c.poll() is None)
         window = time.time() - w0
         results = []
@@ -199,20 +281,31 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
         if spy is not None:
             spy.wait(60)
         health = None
-        if not mode.startswith("bare"):
-            health = http(f"http://127.0.0.1:{port}/api/x/health")
+        if not bare:
+            healths = [http(f"http://127.0.0.1:{p}/api/x/health") for p in ports]
+            health = {"writer": {k: (next((h["writer"][k] for h in healths
+                                           if h["writer"][k]), None) if k == "error" else
+                                     sum(h["writer"][k] for h in healths))
+                                 for k in ("error", "pending_rows", "dropped_rows",
+                                           "committed_rows")}}
     finally:
-        proc.terminate()
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        fh.close()
+        if nginx is not None:
+            nginx.stop()
+        for pr, _, _ in servers:
+            pr.terminate()
+        for pr, _, f in servers:
+            try:
+                pr.wait(20)
+            except subprocess.TimeoutExpired:
+                pr.kill()
+            f.close()
     h = hist_diff(s0, s1)
     lat = np.concatenate([np.asarray(r["lat"]) for r in results]) if results else np.zeros(0)
     top = max(h) if h else None
     out = {
         "mode": mode, "sessions": n, "window_s": round(window, 1),
+        "workers": len(servers), "db": "sqlite" if db is None or not db.startswith(
+            "postgresql") else "postgresql", "proxy": nginx is not None,
         "ticks": s1["ticks"] - s0["ticks"], "expected_ticks": int(round(n * 25 * window)),
         "missed": s1["missed"] - s0["missed"], "skipped": s1["skipped"] - s0["skipped"],
         "late_p50_ms": 1e3 * (TickStats.percentile(h, 0.50) or float("nan")),
@@ -244,7 +337,8 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
 
 
 def fmt(r: dict) -> str:
-    return (f"{r['mode']:<12}{r['sessions']:>5}  ticks {r['ticks']:>7}/{r['expected_ticks']:<7}"
+    mode = r["mode"] + (f"×{r['workers']}" if r.get("workers", 1) > 1 else "")
+    return (f"{mode:<12}{r['sessions']:>5}  ticks {r['ticks']:>7}/{r['expected_ticks']:<7}"
             f" missed {r['missed']:>5} skipped {r['skipped']:>5}  late p50 {r['late_p50_ms']:5.2f}"
             f" p99 {r['late_p99_ms']:6.2f} max {r['late_max_ms']:6.1f} ms  in→state p50"
             f" {r['i2s_p50_ms']:6.1f} p99 {r['i2s_p99_ms']:6.1f} ms  cpu srv"
@@ -267,23 +361,46 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true",
                     help="sample the server with py-spy during each window and print the "
                          "functions with the most samples (pip install py-spy)")
+    ap.add_argument("--workers", default="1",
+                    help="lisc modes on this many `lisc serve --worker` processes, or a list "
+                         "(1,2: each in turn, in one run; needs --db postgresql)")
+    ap.add_argument("--db", default="sqlite",
+                    help="sqlite (default), postgresql (a throwaway cluster) or "
+                         "postgresql://admin@host/db (a database per level)")
+    ap.add_argument("--proxy", action="store_true",
+                    help="with --workers: the sessions go through nginx")
     a = ap.parse_args()
+    counts = [int(v) for v in a.workers.split(",")]
+    if max(counts) > 1 and a.db == "sqlite":
+        ap.error("--workers: several workers share a PostgreSQL database: add --db postgresql")
+    database = Database(a.db)
+    try:
+        _levels(a, counts, database)
+    finally:
+        database.close()
+
+
+def _levels(a, counts, database) -> None:
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}, window {a.duration:.0f} s per level, "
           f"{a.procs} client processes at nice {a.nice}", flush=True)
-    for mode in a.modes.split(","):
-        fails = 0
-        for n in [int(v) for v in a.sessions.split(",")]:
-            r = run_level(mode, n, a.duration, a.procs, a.nice, a.profile)
-            print(fmt(r), flush=True)
-            for own, incl, f in r.get("profile_top", []):
-                print(f"    {100 * own:5.1f} % own {100 * incl:5.1f} % incl  {f}")
-            if a.out:
-                with open(a.out, "a") as f:
-                    f.write(json.dumps(r) + "\n")
-            fails = 0 if r["pass"] else fails + 1
-            if fails >= a.stop_after:
-                break
+    for workers in counts:
+        for mode in a.modes.split(","):
+            if workers > 1 and mode.startswith("bare"):
+                continue
+            fails = 0
+            for n in [int(v) for v in a.sessions.split(",")]:
+                r = run_level(mode, n, a.duration, a.procs, a.nice, a.profile,
+                              workers, database, a.proxy)
+                print(fmt(r), flush=True)
+                for own, incl, f in r.get("profile_top", []):
+                    print(f"    {100 * own:5.1f} % own {100 * incl:5.1f} % incl  {f}")
+                if a.out:
+                    with open(a.out, "a") as f:
+                        f.write(json.dumps(r) + "\n")
+                fails = 0 if r["pass"] else fails + 1
+                if fails >= a.stop_after:
+                    break
 
 
 if __name__ == "__main__":

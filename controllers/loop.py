@@ -10,7 +10,7 @@ from .plant import Plant
 from .references import Track
 from .runtime import measure
 
-__all__ = ["ClosedLoop", "COLUMNS", "rmse"]
+__all__ = ["ClosedLoop", "COLUMNS", "rmse", "ReplayMismatch"]
 
 #: The sample record, one row per tick k (state and inputs at the start of tick k).
 COLUMNS = ("k", "t", "s", "d_m", "d_alpha", "d_v", "d_theta", "r_m", "kappa", "u_a",
@@ -24,6 +24,16 @@ def rmse(d_m) -> float:
     if d.size == 0:
         raise ValueError("rmse: no samples")
     return float(np.sqrt(np.mean(d * d)))
+
+
+class ReplayMismatch(ValueError):
+    """Recorded samples that :meth:`ClosedLoop.replay` does not reproduce."""
+
+
+#: What a replay must reproduce of each recorded row: the plant's state and both
+#: controllers' inputs (the automation's u_a carries LISC's integrator).
+_CHECKED = tuple(_C[c] for c in ("d_m", "d_alpha", "d_v", "d_theta", "u_a", "uh_a",
+                                 "uh_alpha"))
 
 
 class ClosedLoop:
@@ -84,6 +94,30 @@ class ClosedLoop:
                                  dr_m=float(tr.r_m[k + 1] - tr.r_m[k]))
         self.k = k + 1
         return row
+
+    def replay(self, rows, *, atol: float = 1e-9) -> int:
+        """Drive a fresh loop again through recorded rows ``rows`` ((m, len(COLUMNS)), in k
+        order from k = 0): each row's axes and flags go into :meth:`tick`, and the state and
+        inputs it recorded must come out again within ``atol``. Afterwards the loop (plant
+        state, the controller's own state, k) is where the recording left it, so a run cut
+        off on one server continues on another. Returns m; raises :class:`ReplayMismatch`
+        at the first row that differs or is out of order."""
+        rows = np.asarray(rows, dtype=float).reshape(-1, len(COLUMNS))
+        if self.k != 0:
+            raise RuntimeError("replay: the loop has ticked already")
+        if len(rows) > self.track.n_ticks:
+            raise ReplayMismatch(f"replay: {len(rows)} rows for a run of {self.track.n_ticks}")
+        ia0, ia1, ist, ipa, ila, ivi = (_C[c] for c in ("axis_0", "axis_1", "stale", "paused",
+                                                       "lateness", "view"))
+        for i, rec in enumerate(rows):
+            if int(rec[_C["k"]]) != i:
+                raise ReplayMismatch(f"replay: row {i} records k = {int(rec[_C['k']])}")
+            got = self.tick((rec[ia0], rec[ia1]), stale=bool(rec[ist]), paused=bool(rec[ipa]),
+                            lateness=float(rec[ila]), view=int(rec[ivi]))
+            diff = max(abs(got[j] - rec[j]) for j in _CHECKED)
+            if not diff <= atol:
+                raise ReplayMismatch(f"replay: k = {i} differs from its record by {diff:.3g}")
+        return len(rows)
 
     def column(self, name: str) -> np.ndarray:
         """One column of the samples recorded so far."""

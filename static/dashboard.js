@@ -54,7 +54,7 @@ async function refresh() {
       `${s.step_index + 1}/${s.n_steps} ${s.step}` + (what.length ? ` (${what.join(", ")})` : "") +
       (s.live ? ` — ${s.live.phase} ${s.live.t.toFixed(1)}/${s.live.duration.toFixed(0)} s` +
        (s.live.paused_for.length ? ` [paused: ${s.live.paused_for.join(", ")}]` : "") : "") +
-      (s.connected ? " ●" : "");
+      (s.connected ? " ●" : "") + (s.worker ? ` on ${s.worker}` : "");
     const url = location.origin + s.link;
     const links = el("td"), controls = el("td");
     const copy = button("copy link", "copy"), open = el("a", "open", "sl");
@@ -243,7 +243,8 @@ $("logout").onclick = async () => {
 
 async function health() {
   try { const h = await j("/api/x/health");
-    $("health").textContent = h.ok ? `ok · ${h.active_runs} active` : `DATABASE ERROR: ${h.writer.error}`;
+    $("health").textContent = (h.ok ? `ok · ${h.active_runs} active` :
+      `DATABASE ERROR: ${h.writer.error || h.cluster_error}`) + (h.worker ? ` · worker ${h.worker}` : "");
     $("health").className = "conn " + (h.ok ? "ok" : "bad");
   } catch (e) { $("health").textContent = "server unreachable"; $("health").className = "conn bad"; }
 }

@@ -134,7 +134,8 @@ function onState(m) {
   else if (m.phase === "paused") {
     // the experimenter's pause outranks the view loading behind it (a reload while paused
     // said "Loading the view…" until Resume)
-    const why = m.paused_for.includes("socket") ? "Connection lost: reconnecting…" :
+    const why = m.paused_for.includes("socket") || m.paused_for.includes("lease") ?
+      "Connection lost: reconnecting…" :
       m.paused_for.includes("experimenter") ? "Paused by the experimenter." :
       m.paused_for.includes("viewer") ? "Loading the view…" :
       m.paused_for.includes("database") ? "Paused: please tell the experimenter." :

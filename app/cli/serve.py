@@ -28,6 +28,9 @@ def cmd_serve(args) -> int:
         except DesignFileError as exc:
             raise CLIError(f"--study {args.study}: controllers: {exc}") from None
     from study import storage as st
+    if args.worker is not None and not st.is_url(args.db):
+        raise CLIError("--worker: workers share a PostgreSQL database; give --db "
+                       "postgresql://user@host:port/db (an SQLite file is one server's)")
     parent = Path(args.db).parent
     if not st.is_url(args.db) and parent.exists() and not parent.is_dir():
         raise CLIError(f"--db: {parent} is a file, not a folder; the database goes in a "
@@ -35,7 +38,7 @@ def cmd_serve(args) -> int:
     try:
         # Held until the process ends (the kernel, or PostgreSQL, drops it on kill -9): a
         # second server on the same database would mark this one's live runs interrupted.
-        db_lock = st.lock_for_server(args.db)
+        db_lock = st.lock_for_server(args.db, args.worker)
     except st.DatabaseInUse as exc:
         raise CLIError(str(exc)) from None
     except st.StoreError as exc:
@@ -55,7 +58,8 @@ def cmd_serve(args) -> int:
     settings = Settings(host=args.host, port=args.port, db=args.db, study=args.study,
                         viewer=not args.no_viewer, viewer_port=args.viewer_port,
                         countdown_s=args.countdown, state_every=args.state_every,
-                        max_body=args.max_body, session_hours=args.session_hours)
+                        max_body=args.max_body, session_hours=args.session_hours,
+                        worker=args.worker)
     try:
         token = experimenter_token(settings, rotate=args.rotate_token)
     except (ValueError, OSError) as exc:
@@ -116,6 +120,16 @@ def tune_process() -> None:
     sys.setswitchinterval(0.001)
 
 
+def worker_name(text: str) -> str:
+    """A worker's name: 1–40 letters, digits, '.', '_' or '-' (it is shown on dashboards
+    and in the audit log)."""
+    import argparse
+    import re
+    if not re.fullmatch(r"[A-Za-z0-9._-]{1,40}", text):
+        raise argparse.ArgumentTypeError("expected 1-40 letters, digits, '.', '_' or '-'")
+    return text
+
+
 def _exit_on_sigterm(*_) -> None:
     raise SystemExit(0)
 
@@ -165,13 +179,50 @@ def _check_port_free(host: str, port: int, option: str = "--host/--port") -> Non
         s.close()
 
 
+def cmd_proxy_config(args) -> int:
+    from app.proxy import ProxyConfigError, nginx_config
+    try:
+        text = nginx_config(listen=args.listen, workers=args.worker,
+                            prefix=str(Path(args.prefix).absolute()), max_body=args.max_body,
+                            tls_cert=args.tls_cert and str(Path(args.tls_cert).absolute()),
+                            tls_key=args.tls_key and str(Path(args.tls_key).absolute()))
+    except ProxyConfigError as exc:
+        raise CLIError(str(exc)) from None
+    if args.out is None:
+        print(text, end="")
+    else:
+        Path(args.out).write_text(text)
+        print(f"lisc: wrote {args.out} (nginx -p {args.prefix} -c {Path(args.out).absolute()} "
+              "-e stderr)")
+    return 0
+
+
 def register(sub) -> None:
+    px = sub.add_parser("proxy-config", help="nginx's configuration for several workers "
+                                             "(docs/deploy.md)")
+    px.add_argument("--listen", default="0.0.0.0:8000", metavar="HOST:PORT",
+                    help="where the proxy listens (the only port open to the network)")
+    px.add_argument("--worker", action="append", required=True, metavar="HOST:PORT",
+                    help="a `lisc serve --worker` address (repeat for each worker)")
+    px.add_argument("--prefix", default="/var/lib/lisc-proxy", metavar="DIR",
+                    help="nginx's folder for its pid and temporary files")
+    px.add_argument("--max-body", type=positive_int, default=1 << 20, metavar="BYTES",
+                    help="largest request body (the workers' --max-body)")
+    px.add_argument("--tls-cert", default=None, metavar="PEM",
+                    help="serve HTTPS with this certificate (the workers stay plain HTTP "
+                         "on 127.0.0.1 or a private network)")
+    px.add_argument("--tls-key", default=None, metavar="PEM", help="… and this private key")
+    px.add_argument("--out", default=None, metavar="FILE", help="write here (default stdout)")
+    px.set_defaults(fn=cmd_proxy_config)
     sv = sub.add_parser("serve", help="the web app: subject pages, dashboard, 3D view")
     sv.add_argument("--host", default="127.0.0.1")
     sv.add_argument("--port", type=int, default=8000)
     sv.add_argument("--db", default="data/lisc.db",
                     help="an SQLite file (default data/lisc.db) or postgresql://user@host:port/db")
     sv.add_argument("--study", default=None, help="study TOML to create if the db has none")
+    sv.add_argument("--worker", default=None, type=worker_name, metavar="NAME",
+                    help="run as the worker NAME among several on one PostgreSQL study "
+                         "(each subject is driven by one worker at a time; docs/deploy.md)")
     sv.add_argument("--viewer-port", type=int, default=8081,
                     help="the 3D view's internal port, on 127.0.0.1 only (the app relays it)")
     sv.add_argument("--max-body", type=positive_int, default=1 << 20, metavar="BYTES",

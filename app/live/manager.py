@@ -48,7 +48,7 @@ class NoActiveRun(LookupError):
 class SessionManager:
     """All live runs of this server process, by subject id."""
 
-    def __init__(self, store, writer, settings, viewer=None):
+    def __init__(self, store, writer, settings, viewer=None, cluster=None):
         self.store = store
         self.writer = writer
         self.viewer = viewer
@@ -64,7 +64,10 @@ class SessionManager:
                                   stats=self.stats, viewer=viewer, finish=self.finish,
                                   countdown_s=settings.countdown_s,
                                   state_every=settings.state_every,
-                                  snapshot=self._snapshot)
+                                  snapshot=self._snapshot,
+                                  may_tick=cluster.may_drive if cluster is not None else None)
+        # This worker among others (``lisc serve --worker``), or None for a lone server.
+        self.cluster = cluster
         # What routes running in worker threads may read (the loop replaces, never edits,
         # them): a frozen snapshot of each live run, and who has a socket open.
         self.snapshots: dict[int, LiveSnapshot] = {}
@@ -111,12 +114,15 @@ class SessionManager:
         k = lr.loop.k
         return lr.loop.samples[max(0, k - n): k]
 
-    def start(self, subject: SubjectRow, run: RunRow, step: Step, study: LoadedStudy) -> LiveRun:
+    def start(self, subject: SubjectRow, run: RunRow, step: Step, study: LoadedStudy,
+              loop=None) -> LiveRun:
+        """Start the subject's run (``loop``: one taken over from a worker that died,
+        driven again through its samples by :func:`.run.resumed_loop`)."""
         old = self.runs.get(subject.id)
         if old is not None and old.task is not None and not old.task.done():
             old.task.cancel()
             self._release(old)
-        lr = LiveRun(self.context, subject, run, step, study)
+        lr = LiveRun(self.context, subject, run, step, study, loop=loop)
         prev = self.last.get(subject.id)
         if prev is not None and lr.view.switch(prev.view.mode):
             # the subject's own choice of view holds for their session, not only the drive
@@ -242,6 +248,7 @@ class SessionManager:
         if self.runs.get(lr.subject_id) is lr:
             self.runs.pop(lr.subject_id, None)
             self.snapshots.pop(lr.subject_id, None)
+        self.release_lease(lr.subject_id)
         msg = {"type": "step_changed"}
         if outcome.status in RUN_NOTICES:   # the page says what happened, neutrally
             msg["notice"] = RUN_NOTICES[outcome.status]
@@ -304,20 +311,89 @@ class SessionManager:
             lr = self.runs.get(subject_id)
             if lr is not None:
                 lr.set_pause("socket")
+            self.release_lease(subject_id)
+
+    # -- a worker among several (``self.cluster``) ----------------------------------------
+    def release_lease(self, subject_id: int) -> None:
+        """Give the subject's lease back once they have neither a socket nor a live run
+        here (their next connection may go to any worker)."""
+        if self.cluster is None or subject_id in self.channels or subject_id in self.runs:
+            return
+        if self.cluster.holds(subject_id):
+            task = asyncio.get_running_loop().create_task(
+                asyncio.to_thread(self.cluster.release, subject_id))
+            task.add_done_callback(_log_failure)
+
+    def live_states(self) -> dict:
+        """What the other workers' dashboards show of this one's subjects (read by the
+        cluster's thread: frozen snapshots and the set of open sockets only)."""
+        snaps, connected = self.snapshots, self.connected
+        out = {}
+        for sid in set(snaps) | set(connected):
+            snap = snaps.get(sid)
+            out[sid] = {"connected": sid in connected} if snap is None else {
+                "connected": sid in connected, "run_id": snap.run_id, "phase": str(snap.phase),
+                "k": snap.k, "n_ticks": snap.n_ticks, "dt": snap.dt,
+                "paused_for": list(snap.paused_for), "viewer_key": snap.viewer_key}
+        return out
+
+    def lease_lost(self, subject_id: int) -> None:
+        """Another worker took the subject over (this one was cut off for longer than the
+        lease): its run here stops without an end recorded (the new owner records it), and
+        its socket, if still open, is closed as replaced."""
+        lr = self.runs.pop(subject_id, None)
+        self.snapshots.pop(subject_id, None)
+        if lr is not None and not lr.ended:
+            lr.ended = RunStatus.INTERRUPTED
+            self.ticker.remove(lr)
+            if lr.task is not None:
+                lr.task.cancel()
+            self._release(lr)
+            log.warning("run %s of subject %s went to another worker", lr.run.id, subject_id)
+        ch = self.channels.pop(subject_id, None)
+        if ch is not None:
+            self._channels_changed()
+            ch.replaced = True
+            asyncio.get_running_loop().create_task(_close_quietly(ch))
+
+    def leases_renewed(self, subject_ids) -> None:
+        for sid in subject_ids:
+            lr = self.runs.get(sid)
+            if lr is not None and "lease" in lr.pauses:
+                lr.clear_pause("lease")
 
     async def shutdown(self, timeout: float = 1.0) -> None:
         """End every live run as interrupted (complete if it has all its samples), within
-        ``timeout`` s whatever the database does."""
+        ``timeout`` s whatever the database does. A worker among several hands its runs
+        over instead: their samples are flushed, their ends left unrecorded and the leases
+        given back, so each subject's page reconnects to another worker, which resumes the
+        run where its samples end."""
         self.ticker.cancel()
         deadline = asyncio.get_running_loop().time() + timeout
         runs = list(self.runs.values())
         for lr in runs:
             if lr.task is not None:
                 lr.task.cancel()
+        if self.cluster is not None:
+            unfinished = [lr for lr in runs if not lr.loop.done]
+            for lr in unfinished:
+                lr.ended = RunStatus.INTERRUPTED   # nothing here records it
+                self.runs.pop(lr.subject_id, None)
+            try:
+                await self._in_thread(lambda: self.writer.flush(max(0.0, timeout - 0.1)),
+                                      timeout)
+            except asyncio.TimeoutError:
+                pass
+            runs = [lr for lr in runs if lr.loop.done]
         await asyncio.gather(*(self.finish(lr, "interrupted", "server shut down during the run",
                                            deadline=deadline) for lr in runs),
                              return_exceptions=True)
         self.gc.close()
+
+
+def _log_failure(task: asyncio.Task) -> None:
+    if not task.cancelled() and task.exception() is not None:
+        log.warning("lease not given back (it expires by itself): %r", task.exception())
 
 
 async def _close_quietly(ch: SubjectChannel) -> None:

@@ -38,7 +38,7 @@ from .pauses import Pauses
 from .ports import SampleSink, TickScheduler, ViewerRegistry
 from .run_view import VIEW_CODES, RunView
 
-__all__ = ["LiveRun", "RunContext", "LiveSnapshot", "VIEW_CODES"]
+__all__ = ["LiveRun", "RunContext", "LiveSnapshot", "VIEW_CODES", "new_loop", "resumed_loop"]
 
 @dataclasses.dataclass(frozen=True)
 class LiveSnapshot:
@@ -76,6 +76,25 @@ class RunContext:
     countdown_s: float
     state_every: int
     snapshot: Callable[[int, LiveSnapshot], None] = lambda subject_id, snap: None
+    #: a worker among several: may it drive this subject now (its lease is surely live)?
+    may_tick: Callable[[int], bool] | None = None
+
+
+def new_loop(step: Step, study: LoadedStudy) -> ClosedLoop:
+    """The closed loop of the run at ``step``. Familiarisation is driven with the plain
+    vehicle controller (free practice)."""
+    track = course(step.kind, step.trajectory, study.config, study.params.v)
+    return ClosedLoop(track, make_controller(step.controller, study.controllers),
+                      Plant.make(study.params))
+
+
+def resumed_loop(step: Step, study: LoadedStudy, samples) -> ClosedLoop:
+    """The run's loop driven again through the samples it recorded (off the event loop: a
+    long run takes tens of ms); :class:`controllers.loop.ReplayMismatch` if they do not
+    come out again."""
+    loop = new_loop(step, study)
+    loop.replay(samples)
+    return loop
 
 
 class LiveRun:
@@ -83,7 +102,7 @@ class LiveRun:
     reaches the rest of the server only through its :class:`RunContext`."""
 
     def __init__(self, ctx: RunContext, subject: SubjectRow, run: RunRow, step: Step,
-                 study: LoadedStudy):
+                 study: LoadedStudy, loop: ClosedLoop | None = None):
         self.ctx = ctx
         self.subject_id = subject.id
         self.subject = subject
@@ -91,10 +110,11 @@ class LiveRun:
         self.step = step
         self.study = study
         cfg = study.config
-        self.track = course(step.kind, step.trajectory, cfg, study.params.v)
-        # Familiarisation is driven with the plain vehicle controller (free practice).
-        self.loop = ClosedLoop(self.track, make_controller(step.controller, study.controllers),
-                               Plant.make(study.params))
+        # ``loop``: a run taken over from a worker that died, already driven again through
+        # its recorded samples (:func:`resumed_loop`), so it continues where they end.
+        self.loop = loop if loop is not None else new_loop(step, study)
+        self.track = self.loop.track
+        self.resumed_at = self.loop.k if loop is not None and loop.k else None
         self.max_stale_fraction = cfg.max_stale_fraction
         self.input = InputGate(cfg.input_timeout_s)
         self.pauses = Pauses()
@@ -232,7 +252,7 @@ class LiveRun:
         run to the tick groups until it pauses or ends; finish it."""
         if self.view.key is not None and self.view.client is None:
             self.pauses.add("viewer", timed=False)   # not yet a pause of the run
-        first = True
+        first = self.resumed_at is None   # a taken-over run's first sample follows a pause
         while not self.loop.done:
             await self._wait_until_clear()
             self.phase = Phase.RUNNING
@@ -263,6 +283,9 @@ class LiveRun:
         its input fell silent and it paused). Sending and the view come after the whole
         group has ticked (:meth:`publish`), so they never delay another run's tick."""
         if self.loop.done:
+            return False
+        if self.ctx.may_tick is not None and not self.ctx.may_tick(self.subject_id):
+            self.set_pause("lease")   # cut off from the database: another worker may take it
             return False
         now = time.perf_counter()
         if self.input.silent(now):

@@ -20,15 +20,15 @@ from study.protocol.fields import ConfigError
 from study.protocol.designs import DesignFileError
 from study.outputs.export import export_csv
 from study.protocol.steps import steps
-from study.protocol.runs import Phase, RunStatus
+from study.protocol.runs import Phase
 from study.outputs.report import build_report
 from study.protocol.service import create_study, enrol
 
-from ..live import NoActiveRun
-from ..live.manager import REPEAT_NOTICE, RUN_NOTICES
+from ..controls import control
+from ..live.run import LiveSnapshot
 from ..pages import STATIC
-from ..deps import (ExperimenterDep, ReplaysDep, RowId, SessionsDep, StateDep, StoreDep,
-                    WriterDep, check_token, has_session)
+from ..deps import (ExperimenterDep, ReplaysDep, RowId, StateDep, StoreDep,
+                    check_token, has_session)
 from ..auth import SESSION_COOKIE
 from ..schemas import (AnalysisOut, CreatedOut, LiveOut, LoginIn, OkOut, ReasonIn, ReplayOut,
                        RestartOut, SamplesOut, SeekIn, StudyCreate, StudyOut,
@@ -116,6 +116,19 @@ def _subject_row(s, study, sessions):
     sp = steps(s)
     cur = sp[s.step]
     live = sessions.snapshots.get(s.id)
+    connected = s.id in sessions.connected
+    worker = None
+    if sessions.cluster is not None:
+        # several workers: one driven elsewhere is shown from that worker's published state
+        remote = None if live is not None or connected else sessions.cluster.remote.get(s.id)
+        if remote is not None:
+            worker, connected = remote["worker"], bool(remote.get("connected"))
+            if "run_id" in remote:
+                live = LiveSnapshot(run_id=remote["run_id"], phase=Phase(remote["phase"]),
+                                    k=remote["k"], n_ticks=remote["n_ticks"], dt=remote["dt"],
+                                    paused_for=tuple(remote["paused_for"]), viewer_key=None)
+        elif live is not None or connected:
+            worker = sessions.cluster.name
     prev = sp[s.step - 1] if s.step > 0 else None
     paused_for = list(live.paused_for) if live is not None else []
     # What each run control can do now (the dashboard enables only those).
@@ -139,9 +152,9 @@ def _subject_row(s, study, sessions):
                                                "duration": live.duration,
                                                "paused_for": paused_for,
                                                "run_id": live.run_id},
-            "can": can, "connected": s.id in sessions.connected,
+            "can": can, "connected": connected,
             "slot": s.slot, "withdrawn": withdrawn,
-            "withdrawn_reason": s.withdrawn_reason}
+            "withdrawn_reason": s.withdrawn_reason, "worker": worker}
 
 
 @router.get("/api/x/studies/{study_id}/subjects", response_model=list[SubjectRowOut])
@@ -166,69 +179,53 @@ def runs(study_id: RowId, _: ExperimenterDep, store: StoreDep):
 
 
 @router.get("/api/x/subjects/{subject_id}/live", response_model=LiveOut)
-async def live(subject_id: RowId, _: ExperimenterDep, sessions: SessionsDep):
+async def live(subject_id: RowId, _: ExperimenterDep, state: StateDep):
     # On the loop (async def): it reads a live run, which only the loop writes.
+    sessions = state.sessions
     rows = sessions.recent(subject_id, 25 * 20)
+    lr = sessions.runs.get(subject_id)
+    phase = lr.phase if lr else None
+    remote = sessions.cluster.remote.get(subject_id) if sessions.cluster is not None and \
+        lr is None else None
+    if remote is not None and "run_id" in remote:
+        # driven by another worker: its samples as committed (at most about 1 s behind)
+        arr = await asyncio.to_thread(st.get_samples, store=state.store,
+                                      run_id=remote["run_id"])
+        rows, phase = arr[-25 * 20:], remote["phase"]
     from controllers.loop import COLUMNS
     cols = {c: ([] if rows is None else rows[:, i].tolist()) for i, c in enumerate(COLUMNS)
             if c in ("t", "d_m", "u_a", "uh_a", "uh_alpha", "axis_0", "axis_1")}
-    lr = sessions.runs.get(subject_id)
-    return {"active": lr is not None, "phase": lr.phase if lr else None, **cols}
+    return {"active": phase is not None, "phase": phase, **cols}
 
 
-# Pause and resume run on the event loop (async def): they change a live run's state, which
-# only the loop may touch; the audit event goes through the writer's queue.
+# The run controls run on the event loop (async def): they change a live run's state,
+# which only the loop may touch; a worker among several sends one for a subject another
+# worker drives to that worker (app.controls).
 @router.post("/api/x/subjects/{subject_id}/pause", response_model=OkOut)
-async def pause(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, sessions: SessionsDep,
-                writer: WriterDep):
-    lr = sessions.live_run(subject_id)
-    lr.set_pause("experimenter")
-    writer.event("experimenter_pause", subject_id=subject_id, run_id=lr.run.id,
-                       detail={"reason": body.reason})
-    return {"ok": True}
+async def pause(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, state: StateDep):
+    return await control(state, subject_id, "pause", body.reason)
 
 
 @router.post("/api/x/subjects/{subject_id}/resume", response_model=OkOut)
-async def resume(subject_id: RowId, _: ExperimenterDep, sessions: SessionsDep):
-    sessions.live_run(subject_id).clear_pause("experimenter")
-    return {"ok": True}
+async def resume(subject_id: RowId, _: ExperimenterDep, state: StateDep):
+    return await control(state, subject_id, "resume", "")
 
 
 @router.post("/api/x/subjects/{subject_id}/abort", response_model=OkOut)
-async def abort(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, sessions: SessionsDep):
-    if not await sessions.stop_run(subject_id, RunStatus.ABORTED, body.reason):
-        raise NoActiveRun(subject_id)
-    return {"ok": True}
+async def abort(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, state: StateDep):
+    return await control(state, subject_id, "abort", body.reason)
 
 
 @router.post("/api/x/subjects/{subject_id}/restart", response_model=RestartOut)
-async def restart(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, state: StateDep,
-                  store: StoreDep):
-    # The database calls run in threads: this route runs on the loop every run ticks on.
-    s = await asyncio.to_thread(st.get_subject, store=store, subject_id=subject_id)
-    stopped = await state.sessions.stop_run(subject_id, RunStatus.RESTARTED, body.reason)
-
-    def protocol_restart():
-        return state.study(s.study_id).protocol.restart_run(subject_id, reason=body.reason,
-                                                            ended=stopped)
-    step = await asyncio.to_thread(protocol_restart)
-    # the page says why the drive is back (a live one stopped, or the last one asked again)
-    state.sessions.push(subject_id, {"type": "step_changed", "notice": RUN_NOTICES["restarted"]
-                                     if stopped else REPEAT_NOTICE})
-    return {"ok": True, "step": step.kind}
+async def restart(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, state: StateDep):
+    return await control(state, subject_id, "restart", body.reason)
 
 
 @router.post("/api/x/subjects/{subject_id}/withdraw", response_model=OkOut)
-async def withdraw(subject_id: RowId, body: ReasonIn, _: ExperimenterDep,
-                   sessions: SessionsDep, store: StoreDep):
+async def withdraw(subject_id: RowId, body: ReasonIn, _: ExperimenterDep, state: StateDep):
     """The subject drops out: a live run is aborted, their data stay but enter no test, and
     their slot (sequence) goes to the next subject enrolled."""
-    await asyncio.to_thread(st.get_subject, store=store, subject_id=subject_id)
-    await sessions.stop_run(subject_id, RunStatus.ABORTED, f"withdrawn: {body.reason}")
-    await asyncio.to_thread(st.withdraw_subject, store=store, subject_id=subject_id,
-                            reason=body.reason)
-    sessions.push(subject_id, {"type": "step_changed"})
-    return {"ok": True}
+    return await control(state, subject_id, "withdraw", body.reason)
 
 
 @router.get("/api/x/studies/{study_id}/analysis", response_model=AnalysisOut)

@@ -12,10 +12,13 @@ router = APIRouter()
 @router.get("/api/x/health", response_model=HealthOut)
 def health(_: ExperimenterDep, writer: WriterDep, sessions: SessionsDep):
     w = writer.status()
-    return {"ok": w["error"] is None, "writer": w, "active_runs": len(sessions.snapshots),
+    cl = sessions.cluster
+    return {"ok": w["error"] is None and (cl is None or cl.error is None), "writer": w,
+            "active_runs": len(sessions.snapshots),
             "ticks": sessions.stats.ticks, "missed": sessions.stats.missed,
             "skipped": sessions.stats.skipped,
-            "rejected_messages": sessions.rejected_messages}
+            "rejected_messages": sessions.rejected_messages,
+            "worker": cl.name if cl else None, "cluster_error": cl.error if cl else None}
 
 
 @router.get("/api/x/ticks", response_model=TicksOut)

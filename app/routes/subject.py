@@ -23,6 +23,10 @@ from ..deps import StateDep, StoreDep
 from ..schemas import (ClientMessage, FinalIn, OkOut, QuestionnaireIn, QuestionnaireOut,
                        SubjectStateOut)
 from ..live import SubjectChannel
+from ..live.manager import RUN_NOTICES
+from ..live.run import resumed_loop
+from controllers.loop import ReplayMismatch
+from study.protocol.runs import RunQuality, RunStatus, end_run, judge_end
 
 router = APIRouter()
 _msg = TypeAdapter(ClientMessage)
@@ -112,6 +116,26 @@ async def subject_socket(websocket: WebSocket, token: str, state: StateDep):
     if s is None:
         await websocket.close(code=4404, reason="unknown link")
         return
+    cluster = state.sessions.cluster
+    taken_from = None
+    if cluster is not None:
+        # A worker among several drives a subject only with their lease, taken before the
+        # page hears anything (it must not offer a start while another worker's run of
+        # theirs may still be live). A worker that just died holds it until it expires.
+        try:
+            ok, who = await asyncio.to_thread(cluster.acquire_wait, s.id, cluster.TTL_S + 1.5)
+        except (st.StoreError, *st.DRIVER_ERRORS):
+            await websocket.close(code=1013, reason="the study's database cannot be reached")
+            return
+        if not ok:
+            await websocket.accept()
+            await websocket.send_text(json.dumps({
+                "type": "refused", "message": "This session is already open in another tab "
+                                              "or window. Close this one and continue there."}))
+            await websocket.close(code=4409, reason="session open elsewhere")
+            state.sessions.release_lease(s.id)
+            return
+        taken_from = who
     await websocket.accept()
     ch = SubjectChannel(websocket)
     # The probe of an older socket needs this one's reader running: it is not (yet); the
@@ -127,6 +151,8 @@ async def subject_socket(websocket: WebSocket, token: str, state: StateDep):
     writer = state.writer
     writer.event("socket_connected", study_id=s.study_id, subject_id=s.id)
     live = state.sessions.runs.get(s.id)
+    if live is None and cluster is not None:
+        live = await _resume_run(state, s.id, ch, taken_from)
     if live is not None:
         ch.send(live.public_state())
     bad = 0
@@ -200,6 +226,52 @@ async def subject_socket(websocket: WebSocket, token: str, state: StateDep):
         if ch.task is not None:
             ch.task.cancel()
         writer.event("socket_disconnected", study_id=s.study_id, subject_id=s.id)
+
+
+async def _resume_run(state, subject_id: int, ch: SubjectChannel, taken_from: str | None):
+    """Continue the subject's run that is still 'running' with no live lease (its worker
+    died or handed it over): driven again through its recorded samples, it goes on after
+    the countdown where they end. One that does not replay is ended as interrupted (the
+    subject repeats it, as after a lone server's restart). None if there is none."""
+    store = state.store
+
+    def find():
+        subject = st.get_subject(store=store, subject_id=subject_id)
+        run = st.running_run(store=store, subject_id=subject_id, step=subject.step)
+        if run is None or subject.withdrawn:
+            return None
+        study = state.study(subject.study_id)
+        step = steps(subject)[subject.step]
+        rows = st.get_samples(store=store, run_id=run.id)
+        try:
+            return subject, study, run, step, resumed_loop(step, study, rows), None
+        except ReplayMismatch as exc:
+            # its end, recorded by the one owner of a run's end (as a crash's would be)
+            stale = int(rows[:, st.SAMPLE_COLUMNS.index("stale")].sum()) if len(rows) else 0
+            end_run(study.protocol, judge_end(
+                run.id, RunStatus.INTERRUPTED, step_kind=step.kind, samples_done=False,
+                n_samples=len(rows), rmse=None, quality=RunQuality(stale_samples=stale),
+                max_stale_fraction=study.config.max_stale_fraction,
+                reason=f"not resumed: {exc}"))
+            return subject, study, run, step, None, str(exc)
+    try:
+        found = await asyncio.to_thread(find)
+    except st.DRIVER_ERRORS:
+        return None
+    if found is None or state.sessions.runs.get(subject_id) is not None:
+        return state.sessions.runs.get(subject_id)
+    subject, study, run, step, loop, failed = found
+    if loop is None:
+        state.writer.event("run_not_resumed", subject_id=subject_id, run_id=run.id,
+                           detail={"error": failed, "worker": state.sessions.cluster.name})
+        ch.send({"type": "step_changed", "notice": RUN_NOTICES["interrupted"]})
+        return None
+    lr = state.sessions.start(subject, run, step, study, loop=loop)
+    state.writer.event("run_taken_over", subject_id=subject_id, run_id=run.id,
+                       detail={"worker": state.sessions.cluster.name, "from": taken_from,
+                               "k": loop.k})
+    ch.send({"type": "viewer", "key": lr.view.key})
+    return lr
 
 
 async def _start_run(state, subject_id: int, ch: SubjectChannel) -> None:

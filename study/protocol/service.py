@@ -23,12 +23,15 @@ class LoadedStudy:
     protocol: Protocol
 
 
-def create_study(*, store: st.Store, config: StudyConfig, config_toml: str | None = None) -> int:
-    """Create a study; its controller set is resolved now and frozen into the database."""
+def create_study(*, store: st.Store, config: StudyConfig, config_toml: str | None = None,
+                 only_if_none: bool = False) -> int | None:
+    """Create a study; its controller set is resolved now and frozen into the database.
+    With ``only_if_none``, only in a database without one (else None)."""
     cs, params = load_controller_set(config.controllers, v=config.v)
     return st.insert_study(store=store, name=config.name, seed=config.seed,
                            config=config.to_dict(), config_toml=config_toml,
-                           controllers=cs.to_dict(), params=params.to_dict())
+                           controllers=cs.to_dict(), params=params.to_dict(),
+                           only_if_none=only_if_none)
 
 
 def load_study(*, store: st.Store, study_id: int) -> LoadedStudy:

@@ -29,7 +29,8 @@ from study.storage.queries import (add_subject, append_event, complete_run, crea
                                    finish_run, get_run, get_samples, get_study, get_subject,
                                    get_subject_by_token, insert_study, interrupt_running_runs,
                                    lateness_p99, list_events, list_questionnaires, list_runs,
-                                   list_studies, list_subjects, log_event, samples_frame,
+                                   list_studies, list_subjects, log_event, running_run,
+                                   samples_frame,
                                    save_questionnaire, set_final_notes, set_subject_step,
                                    withdraw_subject)
 from study.storage.rows import (RUN_QUALITY, EventRow, QuestionnaireRow, RunRow, StudyRow,
@@ -59,12 +60,16 @@ def database_problem(db: str) -> str | None:
     return lisc_database_problem(db)
 
 
-def lock_for_server(db: str):
+def lock_for_server(db: str, worker: str | None = None):
     """Take ``db`` for one server (an OS lock on the file; a PostgreSQL advisory lock held
-    on the server's own connection), or raise :class:`DatabaseInUse`. ``.release()`` it."""
+    on the server's own connection), or for the worker ``worker`` among others (PostgreSQL
+    only), or raise :class:`DatabaseInUse`. ``.release()`` it."""
     if is_url(db):
         from study.storage.postgres import lock_pg_database
-        return lock_pg_database(db)
+        return lock_pg_database(db, worker)
+    if worker is not None:
+        raise StoreError("workers share a PostgreSQL database; an SQLite file is one "
+                         "server's (give --db postgresql://…)")
     return lock_database(db)
 
 
@@ -77,5 +82,5 @@ __all__ = ["Store", "beside", "describe", "is_url", "DatabaseInUse", "NotFound",
            "complete_run", "create_run", "finish_run", "get_run", "get_samples", "get_study",
            "get_subject", "get_subject_by_token", "insert_study", "interrupt_running_runs",
            "lateness_p99", "list_events", "list_questionnaires", "list_runs", "list_studies",
-           "list_subjects", "log_event", "samples_frame", "save_questionnaire",
+           "list_subjects", "log_event", "running_run", "samples_frame", "save_questionnaire",
            "set_final_notes", "set_subject_step", "withdraw_subject"]

@@ -283,18 +283,40 @@ class PgServerLock:
             conn.close()
 
 
-def lock_pg_database(url: str) -> PgServerLock:
+def lock_pg_database(url: str, worker: str | None = None) -> PgServerLock:
     """Take the database for this server, or raise :class:`DatabaseInUse` naming the
-    process (its backend pid and client address) that has it."""
-    conn = pg_connect(url, application_name="lisc serve")
-    got = conn.execute("SELECT pg_try_advisory_lock(?, ?)", _SERVER_LOCK).fetchone()[0]
+    process (its backend pid and client address) that has it.
+
+    A lone server takes it whole. A worker (``worker`` its name) shares it with the other
+    workers and takes its name alone: a lone server and workers never run on one database,
+    nor two workers of one name."""
+    conn = pg_connect(url, application_name=f"lisc worker {worker}" if worker else "lisc serve")
+    fn = "pg_try_advisory_lock_shared" if worker else "pg_try_advisory_lock"
+    got = conn.execute(f"SELECT {fn}(?, ?)", _SERVER_LOCK).fetchone()[0]
     if not got:
-        who = conn.execute(
-            "SELECT a.pid, a.client_addr, a.application_name FROM pg_locks l "
-            "JOIN pg_stat_activity a ON a.pid = l.pid WHERE l.locktype = 'advisory' "
-            "AND l.classid = ? AND l.objid = ? AND l.granted", _SERVER_LOCK).fetchone()
+        holder = _holder(conn, "l.classid = ? AND l.objid = ? AND l.objsubid = 2", _SERVER_LOCK)
         conn.close()
-        holder = "unknown" if who is None else f"backend pid {who[0]}, {who[1] or 'local'}"
-        raise DatabaseInUse(f"database {describe(url)} is in use by another lisc server "
-                            f"({holder})")
+        what = "a lone lisc server" if worker else "another lisc server"
+        raise DatabaseInUse(f"database {describe(url)} is in use by {what} ({holder})")
+    if worker:
+        key = conn.execute("SELECT hashtextextended(?, 0)", (f"lisc worker {worker}",)
+                           ).fetchone()[0]
+        if not conn.execute("SELECT pg_try_advisory_lock(?)", (key,)).fetchone()[0]:
+            holder = _holder(conn, "l.classid::bigint = ((?::bigint >> 32) & 4294967295) "
+                                   "AND l.objid::bigint = (?::bigint & 4294967295) "
+                                   "AND l.objsubid = 1", (key, key))
+            conn.close()
+            raise DatabaseInUse(f"worker {worker!r} already runs on {describe(url)} "
+                                f"({holder}); give this one another --worker name")
     return PgServerLock(conn)
+
+
+def _holder(conn: PgConn, where: str, params) -> str:
+    who = conn.execute(
+        "SELECT a.pid, a.client_addr, a.application_name FROM pg_locks l "
+        "JOIN pg_stat_activity a ON a.pid = l.pid WHERE l.locktype = 'advisory' "
+        f"AND l.granted AND {where} LIMIT 1", params).fetchone()
+    if who is None:
+        return "unknown"
+    return f"backend pid {who[0]}, {who[1] or 'local'}" + \
+        (f", {who[2]}" if who[2] and who[2] != "lisc serve" else "")

@@ -25,7 +25,7 @@ from study.storage.rows import RUN_QUALITY, EventRow, QuestionnaireRow, RunRow, 
 __all__ = ["append_event", "insert_study", "get_study", "list_studies", "add_subject",
            "get_subject", "get_subject_by_token", "list_subjects", "withdraw_subject",
            "set_subject_step", "set_final_notes", "create_run", "finish_run", "complete_run",
-           "get_run", "list_runs", "interrupt_running_runs", "save_questionnaire",
+           "get_run", "running_run", "list_runs", "interrupt_running_runs", "save_questionnaire",
            "list_questionnaires", "log_event", "list_events", "get_samples", "samples_frame",
            "lateness_p99"]
 
@@ -47,8 +47,12 @@ def append_event(c, kind: str, *, study_id=None, subject_id=None, run_id=None, d
 # -- studies ---------------------------------------------------------------------------
 
 def insert_study(*, store: Store, name: str, seed: int, config: dict, config_toml: str | None,
-                 controllers: dict, params: dict) -> int:
+                 controllers: dict, params: dict, only_if_none: bool = False) -> int | None:
+    """A new study's id; with ``only_if_none``, None if the database holds a study already
+    (decided inside the writers' transaction: servers starting at once create one)."""
     with store.tx() as c:
+        if only_if_none and c.execute("SELECT id FROM studies LIMIT 1").fetchone():
+            return None
         row = c.execute("INSERT INTO studies (name, seed, config_json, config_toml, "
                         "controllers_json, params_json, created_at) VALUES (?,?,?,?,?,?,?) RETURNING id",
                         (name, seed, json.dumps(config), config_toml, json.dumps(controllers),
@@ -239,6 +243,16 @@ def get_run(*, store: Store, run_id: int) -> RunRow:
     if r is None:
         raise NotFound(f"no run {run_id}")
     return RunRow.from_sql(r)
+
+
+def running_run(*, store: Store, subject_id: int, step: int) -> RunRow | None:
+    """The subject's run at ``step`` still marked 'running' (its server stopped or died
+    during it), or None."""
+    with store.read() as c:
+        r = c.execute("SELECT * FROM runs WHERE subject_id = ? AND step = ? AND "
+                      "status = 'running' ORDER BY id DESC LIMIT 1",
+                      (subject_id, step)).fetchone()
+    return None if r is None else RunRow.from_sql(r)
 
 
 def list_runs(*, store: Store, study_id: int | None = None,

@@ -176,8 +176,9 @@ def test_database_holds_runs_samples_answers(server, session):
     store.close()
 
 
-def test_blinding_scan(session):
-    rec = session["rec"]
+def scan_blinding(rec) -> None:
+    """Nothing the subject's browser received (HTTP bodies, socket frames, the strings in
+    viser's frames) names a condition."""
     viser_html = _viser_client_bytes()
     assert rec.bodies and rec.text_frames and rec.viser_frames
     checked = 0
@@ -204,6 +205,10 @@ def test_blinding_scan(session):
     assert checked >= 10 and n_strings > 50
     labels = [json.loads(f).get("label") for f in rec.text_frames if '"state"' in f]
     assert set(labels) - {None} <= {"Practice", "Controller A", "Controller B", "Controller C"}
+
+
+def test_blinding_scan(session):
+    scan_blinding(session["rec"])
 
 
 def test_report_downloads_from_dashboard(session, server):

@@ -135,3 +135,40 @@ def test_extending_the_arm_moves_the_tip_right():
     assert loop.column("uh_a")[0] == pytest.approx(0.8)
     y = [poses(track, k, loop.samples[k, 3:7]).tip_xy[1] for k in range(10)]
     assert all(b < a for a, b in zip(y[1:], y[2:]))
+
+
+@pytest.mark.parametrize("condition", ["NC", "FISC", "LISC"])
+def test_a_replayed_record_leaves_the_loop_where_the_record_ended(condition):
+    """A run resumed on another worker (issue 23 §4) continues exactly as the one cut off
+    would have: the replay of its first 300 samples gives the same state, the same
+    controller state (LISC's integral of u_a) and the same next 200 samples, bit for bit."""
+    cs = published_controller_set()
+    track = make_track(TrackConfig(kind="step"))
+    rng = np.random.default_rng(4)
+    axes = rng.uniform(-1, 1, size=(500, 2))
+    first = ClosedLoop(track, make_controller(condition, cs), Plant.make())
+    for i, a in enumerate(axes):
+        first.tick(a, stale=i % 37 == 0, paused=i == 120, lateness=0.001 * (i % 5),
+                   view=i % 2)
+    again = ClosedLoop(track, make_controller(condition, cs), Plant.make())
+    assert again.replay(first.samples[:300]) == 300
+    for i, a in enumerate(axes[300:], start=300):
+        again.tick(a, stale=i % 37 == 0, paused=i == 120, lateness=0.001 * (i % 5),
+                   view=i % 2)
+    np.testing.assert_array_equal(again.samples[:500], first.samples[:500])
+
+
+def test_a_record_that_does_not_replay_is_refused():
+    from controllers.loop import ReplayMismatch
+    cs = published_controller_set()
+    track = make_track(TrackConfig(kind="step"))
+    loop = ClosedLoop(track, make_controller("LISC", cs), Plant.make())
+    for _ in range(50):
+        loop.tick((0.4, -0.3))
+    bad = loop.samples[:50].copy()
+    bad[30, COLUMNS.index("d_m")] += 1e-6       # a sample another controller would record
+    with pytest.raises(ReplayMismatch, match="k = 30 differs"):
+        ClosedLoop(track, make_controller("LISC", cs), Plant.make()).replay(bad)
+    gap = np.delete(loop.samples[:50], 20, axis=0)   # a lost sample in the middle
+    with pytest.raises(ReplayMismatch, match="row 20 records k = 21"):
+        ClosedLoop(track, make_controller("LISC", cs), Plant.make()).replay(gap)

@@ -160,6 +160,32 @@ def test_concurrent_enrolments_from_several_processes_never_share_an_index(pg_ur
     assert sorted(s.slot for s in got) == list(range(8))
 
 
+def test_workers_starting_at_once_create_one_study(any_db):
+    """Each server creates the study when the database has none (``--study``): four doing
+    so at once, on one database, create one."""
+    stores = [st.open_store(any_db) for _ in range(4)]
+    made, errors = [], []
+    go = threading.Barrier(4)
+
+    def one(store):
+        try:
+            go.wait()
+            made.append(create_study(store=store, config=StudyConfig(), only_if_none=True))
+        except Exception as exc:   # the assertion below shows it
+            errors.append(exc)
+    threads = [threading.Thread(target=one, args=(s,)) for s in stores]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    try:
+        assert errors == [] and sorted(made, key=str) == [1, None, None, None], (made, errors)
+        assert [r.id for r in st.list_studies(store=stores[0])] == [1]
+    finally:
+        for s in stores:
+            s.close()
+
+
 def test_one_server_per_postgresql_database(pg_url):
     st.open_store(pg_url).close()
     held = st.lock_for_server(pg_url)

@@ -1,0 +1,1 @@
+"""Deployment files lisc renders: the reverse proxy in front of several workers."""
