@@ -138,6 +138,23 @@ class OverNetwork:
         except urllib.error.URLError as exc:
             raise BotError(f"{self.base}: {exc.reason}") from None
 
+    def redirect(self, path: str) -> tuple[int, str | None]:
+        """``(status, Location)`` of a GET, the redirect not followed (an enrolment link)."""
+        import http.client
+        from urllib.parse import urlsplit
+        u = urlsplit(self.base)
+        conn = (http.client.HTTPSConnection if u.scheme == "https" else
+                http.client.HTTPConnection)(u.hostname, u.port, timeout=self.timeout)
+        try:
+            conn.request("GET", path)
+            r = conn.getresponse()
+            r.read()
+            return r.status, r.getheader("Location")
+        except OSError as exc:
+            raise BotError(f"{self.base}: {exc}") from None
+        finally:
+            conn.close()
+
     @contextlib.contextmanager
     def socket(self, path: str) -> Iterator[Socket]:
         from websockets.sync.client import connect

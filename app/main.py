@@ -26,7 +26,7 @@ from .limits import BodyLimit
 from .pages import STATIC
 from .replay import Replays
 from .security import SecurityHeaders
-from .routes import experimenter, status, subject, viewer
+from .routes import experimenter, join, status, subject, viewer
 from .live import NoActiveRun, SessionManager
 from .state import AppState
 
@@ -34,6 +34,38 @@ log = logging.getLogger("lisc.app")
 
 __all__ = ["create_app"]
 
+
+
+#: how often online subjects are checked for abandonment (issue 24 §3)
+SWEEP_S = 60.0
+
+
+def abandon_now(state: AppState) -> list[int]:
+    """Abandon the online subjects of every open study who have been idle too long; a
+    subject whose socket is open or whose run is live here, or on another worker, is not
+    idle. The ids abandoned (in a worker thread)."""
+    from study.protocol.service import abandon_inactive
+    sessions = state.sessions
+    active = set(sessions.connected) | set(sessions.snapshots)
+    if sessions.cluster is not None:
+        active |= set(sessions.cluster.remote)
+    out = []
+    for row in st.list_studies(store=state.store):
+        study = state.study(row.id)
+        if study.config.enrolment.open:
+            out += abandon_inactive(store=state.store, study=study, active=active)
+    return out
+
+
+async def _sweep_abandoned(state: AppState) -> None:
+    while True:
+        await asyncio.sleep(SWEEP_S)
+        try:
+            gone = await asyncio.to_thread(abandon_now, state)
+            if gone:
+                log.warning("%d online subject(s) abandoned (idle too long)", len(gone))
+        except Exception as exc:   # a database that cannot be used now: the next sweep
+            log.warning("abandonment sweep failed: %r", exc)
 
 
 def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> FastAPI:
@@ -89,9 +121,11 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
                         "their samples; the subjects repeat them)", len(recovered))
         on_ready()
         sessions.gc.reset()
+        sweeper = asyncio.get_running_loop().create_task(_sweep_abandoned(state))
         try:
             yield
         finally:
+            sweeper.cancel()
             # Bounded whatever the database or the viewer's clients do: a SIGTERM ends the
             # process in well under 2 s (runs: 0.6 s, writer: 0.6 s, viewer: 0.3 s).
             await sessions.shutdown(timeout=0.6)
@@ -156,6 +190,7 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
     app.include_router(status.router)
     app.include_router(viewer.router)
     app.include_router(subject.router)
+    app.include_router(join.router)
     app.include_router(experimenter.router)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
     return app

@@ -13,7 +13,8 @@ __all__ = ["InputMessage", "StartMessage", "PingMessage", "ClientMessage", "Ques
            "FinalIn", "SubjectCreate", "StudyCreate", "ReasonIn", "LoginIn", "SeekIn",
            "SubjectStateOut", "OkOut", "QuestionnaireOut", "NEUTRAL_LABEL",
            "StudyOut", "CreatedOut", "SubjectRowOut", "LiveOut", "RestartOut", "AnalysisOut",
-           "SamplesOut", "ReplayOut", "HealthOut", "TicksOut"]
+           "SamplesOut", "ReplayOut", "HealthOut", "TicksOut", "CompletionOut",
+           "JoinLinkOut"]
 
 
 class _Strict(BaseModel):
@@ -115,6 +116,20 @@ class SubjectTextsOut(_Out):
     done: str
 
 
+class CompletionOut(_Out):
+    code: str | None
+    url: str | None
+
+
+class JoinLinkOut(_Out):
+    """An online study's enrolment link and its live counts (the dashboard)."""
+    open: bool
+    path: str | None          # /join/<key>, or None before one is made
+    id_param: str
+    quota: int | None
+    counts: dict[str, int]    # subjects: joined, in_progress, complete, withdrawn, abandoned
+
+
 class SubjectStateOut(_Out):
     step: Literal["consent", "instructions", "familiarisation", "run", "questionnaire",
                   "final", "done"]
@@ -129,6 +144,10 @@ class SubjectStateOut(_Out):
     items: list[ItemOut] | None = None
     #: the experimenter withdrew the subject: the page ends the session in its own words
     withdrawn: bool = False
+    #: ... for having abandoned an online study (inactive too long)
+    abandoned: bool = False
+    #: an online study's end (done, or withdrawn): the code and the platform's address
+    completion: CompletionOut | None = None
 
 
 class OkOut(_Out):

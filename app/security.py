@@ -54,7 +54,9 @@ class SecurityHeaders:
         await self.app(scope, receive, with_headers)
 
 
-_TOKEN_IN_PATH = re.compile(r"(/(?:s|ws/s|api/s|v)/)[A-Za-z0-9_\-]{8,}")
+_TOKEN_IN_PATH = re.compile(r"(/(?:s|ws/s|api/s|v|join)/)[A-Za-z0-9_\-]{8,}")
+# an enrolment link's query holds the participant's platform id (personal data)
+_JOIN_QUERY = re.compile(r"(/join/[^?\s\"']*\?)[^\s\"']+")
 _TOKEN_IN_QUERY = re.compile(r"(token=)[^&\s\"']+")
 # websockets' debug log shows frames: the viewer key travels as {"type":"viewer","key":…}
 _TOKEN_IN_JSON = re.compile(r"(\"(?:key|token|viewer_key)\"\s*:\s*\")[^\"]+")
@@ -62,6 +64,7 @@ _TOKEN_IN_JSON = re.compile(r"(\"(?:key|token|viewer_key)\"\s*:\s*\")[^\"]+")
 
 def redact(text: str) -> str:
     """A log line with subject tokens, viewer keys and ``token=`` values replaced."""
+    text = _JOIN_QUERY.sub(r"\1<redacted>", text)
     text = _TOKEN_IN_PATH.sub(r"\1<redacted>", text)
     text = _TOKEN_IN_JSON.sub(r"\1<redacted>", text)
     return _TOKEN_IN_QUERY.sub(r"\1<redacted>", text)

@@ -42,8 +42,33 @@ function el(tag, text, cls) {
 function option(value, text) { const o = el("option", text); o.value = String(value); return o; }
 function button(text, cls) { const b = el("button", text, "secondary " + cls); b.type = "button"; return b; }
 
+// An online study's public link: shown with its live counts; "New link" replaces it (the
+// old one stops working).
+async function onlineLink() {
+  const o = await j(`/api/x/studies/${studyId}/join-link`);
+  $("online").classList.toggle("hidden", !o.open);
+  if (!o.open) return;
+  const url = o.path ? location.origin + o.path : null;
+  $("join-url").textContent = url ? `${url}?${o.id_param}=…` : "none yet: press New link";
+  $("join-copy").disabled = !url;
+  $("join-copy").onclick = () => navigator.clipboard && navigator.clipboard.writeText(url);
+  $("join-new").textContent = url ? "New link (the old one stops working)" : "Make the link";
+  $("join-help").textContent = `Give the platform this address; it adds the participant id ` +
+    `as ${o.id_param}. The same id returns to the same session.`;
+  const c = o.counts;
+  $("join-counts").textContent = `${c.joined} joined: ${c.in_progress} in progress, ` +
+    `${c.complete} complete${o.quota ? ` of ${o.quota}` : ""}, ${c.withdrawn} withdrawn, ` +
+    `${c.abandoned} abandoned` +
+    (o.quota && c.complete >= o.quota ? " — the link is closed (quota reached)" : "");
+}
+$("join-new").onclick = async () => {
+  try { await j(`/api/x/studies/${studyId}/join-link`, {}); await onlineLink(); }
+  catch (e) { alert(e.message); }
+};
+
 async function refresh() {
   if (!studyId) return;
+  await onlineLink();
   const subs = await j(`/api/x/studies/${studyId}/subjects`);
   const tb = $("subjects").querySelector("tbody");
   tb.replaceChildren();

@@ -57,7 +57,9 @@ async function refresh() {
   const s = view.step;
   paragraphs($("consent-text"), view.texts.consent);
   paragraphs($("instructions-text"), view.texts.instructions);
-  paragraphs($("done-text"), view.withdrawn ?
+  paragraphs($("done-text"), view.abandoned ?
+    "This session has ended: it was left without activity for too long, so its place went " +
+    "to someone else. Thank you for the time you gave." : view.withdrawn ?
     "Thank you for your time. The session has ended; you do not need to do anything else." :
     view.texts.done);
   $("q-intro").textContent = view.texts.questionnaire;
@@ -78,7 +80,29 @@ async function refresh() {
       "Ready when you are.", "", true);
   } else if (s === "questionnaire") { renderQuestionnaire(); show("questionnaire"); }
   else if (s === "final") show("final");
-  else show("done");
+  else { show("done"); completion(view.completion); }
+}
+
+// An online study's end: the completion code, and the platform's address (the browser
+// goes there by itself after 5 s). The address is checked here too: only http(s).
+let completionTimer = null;
+function completion(c) {
+  $("completion").classList.toggle("hidden", !c);
+  if (!c) return;
+  $("completion-code").textContent = c.code || "";
+  $("completion-code").parentElement.classList.toggle("hidden", !c.code);
+  const link = $("completion-link");
+  const ok = typeof c.url === "string" && /^https?:\/\//.test(c.url);
+  link.classList.toggle("hidden", !ok);
+  if (!ok || completionTimer) return;
+  link.href = c.url;
+  let left = 5;
+  const tick = () => {
+    $("completion-wait").textContent = left > 0 ? `(going there in ${left} s)` : "";
+    if (left-- <= 0) { location.assign(c.url); return; }
+    completionTimer = setTimeout(tick, 1000);
+  };
+  tick();
 }
 
 function overlay(text, count, startButton) {

@@ -112,7 +112,8 @@ def cmd_export(args) -> int:
         with _study_errors(out=args.out):
             try:
                 paths = export_csv(store=store, out_dir=args.out, study_id=args.study_id,
-                                   force=args.force)
+                                   force=args.force, with_ids=args.with_ids,
+                                   redact=args.redact)
             except ExportTargetError as exc:
                 raise CLIError(f"--out: {exc}") from None
     finally:
@@ -191,6 +192,11 @@ def register(sub) -> None:
             a.add_argument("--force", action="store_true",
                            help="write into a folder that is not empty (the bundle's own "
                                 "files there are replaced; links are never followed)")
+            a.add_argument("--with-ids", action="store_true",
+                           help="add the online participants' platform ids (personal data; "
+                                "by default only their keyed hash)")
+            a.add_argument("--redact", action="store_true",
+                           help="leave out the subjects' free-text notes")
         a.set_defaults(fn=fn)
 
     pl = sub.add_parser("plan", help="subjects needed for H1 and H2, before the study")

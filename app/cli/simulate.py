@@ -72,6 +72,9 @@ def cmd_pilot(args) -> int:
     from study.simulation.pilot import run_pilot
     if args.server:
         return _pilot_server(args)
+    if args.join:
+        raise CLIError("--join: goes with --server URL (the enrolment link of a running "
+                       "server)")
     if args.db:
         return _pilot_db(args)
     cs, params = controller_set(args)
@@ -128,7 +131,8 @@ def _pilot_server(args) -> int:
                          "give --token-file")
     try:
         res = run_server_pilot(args.server, token=token, n_subjects=args.subjects,
-                               study_id=args.study_id, seed=args.seed, prefix=args.prefix)
+                               study_id=args.study_id, seed=args.seed, prefix=args.prefix,
+                               join=args.join)
     except ServerPilotError as exc:
         raise CLIError(f"--server: {exc}") from None
     print(json.dumps(res) if args.json else
@@ -220,6 +224,9 @@ def register(sub) -> None:
     p.add_argument("--token-file", default=None, help="with --server: the experimenter token")
     p.add_argument("--study-id", type=int, default=None, help="with --server: default newest")
     p.add_argument("--prefix", default="S", help="with --server: subject code prefix")
+    p.add_argument("--join", action="store_true",
+                   help="with --server: come through the study's enrolment link, all at "
+                        "once, each with a participant id of its own (an online study)")
     for k, what in (("interrupt", "cut and repeated"), ("pause", "paused 2-10 s"),
                     ("stale", "with a stretch of stale input (invalid above the limit)")):
         p.add_argument(f"--{k}-rate", type=share, default=0.0, metavar="P",

@@ -30,7 +30,7 @@ from ..pages import STATIC
 from ..deps import (ExperimenterDep, ReplaysDep, RowId, StateDep, StoreDep,
                     check_token, has_session)
 from ..auth import SESSION_COOKIE
-from ..schemas import (AnalysisOut, CreatedOut, LiveOut, LoginIn, OkOut, ReasonIn, ReplayOut,
+from ..schemas import (AnalysisOut, CreatedOut, JoinLinkOut, LiveOut, LoginIn, OkOut, ReasonIn, ReplayOut,
                        RestartOut, SamplesOut, SeekIn, StudyCreate, StudyOut,
                        SubjectCreate, SubjectRowOut)
 
@@ -171,6 +171,41 @@ def add_subject(study_id: RowId, body: SubjectCreate, _: ExperimenterDep, state:
     study = state.study(study_id)
     s = enrol(store=state.store, study=study, code=body.code, age=body.age, gender=body.gender)
     return _subject_row(s, study, state.sessions)
+
+
+def _join_link(study_id: int, state) -> dict:
+    study = state.study(study_id)
+    row = st.get_study(store=state.store, study_id=study_id)
+    subs = st.list_subjects(store=state.store, study_id=study_id)
+    joined = [s for s in subs if s.completion_code is not None]
+    done = [s for s in joined if not s.withdrawn and steps(s)[s.step].kind == "done"]
+    withdrawn = [s for s in joined if s.withdrawn and s.abandoned_at is None]
+    abandoned = [s for s in joined if s.abandoned_at is not None]
+    e = study.config.enrolment
+    return {"open": e.open, "path": f"/join/{row.join_key}" if row.join_key else None,
+            "id_param": e.id_param, "quota": e.quota,
+            "counts": {"joined": len(joined), "complete": len(done),
+                       "withdrawn": len(withdrawn), "abandoned": len(abandoned),
+                       "in_progress": len(joined) - len(done) - len(withdrawn) -
+                       len(abandoned)}}
+
+
+@router.get("/api/x/studies/{study_id}/join-link", response_model=JoinLinkOut)
+def join_link(study_id: RowId, _: ExperimenterDep, state: StateDep):
+    """The study's enrolment link (issue 24) and its live counts."""
+    return _join_link(study_id, state)
+
+
+@router.post("/api/x/studies/{study_id}/join-link", response_model=JoinLinkOut)
+def new_join_link(study_id: RowId, _: ExperimenterDep, state: StateDep):
+    """A new enrolment link: the old one stops working (the subjects who came through it
+    keep their own links)."""
+    if not state.study(study_id).config.enrolment.open:
+        raise HTTPException(409, "this study has no enrolment link: its config needs "
+                                 "[enrolment] open = true")
+    import secrets
+    st.set_join_key(store=state.store, study_id=study_id, key=secrets.token_urlsafe(18))
+    return _join_link(study_id, state)
 
 
 @router.get("/api/x/studies/{study_id}/runs", response_model=list[st.RunRow])

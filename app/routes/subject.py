@@ -61,6 +61,7 @@ def subject_page(token: str, store: StoreDep):
 
 @router.get("/api/s/{token}/state", response_model=SubjectStateOut)
 def subject_state(s: SubjectDep, state: StateDep):
+    state.writer.touch(s.id)   # an online study's activity (through the writer's queue)
     study = state.study(s.study_id)
     cur = steps(s)[s.step]
     labels = s.labels
@@ -68,13 +69,20 @@ def subject_state(s: SubjectDep, state: StateDep):
     out = {"step": "done" if s.withdrawn else cur.kind,
            "run": cur.index, "n_runs": n_runs(s),
            "label": labels.get(cur.condition) if cur.condition and not s.withdrawn else None,
-           "withdrawn": s.withdrawn,
+           "withdrawn": s.withdrawn, "abandoned": s.abandoned_at is not None,
            "duration_s": (study.config.familiarisation_s if cur.kind == "familiarisation"
                           else study.config.run_s),
            "viewer_key": live.viewer_key if live else None,
            "active": live is not None,
            "texts": subject_texts(study.config),
            "view_choice": study.config.view == "subject-choice"}
+    e = study.config.enrolment
+    if s.completion_code is not None and (s.withdrawn or cur.kind == "done"):
+        # an online subject's end: their code, or the platform's no-code path
+        from study.protocol.enrolment import completion_link
+        out["completion"] = {"code": None, "url": e.no_code_url} if s.withdrawn else \
+            {"code": s.completion_code, "url": completion_link(e.completion_url,
+                                                               s.completion_code)}
     if cur.kind == "questionnaire":
         out["items"] = [{"id": i.id, "text": i.text, "low": i.low, "high": i.high,
                          "min": i.min, "max": i.max} for i in study.config.items]
@@ -137,6 +145,7 @@ async def subject_socket(websocket: WebSocket, token: str, state: StateDep):
             return
         taken_from = who
     await websocket.accept()
+    state.writer.touch(s.id)
     ch = SubjectChannel(websocket)
     # The probe of an older socket needs this one's reader running: it is not (yet); the
     # old socket's reader is, and marks it heard.
@@ -226,6 +235,7 @@ async def subject_socket(websocket: WebSocket, token: str, state: StateDep):
         if ch.task is not None:
             ch.task.cancel()
         writer.event("socket_disconnected", study_id=s.study_id, subject_id=s.id)
+        writer.touch(s.id)   # idle from here
 
 
 async def _resume_run(state, subject_id: int, ch: SubjectChannel, taken_from: str | None):

@@ -57,6 +57,16 @@ CODEBOOK = {
                     "True, False"),
         "final_notes": ("text", "", "the subject's last free-text notes", ""),
         "created_at": ("timestamp", "ISO 8601 UTC", "enrolment time", ""),
+        "participant_hash": ("text", "", "an online subject's platform id as a keyed hash "
+                             "(HMAC-SHA256 with the study's own key, 16 hex digits: the "
+                             "same id gives the same hash within the study; the id itself "
+                             "is not exported)", "16 hex digits or empty"),
+        "participant_id": ("text", "", "the online subject's platform id itself (only in a "
+                           "bundle written with --with-ids: personal data)", ""),
+        "join_params": ("text", "", "the other query parameters the online subject came "
+                        "with (JSON)", ""),
+        "completion_code": ("text", "", "the online subject's completion code (shown on "
+                            "their last page)", "8 characters or empty"),
     },
     "runs.csv": {
         "run_id": ("integer", "", "the run attempt's id (samples.csv refers to it)", "≥ 1"),
@@ -209,10 +219,22 @@ def _codebook(tables: dict) -> list:
     return rows
 
 
+def _id_hash(key: str | None, participant_id: str | None) -> str | None:
+    """A platform id as the export holds it: HMAC-SHA256 keyed with the study's secret (kept
+    in its database, never exported), 16 hex digits."""
+    if participant_id is None or key is None:
+        return None
+    import hashlib
+    import hmac
+    return hmac.new(bytes.fromhex(key), participant_id.encode(), hashlib.sha256).hexdigest()[:16]
+
+
 README = """# lisc export: study #{sid} {name!r}
 
 Written by `lisc export` (lisc {version}) on {when} from `{db}`. Unblinded: it maps the
 neutral labels to the conditions; keep it on the experimenter's side.
+
+{privacy}
 
 | file | what it holds |
 |---|---|
@@ -274,10 +296,14 @@ def _prepare_folder(out: Path, *, force: bool) -> None:
 
 
 def export_csv(*, store: st.Store, out_dir, study_id: int | None = None,
-               force: bool = False) -> list:
+               force: bool = False, with_ids: bool = False, redact: bool = False) -> list:
     """Write the bundle into ``out_dir`` (a new or empty folder; with ``force`` an existing
     one, whose files named as the bundle's are replaced, never written through a link);
-    return the paths of its files."""
+    return the paths of its files.
+
+    An online subject's platform id is personal data: the bundle holds its keyed hash, and
+    the id itself only ``with_ids``. ``redact`` leaves out the subjects' free-text notes
+    too. The bundle's README says which was chosen."""
     import pandas as pd
     from importlib.metadata import PackageNotFoundError, version
     studies = st.list_studies(store=store)
@@ -296,6 +322,7 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None,
     virtual = {e.subject_id for e in events if e.kind == "virtual_subject"}
     tables = {}
 
+    key = st.id_key(store=store, study_id=sid)
     rows = []
     for s in subjects:
         order = s.order
@@ -308,7 +335,13 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None,
             row.update({f"trajectory_{c}_{i + 1}": t for i, t in enumerate(trajs.get(c, []))})
         row.update({"age": s.age, "gender": s.gender, "step": s.step,
                     "at_step": steps(s)[s.step].kind, "virtual": s.id in virtual,
-                    "final_notes": s.final_notes, "created_at": iso_utc(s.created_at)})
+                    "final_notes": None if redact else s.final_notes,
+                    "created_at": iso_utc(s.created_at),
+                    "participant_hash": _id_hash(key, s.participant_id),
+                    "join_params": json.dumps(s.join_params) if s.join_params else None,
+                    "completion_code": s.completion_code})
+        if with_ids:
+            row["participant_id"] = s.participant_id
         rows.append(row)
     tables["subjects.csv"] = pd.DataFrame(rows, columns=list(rows[0]) if rows else
                                           list(CODEBOOK["subjects.csv"]))
@@ -321,7 +354,8 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None,
         for item, ans in q.answers.items():
             rows.append({"subject": q.subject_code, "condition": q.condition,
                          "label": labels.get(q.condition), "item": item, "answer": ans,
-                         "notes": q.notes, "submitted_at": iso_utc(q.submitted_at)})
+                         "notes": "" if redact else q.notes,
+                         "submitted_at": iso_utc(q.submitted_at)})
     tables["questionnaires.csv"] = pd.DataFrame(rows, columns=list(CODEBOOK["questionnaires.csv"]))
 
     rows = []
@@ -395,8 +429,18 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None,
     except PackageNotFoundError:
         ver = "not installed"
     p = out / "README.md"
+    privacy = ("**This bundle holds the online participants' platform ids** "
+               "(`subjects.csv: participant_id`, written with `--with-ids`): personal data; "
+               "share it as such." if with_ids else
+               "Online participants' platform ids are not in this bundle: `participant_hash` "
+               "is a keyed hash of each (the key stays in the study's database), the same for "
+               "the same id. `lisc export --with-ids` adds the ids.")
+    if redact:
+        privacy += (" The subjects' free-text notes were left out (`--redact`): "
+                    "`final_notes` and `notes` are empty.")
     p.write_text(README.format(sid=sid, name=study.name, version=ver, db=store.where,
-                               when=iso_utc(datetime.datetime.now().timestamp())))
+                               when=iso_utc(datetime.datetime.now().timestamp()),
+                               privacy=privacy))
     paths.append(p)
     p = out / "manifest.sha256"
     lines = []

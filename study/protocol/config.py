@@ -7,6 +7,7 @@ import dataclasses
 
 from controllers.references import TRAJECTORY_TYPES
 from controllers.runtime import CONDITIONS
+from study.protocol.enrolment import Enrolment, parse_enrolment
 from study.protocol.fields import ConfigError, bounds, number
 from study.protocol.hypotheses import (DEFAULT_BOUNDS_JUSTIFICATION, TestFamily, parse_families,
                                        parse_justification)
@@ -41,6 +42,7 @@ class StudyConfig:
     max_stale_fraction: float = 0.02        # a trial run with more stale samples is invalid
     view: str = "top"                       # one of VIEW_MODES
     texts: SubjectTexts = SubjectTexts()
+    enrolment: Enrolment = Enrolment()      # an online study's public link (off: a lab's)
 
     @property
     def alpha_h1_corrected(self) -> float:
@@ -59,6 +61,9 @@ class StudyConfig:
         d = dict(d)
         d["items"] = tuple(QuestionItem(**i) for i in d["items"])
         d["texts"] = SubjectTexts(**d.get("texts", {}))
+        e = d.get("enrolment")
+        d["enrolment"] = Enrolment() if e is None else Enrolment(
+            **{**e, "keep_params": tuple(e.get("keep_params", ()))})
         if d.get("families") is not None:
             d["families"] = tuple(TestFamily(**{**f, "outcomes": tuple(f["outcomes"])})
                                   for f in d["families"])
@@ -159,6 +164,18 @@ high = "very helpful"
 # instructions = "..."
 # questionnaire = "..."
 # done = "..."
+
+# An online study: one public enrolment link (/join/<key>, on the dashboard) instead of a
+# personal link per subject added by hand. The participant id comes from the platform's
+# query parameter; the same id returns to the same session. Presets: "prolific"
+# (PROLIFIC_PID, STUDY_ID, SESSION_ID), "mturk" (workerId, assignmentId, hitId), "sona" (id).
+# [enrolment]
+# open = true
+# platform = "prolific"
+# quota = 30                    # complete subjects that close the link
+# completion_url = "https://app.prolific.com/submissions/complete?cc={code}"
+# no_code_url = "https://app.prolific.com/submissions/complete?cc=NOCODE"
+# abandon_after_min = 30        # no page heard for this long: abandoned, slot freed
 '''
 
 
@@ -167,7 +184,7 @@ def parse_config(data: dict) -> StudyConfig:
     base = StudyConfig()
     known = {"name", "seed", "conditions", "controllers", "v", "trajectories",
              "familiarisation_s", "run_s", "hypotheses", "items", "input_timeout_s",
-             "max_stale_fraction", "view", "texts"}
+             "max_stale_fraction", "view", "texts", "enrolment"}
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"unknown field(s) {sorted(unknown)}")
@@ -233,7 +250,8 @@ def parse_config(data: dict) -> StudyConfig:
         families=parse_families(h, items),
         input_timeout_s=_input_timeout(data, base.input_timeout_s),
         max_stale_fraction=_stale_fraction(data, base.max_stale_fraction),
-        view=_view(data, base.view), texts=parse_texts(data))
+        view=_view(data, base.view), texts=parse_texts(data),
+        enrolment=parse_enrolment(data))
 
 
 def _view(d, default) -> str:

@@ -11,7 +11,7 @@ from study.protocol.designs import load_controller_set
 from study.protocol.allocation import next_slot
 from study.protocol.steps import Protocol, plan_for_subject
 
-__all__ = ["create_study", "load_study", "enrol", "LoadedStudy"]
+__all__ = ["create_study", "load_study", "enrol", "join", "abandon_inactive", "LoadedStudy"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +62,46 @@ def enrol(*, store: st.Store, study: LoadedStudy, code: str, age: int | None = N
     return st.add_subject(store=store, study_id=study.id, code=code.strip(),
                           plan_for=lambda idx, taken: _plan(study.config, idx, taken),
                           age=age, gender=gender)
+
+
+def join(*, store: st.Store, study: LoadedStudy, participant_id: str | None,
+         params: dict) -> tuple[st.SubjectRow, bool]:
+    """A subject through the study's enrolment link (:mod:`.enrolment`): the one with this
+    participant id, or a new one enrolled through the same allocation as :func:`enrol`;
+    ``(subject, created)``. :class:`study.storage.LinkClosed` once the quota is full."""
+    from study.protocol.enrolment import new_completion_code
+    from study.protocol.steps import steps
+    return st.join_subject(store=store, study_id=study.id, participant_id=participant_id,
+                           params=params,
+                           plan_for=lambda idx, taken: _plan(study.config, idx, taken),
+                           completion_code=new_completion_code(),
+                           is_complete=lambda s: not s.withdrawn and
+                           steps(s)[s.step].kind == "done",
+                           quota=study.config.enrolment.quota)
+
+
+def abandon_inactive(*, store: st.Store, study: LoadedStudy, now: float | None = None,
+                     active=frozenset()) -> list[int]:
+    """Online subjects not heard from for the study's ``abandon_after_min`` (and not in
+    ``active``: a socket open or a run live on some server) are abandoned: withdrawn, their
+    slot back to the allocation, an audit event (issue 24 §3). Complete subjects and lab
+    subjects never are. The ids abandoned now."""
+    import time
+    from study.protocol.steps import steps
+    e = study.config.enrolment
+    if not e.open:
+        return []
+    now = time.time() if now is None else now
+    idle = e.abandon_after_min * 60.0
+    out = []
+    for s in st.list_subjects(store=store, study_id=study.id):
+        if s.completion_code is None or s.withdrawn or s.id in active or \
+                steps(s)[s.step].kind == "done":
+            continue
+        if now - (s.last_seen_at or s.created_at) >= idle and \
+                st.abandon_subject(store=store, subject_id=s.id, idle_s=idle, now=now):
+            out.append(s.id)
+    return out
 
 
 def _plan(config: StudyConfig, idx: int, taken: set) -> tuple:

@@ -22,7 +22,7 @@ import sqlite3
 import psycopg
 
 from study.storage.base import Store, beside, describe, is_url
-from study.storage.errors import DatabaseInUse, NotFound, StoreError, first_line
+from study.storage.errors import DatabaseInUse, LinkClosed, NotFound, StoreError, first_line
 from study.storage.lock import DatabaseLock, file_identity, lock_database
 from study.storage.migrations import MIGRATIONS, SAMPLE_COLUMNS, SCHEMA_VERSION, migrate
 from study.storage.queries import (add_subject, append_event, complete_run, create_run,
@@ -30,6 +30,8 @@ from study.storage.queries import (add_subject, append_event, complete_run, crea
                                    get_subject_by_token, insert_study, interrupt_running_runs,
                                    lateness_p99, list_events, list_questionnaires, list_runs,
                                    list_studies, list_subjects, log_event, running_run,
+                                   join_subject, set_join_key, study_by_join_key, id_key,
+                                   touch_subject, abandon_subject,
                                    samples_frame,
                                    save_questionnaire, set_final_notes, set_subject_step,
                                    withdraw_subject)
@@ -74,7 +76,8 @@ def lock_for_server(db: str, worker: str | None = None):
 
 
 __all__ = ["Store", "beside", "describe", "is_url", "DatabaseInUse", "NotFound", "StoreError",
-           "DRIVER_ERRORS", "first_line", "DatabaseLock", "file_identity", "lock_database", "MIGRATIONS",
+           "DRIVER_ERRORS", "first_line", "LinkClosed", "join_subject", "set_join_key",
+           "study_by_join_key", "id_key", "touch_subject", "abandon_subject", "DatabaseLock", "file_identity", "lock_database", "MIGRATIONS",
            "SAMPLE_COLUMNS", "SCHEMA_VERSION", "migrate", "RUN_QUALITY", "EventRow",
            "QuestionnaireRow", "RunRow", "StudyRow", "SubjectRow", "DEFAULT_DB", "SqliteStore",
            "connect", "insert_samples", "lisc_database_problem", "open_sqlite", "open_store",

@@ -1,7 +1,7 @@
 """The storage's errors (every backend raises these; the web app maps them once)."""
 from __future__ import annotations
 
-__all__ = ["StoreError", "NotFound", "DatabaseInUse", "first_line"]
+__all__ = ["StoreError", "NotFound", "DatabaseInUse", "LinkClosed", "first_line"]
 
 
 class StoreError(RuntimeError):
@@ -10,6 +10,10 @@ class StoreError(RuntimeError):
 
 class NotFound(StoreError):
     """No row with that id (the web app answers 404)."""
+
+
+class LinkClosed(StoreError):
+    """An online study's enrolment link takes no one new (its quota is full)."""
 
 
 class DatabaseInUse(StoreError):

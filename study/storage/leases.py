@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import json
 
+import orjson
+
 __all__ = ["ensure_tables", "register_worker", "acquire", "renew", "release", "release_all",
            "publish_live", "read_live", "send_command", "take_commands", "finish_command",
            "command_result", "lease_of", "LEASE_TABLES"]
@@ -121,15 +123,19 @@ def lease_of(conn, subject_id: int) -> tuple[str, bool] | None:
 
 
 def publish_live(conn, worker: str, states: dict[int, dict]) -> None:
-    """This worker's live state, one JSON object per subject it holds (replacing its rows)."""
-    if states:
-        conn.executemany(
+    """This worker's live state, one JSON object per subject it holds (replacing its rows).
+    One statement for all of them: it runs four times a second beside the 25 Hz loop, and
+    a statement per subject held the loop's GIL for milliseconds at 100 subjects."""
+    ids = [int(s) for s in states]
+    if ids:
+        conn.execute(
             "INSERT INTO lisc_live (subject_id, worker, state, updated_at) "
-            "VALUES (?, ?, ?, now()) ON CONFLICT (subject_id) DO UPDATE SET "
-            "worker = excluded.worker, state = excluded.state, updated_at = now()",
-            [(sid, worker, json.dumps(s)) for sid, s in states.items()])
+            "SELECT u.sid, ?, u.st, now() FROM unnest(?::bigint[], ?::text[]) AS u(sid, st) "
+            "ON CONFLICT (subject_id) DO UPDATE SET worker = excluded.worker, "
+            "state = excluded.state, updated_at = now()",
+            (worker, ids, [orjson.dumps(states[i]).decode() for i in ids]))
     conn.execute("DELETE FROM lisc_live WHERE worker = ? AND NOT (subject_id = ANY(?))",
-                 (worker, [int(s) for s in states]))
+                 (worker, ids))
 
 
 def read_live(conn, *, max_age_s: float) -> dict[int, dict]:
@@ -144,7 +150,7 @@ def read_live(conn, *, max_age_s: float) -> dict[int, dict]:
         (max_age_s,)).fetchall()
     out = {}
     for sid, worker, state, age in rows:
-        d = json.loads(state)
+        d = orjson.loads(state)
         d["worker"], d["age_s"] = worker, float(age)
         out[int(sid)] = d
     return out

@@ -8,7 +8,7 @@ from study.storage.errors import StoreError
 
 __all__ = ["SCHEMA_VERSION", "SAMPLE_COLUMNS", "TABLES", "MIGRATIONS", "migrate"]
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 
 #: The samples table's columns in v1, written out: a stored schema is history and is not
 #: derived from the code of the day. (The closed loop's record, ``controllers.loop.COLUMNS``,
@@ -24,10 +24,12 @@ SAMPLE_COLUMNS = _V1_SAMPLE_COLUMNS + tuple(_ADDED_SAMPLE_COLUMNS)
 #: rows are ordered by (both backends; a test reads the fresh databases' own lists).
 TABLES = {
     "studies": (("id", "name", "seed", "config_json", "config_toml", "controllers_json",
-                 "params_json", "created_at"), ("id",)),
+                 "params_json", "created_at", "join_key", "id_key"), ("id",)),
     "subjects": (("id", "study_id", "code", "idx", "sequence_index", "order_json",
                   "labels_json", "trajectories_json", "token", "age", "gender", "step",
-                  "final_notes", "created_at", "slot", "withdrawn_at", "withdrawn_reason"),
+                  "final_notes", "created_at", "slot", "withdrawn_at", "withdrawn_reason",
+                  "participant_id", "join_params_json", "completion_code", "last_seen_at",
+                  "abandoned_at"),
                  ("id",)),
     "runs": (("id", "subject_id", "step", "kind", "condition", "trajectory", "attempt",
               "status", "reason", "started_at", "ended_at", "n_samples", "rmse",
@@ -159,6 +161,22 @@ MIGRATIONS = {
     ALTER TABLE subjects ADD COLUMN withdrawn_at REAL;
     ALTER TABLE subjects ADD COLUMN withdrawn_reason TEXT;
     UPDATE subjects SET slot = idx
+    """,
+    # v5: online studies. A study's public enrolment link (its key, rotatable) and the key
+    # of the participant ids' hash in the export; a subject's recruitment-platform id (one
+    # subject per id and study), the other query parameters they came with, their
+    # completion code, when their page was last heard from and when they were taken for
+    # having abandoned the study.
+    5: """
+    ALTER TABLE studies ADD COLUMN join_key TEXT;
+    ALTER TABLE studies ADD COLUMN id_key TEXT;
+    CREATE UNIQUE INDEX studies_join_key ON studies (join_key);
+    ALTER TABLE subjects ADD COLUMN participant_id TEXT;
+    ALTER TABLE subjects ADD COLUMN join_params_json TEXT;
+    ALTER TABLE subjects ADD COLUMN completion_code TEXT;
+    ALTER TABLE subjects ADD COLUMN last_seen_at REAL;
+    ALTER TABLE subjects ADD COLUMN abandoned_at REAL;
+    CREATE UNIQUE INDEX subjects_participant ON subjects (study_id, participant_id)
     """,
 }
 

@@ -63,6 +63,7 @@ PG_MIGRATIONS = {
     """,
     3: pg_ddl(MIGRATIONS[3]),
     4: pg_ddl(MIGRATIONS[4]),
+    5: pg_ddl(MIGRATIONS[5]),
 }
 assert sorted(PG_MIGRATIONS) == list(range(1, SCHEMA_VERSION + 1)), \
     "a schema version without its PostgreSQL migration"

@@ -17,7 +17,7 @@ import json
 import secrets
 import time
 
-from study.storage.errors import NotFound, StoreError
+from study.storage.errors import LinkClosed, NotFound, StoreError
 from study.storage.migrations import SAMPLE_COLUMNS
 from study.storage.base import Store
 from study.storage.rows import RUN_QUALITY, EventRow, QuestionnaireRow, RunRow, StudyRow, SubjectRow
@@ -25,7 +25,8 @@ from study.storage.rows import RUN_QUALITY, EventRow, QuestionnaireRow, RunRow, 
 __all__ = ["append_event", "insert_study", "get_study", "list_studies", "add_subject",
            "get_subject", "get_subject_by_token", "list_subjects", "withdraw_subject",
            "set_subject_step", "set_final_notes", "create_run", "finish_run", "complete_run",
-           "get_run", "running_run", "list_runs", "interrupt_running_runs", "save_questionnaire",
+           "get_run", "running_run", "list_runs", "join_subject", "set_join_key",
+           "study_by_join_key", "id_key", "LinkClosed", "touch_subject", "abandon_subject", "interrupt_running_runs", "save_questionnaire",
            "list_questionnaires", "log_event", "list_events", "get_samples", "samples_frame",
            "lateness_p99"]
 
@@ -92,24 +93,89 @@ def add_subject(*, store: Store, study_id: int, code: str, plan_for, age: int | 
         if c.execute("SELECT 1 FROM subjects WHERE study_id = ? AND code = ?",
                      (study_id, code)).fetchone():
             raise StoreError(f"subject {code!r} already exists in this study")
-        idx = c.execute("SELECT COUNT(*) FROM subjects WHERE study_id = ?",
-                        (study_id,)).fetchone()[0]
-        taken = {r[0] for r in c.execute(
-            "SELECT slot FROM subjects WHERE study_id = ? AND withdrawn_at IS NULL",
-            (study_id,))}
-        slot, seq, order, labels, trajs = plan_for(idx, taken)
-        token = secrets.token_urlsafe(24)
-        row = c.execute(
-            "INSERT INTO subjects (study_id, code, idx, slot, sequence_index, order_json, "
-            "labels_json, trajectories_json, token, age, gender, created_at) "
-            "VALUES (?,?,?,?,?,?,?,?,?,?,?,?) RETURNING id",
-            (study_id, code, idx, slot, seq, json.dumps(order), json.dumps(labels),
-             json.dumps(trajs), token, age, gender, time.time())).fetchone()
-        sid = row[0]
-        append_event(c, "subject_added", study_id=study_id, subject_id=sid,
-               detail={"code": code, "idx": idx, "slot": slot, "sequence": seq,
-                       "order": order})
-        return SubjectRow.from_sql(c.execute("SELECT * FROM subjects WHERE id = ?", (sid,)).fetchone())
+        return _insert_subject(c, study_id=study_id, code=code, plan_for=plan_for, age=age,
+                               gender=gender)
+
+
+def _insert_subject(c, *, study_id, code, plan_for, age=None, gender=None,
+                    participant_id=None, join_params=None, completion_code=None) -> SubjectRow:
+    idx = c.execute("SELECT COUNT(*) FROM subjects WHERE study_id = ?",
+                    (study_id,)).fetchone()[0]
+    if callable(code):   # decided with the index (an online subject's neutral code)
+        code = code(idx)
+    taken = {r[0] for r in c.execute(
+        "SELECT slot FROM subjects WHERE study_id = ? AND withdrawn_at IS NULL",
+        (study_id,))}
+    slot, seq, order, labels, trajs = plan_for(idx, taken)
+    token = secrets.token_urlsafe(24)
+    row = c.execute(
+        "INSERT INTO subjects (study_id, code, idx, slot, sequence_index, order_json, "
+        "labels_json, trajectories_json, token, age, gender, created_at, participant_id, "
+        "join_params_json, completion_code) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?) RETURNING id",
+        (study_id, code, idx, slot, seq, json.dumps(order), json.dumps(labels),
+         json.dumps(trajs), token, age, gender, time.time(), participant_id,
+         None if join_params is None else json.dumps(join_params),
+         completion_code)).fetchone()
+    sid = row[0]
+    append_event(c, "subject_added", study_id=study_id, subject_id=sid,
+                 detail={"code": code, "idx": idx, "slot": slot, "sequence": seq,
+                         "order": order, **({"joined": True} if join_params is not None
+                                            else {})})
+    return SubjectRow.from_sql(c.execute("SELECT * FROM subjects WHERE id = ?", (sid,)).fetchone())
+
+
+def join_subject(*, store: Store, study_id: int, participant_id: str | None, params: dict,
+                 plan_for, completion_code: str, is_complete, quota: int | None
+                 ) -> tuple[SubjectRow, bool]:
+    """A subject through the study's enrolment link: ``(subject, created)``. The same
+    ``participant_id`` gives the same subject back (never a second allocation); a new one
+    is enrolled as :func:`add_subject` does, unless ``quota`` subjects are complete
+    (``is_complete(subject)``), which raises :class:`LinkClosed`. One transaction."""
+    with store.tx() as c:
+        if participant_id is not None:
+            r = c.execute("SELECT * FROM subjects WHERE study_id = ? AND participant_id = ?",
+                          (study_id, participant_id)).fetchone()
+            if r is not None:
+                return SubjectRow.from_sql(r), False
+        if quota is not None:
+            done = sum(1 for r in c.execute("SELECT * FROM subjects WHERE study_id = ?",
+                                            (study_id,)).fetchall()
+                       if is_complete(SubjectRow.from_sql(r)))
+            if done >= quota:
+                raise LinkClosed(f"the study is full ({done} of {quota} complete)")
+
+        def code(idx):
+            base = f"web-{idx + 1:04d}"
+            clash = c.execute("SELECT 1 FROM subjects WHERE study_id = ? AND code = ?",
+                              (study_id, base)).fetchone()
+            return base if clash is None else f"{base}-{secrets.token_hex(3)}"
+        return _insert_subject(c, study_id=study_id, code=code, plan_for=plan_for,
+                               participant_id=participant_id, join_params=params,
+                               completion_code=completion_code), True
+
+
+def set_join_key(*, store: Store, study_id: int, key: str | None) -> None:
+    """Give the study's enrolment link a new key (None: no link); the key of the exported
+    ids' hash is made once, with the first link, and never changes."""
+    with store.tx() as c:
+        cur = c.execute("UPDATE studies SET join_key = ?, id_key = COALESCE(id_key, ?) "
+                        "WHERE id = ?", (key, secrets.token_hex(32), study_id))
+        if cur.rowcount != 1:
+            raise NotFound(f"no study {study_id}")
+        append_event(c, "join_link_set", study_id=study_id, detail={"open": key is not None})
+
+
+def study_by_join_key(*, store: Store, key: str) -> StudyRow | None:
+    with store.read() as c:
+        r = c.execute("SELECT * FROM studies WHERE join_key = ?", (key,)).fetchone()
+    return None if r is None else StudyRow.from_sql(r)
+
+
+def id_key(*, store: Store, study_id: int) -> str | None:
+    """The key of the study's participant-id hash (None before its first enrolment link)."""
+    with store.read() as c:
+        r = c.execute("SELECT id_key FROM studies WHERE id = ?", (study_id,)).fetchone()
+    return None if r is None else r[0]
 
 
 def withdraw_subject(*, store: Store, subject_id: int, reason: str) -> SubjectRow:
@@ -129,6 +195,40 @@ def withdraw_subject(*, store: Store, subject_id: int, reason: str) -> SubjectRo
                detail={"reason": reason.strip(), "slot": r["slot"]})
         return SubjectRow.from_sql(c.execute("SELECT * FROM subjects WHERE id = ?",
                                              (subject_id,)).fetchone())
+
+
+def touch_subject(*, store: Store, subject_id: int, now: float | None = None,
+                  every_s: float = 30.0) -> None:
+    """The subject's page was heard from (at most one write per ``every_s``)."""
+    now = time.time() if now is None else now
+    with store.tx() as c:
+        c.execute("UPDATE subjects SET last_seen_at = ? WHERE id = ? AND "
+                  "(last_seen_at IS NULL OR last_seen_at < ?)", (now, subject_id, now - every_s))
+
+
+def abandon_subject(*, store: Store, subject_id: int, idle_s: float, now: float) -> bool:
+    """Take the subject for having abandoned the study, if they are still active and have
+    not been heard from for ``idle_s`` (checked again inside the transaction): withdrawn,
+    with their slot back to the allocation as a withdrawal's; a run left 'running' is
+    aborted with its samples kept. True if they were."""
+    with store.tx() as c:
+        r = c.execute("SELECT * FROM subjects WHERE id = ?", (subject_id,)).fetchone()
+        if r is None or r["withdrawn_at"] is not None:
+            return False
+        seen = r["last_seen_at"] if r["last_seen_at"] is not None else r["created_at"]
+        if now - seen < idle_s:
+            return False
+        reason = f"abandoned: no activity for {idle_s / 60:.0f} min"
+        c.execute("UPDATE subjects SET withdrawn_at = ?, withdrawn_reason = ?, "
+                  "abandoned_at = ? WHERE id = ?", (now, reason, now, subject_id))
+        for (rid,) in c.execute("SELECT id FROM runs WHERE subject_id = ? AND "
+                                "status = 'running'", (subject_id,)).fetchall():
+            n = c.execute("SELECT COUNT(*) FROM samples WHERE run_id = ?", (rid,)).fetchone()[0]
+            _finish_run(c, run_id=rid, status="aborted", n_samples=n, reason=reason)
+        append_event(c, "subject_abandoned", study_id=r["study_id"], subject_id=subject_id,
+                     detail={"idle_s": round(now - seen, 1), "slot": r["slot"],
+                             "step": r["step"]}, at=now)
+        return True
 
 
 def get_subject(*, store: Store, subject_id: int) -> SubjectRow:

@@ -24,12 +24,14 @@ class StudyRow:
     controllers: dict
     params: dict
     created_at: float
+    join_key: str | None = dataclasses.field(default=None, repr=False)  # the public link's
 
     @classmethod
     def from_sql(cls, r: sqlite3.Row) -> StudyRow:
         return cls(id=r["id"], name=r["name"], seed=r["seed"], config=_json(r["config_json"], {}),
                    config_toml=r["config_toml"], controllers=_json(r["controllers_json"], {}),
-                   params=_json(r["params_json"], {}), created_at=r["created_at"])
+                   params=_json(r["params_json"], {}), created_at=r["created_at"],
+                   join_key=r["join_key"])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +55,13 @@ class SubjectRow:
     created_at: float
     withdrawn_at: float | None
     withdrawn_reason: str | None
+    #: an online study's: the recruitment platform's id (personal data: the export hashes
+    #: it), the other query parameters kept, the completion code
+    participant_id: str | None = dataclasses.field(default=None, repr=False)
+    join_params: dict = dataclasses.field(default_factory=dict, repr=False)
+    completion_code: str | None = None
+    last_seen_at: float | None = None       # their page's last request or socket
+    abandoned_at: float | None = None       # withdrawn for inactivity (issue 24 §3)
 
     @property
     def withdrawn(self) -> bool:
@@ -66,7 +75,11 @@ class SubjectRow:
                    trajectories=_json(r["trajectories_json"], {}), token=r["token"],
                    age=r["age"], gender=r["gender"], step=r["step"],
                    final_notes=r["final_notes"], created_at=r["created_at"],
-                   withdrawn_at=r["withdrawn_at"], withdrawn_reason=r["withdrawn_reason"])
+                   withdrawn_at=r["withdrawn_at"], withdrawn_reason=r["withdrawn_reason"],
+                   participant_id=r["participant_id"],
+                   join_params=_json(r["join_params_json"], {}),
+                   completion_code=r["completion_code"], last_seen_at=r["last_seen_at"],
+                   abandoned_at=r["abandoned_at"])
 
 
 #: What each finished run records about its own quality (schema v2).

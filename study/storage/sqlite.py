@@ -180,8 +180,10 @@ def insert_samples(conn: sqlite3.Connection, run_id: int, rows) -> None:
 
 
 def _insert_batches(conn: sqlite3.Connection, batches) -> None:
-    for run_id, rows in batches:
-        insert_samples(conn, run_id, rows)
+    # One executemany for the whole commit: a live commit holds one batch per run and tick
+    # (3,750 one-row batches at 300 sessions), and a call per batch cost more than its row.
+    conn.executemany(_INSERT_SAMPLES, [(run_id, int(r[0]), *r[1:]) for run_id, rows in batches
+                                       for r in rows.tolist()])
 
 
 #: The sample writer's commit on an SQLite connection.

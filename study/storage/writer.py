@@ -82,6 +82,7 @@ class SampleWriter:
         self._connect = connect          # path or URL -> connection (tests inject faults)
         self.max_events = int(max_events)
         self._events: list = []          # audit events not yet committed
+        self._touches: dict = {}         # subject -> when their page was last heard
         self.dropped_events = 0
         self._dropped_by_run: dict = {}  # run id -> rows dropped, not yet in the audit log
         self.flush_interval = float(flush_interval)
@@ -112,6 +113,11 @@ class SampleWriter:
               detail=None) -> None:
         """Queue an audit event (timestamped now); returns at once."""
         self._q.put(("event", (kind, study_id, subject_id, run_id, detail, time.time())))
+
+    def touch(self, subject_id: int) -> None:
+        """The subject's page was heard now (their ``last_seen_at``, written with the next
+        commit; an online study's abandonment reads it). Returns at once."""
+        self._q.put(("touch", (int(subject_id), time.time())))
 
     def flush(self, timeout: float = 10.0) -> bool:
         """Block until everything submitted so far is committed; False on timeout or error."""
@@ -157,7 +163,7 @@ class SampleWriter:
         self._pending_rows += len(rows)
 
     def _commit(self, conn) -> bool:
-        if not (self._pending or self._events or self._dropped_by_run):
+        if not (self._pending or self._events or self._dropped_by_run or self._touches):
             self.last_commit = time.monotonic()
             return True
         d = _commit_steps(conn)
@@ -167,6 +173,9 @@ class SampleWriter:
             for kind, study_id, subject_id, run_id, detail, at in self._events:
                 _q.append_event(conn, kind, study_id=study_id, subject_id=subject_id,
                                 run_id=run_id, detail=detail, at=at)
+            for sid, at in self._touches.items():
+                conn.execute("UPDATE subjects SET last_seen_at = ? WHERE id = ? AND "
+                             "(last_seen_at IS NULL OR last_seen_at < ?)", (at, sid, at))
             for run_id, n in self._dropped_by_run.items():
                 row = conn.execute("SELECT subject_id FROM runs WHERE id = ?", (run_id,)).fetchone()
                 _q.append_event(conn, "samples_dropped", run_id=run_id,
@@ -189,6 +198,7 @@ class SampleWriter:
         self._pending.clear()
         self._pending_rows = 0
         self._events.clear()
+        self._touches.clear()
         self._dropped_by_run.clear()
         self.error = self.fatal
         self.last_commit = time.monotonic()
@@ -306,6 +316,9 @@ class SampleWriter:
                     waiters.append(payload)
                 elif kind == "stop":
                     stop = True
+                elif kind == "touch":
+                    sid, at = payload
+                    self._touches[sid] = max(at, self._touches.get(sid, 0.0))
                 elif kind == "event":
                     if len(self._events) < self.max_events:
                         self._events.append(payload)

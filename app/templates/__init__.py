@@ -1,0 +1,1 @@
+"""The server-rendered pages (Jinja2, autoescaped): the enrolment link's answers."""
