@@ -14,7 +14,7 @@ __all__ = ["InputMessage", "StartMessage", "PingMessage", "ClientMessage", "Ques
            "SubjectStateOut", "OkOut", "QuestionnaireOut", "NEUTRAL_LABEL",
            "StudyOut", "CreatedOut", "SubjectRowOut", "LiveOut", "RestartOut", "AnalysisOut",
            "SamplesOut", "ReplayOut", "HealthOut", "TicksOut", "CompletionOut",
-           "JoinLinkOut"]
+           "JoinLinkOut", "ScreenIn", "ScreenOut"]
 
 
 class _Strict(BaseModel):
@@ -119,6 +119,23 @@ class SubjectTextsOut(_Out):
 class CompletionOut(_Out):
     code: str | None
     url: str | None
+
+
+class ScreenIn(_Strict):
+    """What the screening page measured (issue 24 §2)."""
+    webgl: bool
+    width: int = Field(ge=0, le=100_000)          # px of the viewport
+    height: int = Field(ge=0, le=100_000)
+    input: Literal["keyboard", "gamepad"] | None  # the device a key was pressed on
+    fps: float | None = Field(default=None, ge=0, le=10_000)
+    user_agent: str = Field(default="", max_length=1000)
+
+
+class ScreenOut(_Out):
+    passed: bool
+    reasons: list[str]         # what the device lacks, each with what would work
+    link: str | None           # the platform's no-code address, for one who failed
+    next: str | None           # the subject's own link, for one who passed
 
 
 class JoinLinkOut(_Out):

@@ -58,7 +58,7 @@ async function onlineLink() {
   const c = o.counts;
   $("join-counts").textContent = `${c.joined} joined: ${c.in_progress} in progress, ` +
     `${c.complete} complete${o.quota ? ` of ${o.quota}` : ""}, ${c.withdrawn} withdrawn, ` +
-    `${c.abandoned} abandoned` +
+    `${c.abandoned} abandoned, ${c.screened_out} screened out` +
     (o.quota && c.complete >= o.quota ? " — the link is closed (quota reached)" : "");
 }
 $("join-new").onclick = async () => {

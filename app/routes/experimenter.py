@@ -182,10 +182,17 @@ def _join_link(study_id: int, state) -> dict:
     withdrawn = [s for s in joined if s.withdrawn and s.abandoned_at is None]
     abandoned = [s for s in joined if s.abandoned_at is not None]
     e = study.config.enrolment
+    # screened out: people (by their id's keyed hash) who failed the check and never joined
+    from study.protocol.enrolment import participant_hash
+    key = st.id_key(store=state.store, study_id=study_id)
+    joined_ids = {participant_hash(key, s.participant_id) for s in joined}
+    out = {ev.detail.get("participant_hash") for ev in st.list_events(
+        store=state.store, study_id=study_id, kind="subject_screened_out")}
     return {"open": e.open, "path": f"/join/{row.join_key}" if row.join_key else None,
             "id_param": e.id_param, "quota": e.quota,
             "counts": {"joined": len(joined), "complete": len(done),
                        "withdrawn": len(withdrawn), "abandoned": len(abandoned),
+                       "screened_out": len(out - joined_ids),
                        "in_progress": len(joined) - len(done) - len(withdrawn) -
                        len(abandoned)}}
 

@@ -15,11 +15,16 @@ import jinja2
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse, RedirectResponse
 
+from fastapi import HTTPException
+from fastapi.responses import FileResponse
+
 from study import storage as st
-from study.protocol.enrolment import participant_id_problem
+from study.protocol.enrolment import participant_hash, participant_id_problem, screening_problems
 from study.protocol.service import join
 
 from ..deps import StateDep
+from ..pages import STATIC
+from ..schemas import ScreenIn, ScreenOut
 
 router = APIRouter()
 
@@ -42,40 +47,110 @@ def _unknown() -> HTMLResponse:
                         "to a new link. Please open the study again from where you found it.")
 
 
-@router.get("/join/{key}", include_in_schema=False)
-def join_link(key: str, request: Request, state: StateDep):
+def _link_of(key: str, state):
+    """The open study of an enrolment key, or None."""
     row = st.study_by_join_key(store=state.store, key=key) if 16 <= len(key) <= 100 else None
     if row is None:
-        return _unknown()
+        return None
     study = state.study(row.id)
+    return study if study.config.enrolment.open else None
+
+
+def _participant(study, request: Request) -> tuple[str | None, str | None]:
+    """``(participant id, problem)`` from the link's query."""
     e = study.config.enrolment
-    if not e.open:
-        return _unknown()
+    pid = request.query_params.get(e.id_param) or None
+    return pid, participant_id_problem(pid, e.id_param) if (e.require_id or pid) else None
+
+
+class Refused(Exception):
+    """The link takes no one here (the study is full, or the person left it): a page for a
+    browser that opened the link, an HTTP error for the screening page's request."""
+
+    def __init__(self, status: int, page_id: str, title: str, text: str, link: str | None):
+        super().__init__(f"{title}. {text}")
+        self.status, self.page_id, self.title, self.text, self.link = \
+            status, page_id, title, text, link
+
+    def page(self) -> HTMLResponse:
+        return message_page(self.status, self.page_id, self.title, self.text,
+                            link=self.link, link_text="Back to the study platform")
+
+
+def _enrol(state, study, request: Request, pid: str | None):
+    """The subject of this participant (enrolled now if new); :class:`Refused` if the link
+    takes no one here."""
+    e = study.config.enrolment
     q = request.query_params
-    pid = q.get(e.id_param) or None
-    problem = participant_id_problem(pid, e.id_param) if (e.require_id or pid) else None
-    if problem is not None:
-        return message_page(400, "join-missing-id", "Your participant id is missing",
-                            problem)
     params = {k: q[k][:200] for k in e.keep_params if k in q}
     try:
         subject, _ = join(store=state.store, study=study, participant_id=pid, params=params)
     except st.LinkClosed:
-        return message_page(410, "join-closed", "This study is full",
-                            "Thank you for your interest: enough people have taken part "
-                            "already, so the study takes no one new.",
-                            link=e.no_code_url, link_text="Back to the study platform")
+        raise Refused(410, "join-closed", "This study is full",
+                      "Thank you for your interest: enough people have taken part already, "
+                      "so the study takes no one new.", e.no_code_url) from None
     if subject.abandoned_at is not None:
-        minutes = f"{e.abandon_after_min:.0f}"
-        return message_page(410, "join-abandoned", "This session has ended",
-                            f"It was left without activity for more than {minutes} minutes, "
-                            "so its place went to someone else and it cannot be continued. "
-                            "Thank you for the time you gave.",
-                            link=e.no_code_url, link_text="Back to the study platform")
+        raise Refused(410, "join-abandoned", "This session has ended",
+                      f"It was left without activity for more than "
+                      f"{e.abandon_after_min:.0f} minutes, so its place went to someone else "
+                      "and it cannot be continued. Thank you for the time you gave.",
+                      e.no_code_url)
     if subject.withdrawn:
-        return message_page(410, "join-withdrawn", "You have left this study",
-                            "Your session was ended, so it cannot be continued. Thank you "
-                            "for the time you gave.",
-                            link=e.no_code_url, link_text="Back to the study platform")
+        raise Refused(410, "join-withdrawn", "You have left this study",
+                      "Your session was ended, so it cannot be continued. Thank you for the "
+                      "time you gave.", e.no_code_url)
+    return subject
+
+
+@router.get("/join/{key}", include_in_schema=False)
+def join_link(key: str, request: Request, state: StateDep):
+    study = _link_of(key, state)
+    if study is None:
+        return _unknown()
+    pid, problem = _participant(study, request)
+    if problem is not None:
+        return message_page(400, "join-missing-id", "Your participant id is missing",
+                            problem)
+    known = pid is not None and st.subject_of_participant(
+        store=state.store, study_id=study.id, participant_id=pid) is not None
+    if study.config.enrolment.screening is not None and not known:
+        # the browser and device check comes first: it enrols only those who pass
+        return FileResponse(STATIC / "screen.html", media_type="text/html",
+                            headers={"Cache-Control": "no-store"})
+    try:
+        subject = _enrol(state, study, request, pid)
+    except Refused as r:
+        return r.page()
     return RedirectResponse(f"/s/{subject.token}", status_code=303,
                             headers={"Cache-Control": "no-store"})
+
+
+@router.post("/api/join/{key}/screen", response_model=ScreenOut)
+def screen(key: str, body: ScreenIn, request: Request, state: StateDep):
+    """The screening page's figures (issue 24 §2): judged here against the study's needs.
+    One who passes is enrolled and goes on to their link; one who fails is recorded as
+    screened out with the figures (under a keyed hash of their id) and takes no slot."""
+    study = _link_of(key, state)
+    if study is None:
+        raise HTTPException(404, "unknown link")
+    pid, problem = _participant(study, request)
+    if problem is not None:
+        raise HTTPException(400, problem)
+    e = study.config.enrolment
+    figures = body.model_dump()
+    problems = screening_problems(e.screening, figures) if e.screening is not None else []
+    known = pid is not None and st.subject_of_participant(
+        store=state.store, study_id=study.id, participant_id=pid) is not None
+    if problems and not known:
+        st.log_event(store=state.store, kind="subject_screened_out", study_id=study.id,
+                     detail={"participant_hash": participant_hash(
+                                 st.id_key(store=state.store, study_id=study.id), pid),
+                             "reasons": len(problems),
+                             **{k: v for k, v in figures.items() if k != "user_agent"},
+                             "user_agent": figures["user_agent"][:200]})
+        return {"passed": False, "reasons": problems, "link": e.no_code_url, "next": None}
+    try:
+        subject = _enrol(state, study, request, pid)
+    except Refused as r:
+        raise HTTPException(r.status, str(r)) from None
+    return {"passed": True, "reasons": [], "link": None, "next": f"/s/{subject.token}"}

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from study import storage as st
 from study.analysis.analyze import analyze
+from study.protocol.enrolment import participant_hash
 from study.protocol.steps import steps
 from study.analysis.tables import iso_utc, run_condition, runs_frame
 
@@ -219,16 +220,6 @@ def _codebook(tables: dict) -> list:
     return rows
 
 
-def _id_hash(key: str | None, participant_id: str | None) -> str | None:
-    """A platform id as the export holds it: HMAC-SHA256 keyed with the study's secret (kept
-    in its database, never exported), 16 hex digits."""
-    if participant_id is None or key is None:
-        return None
-    import hashlib
-    import hmac
-    return hmac.new(bytes.fromhex(key), participant_id.encode(), hashlib.sha256).hexdigest()[:16]
-
-
 README = """# lisc export: study #{sid} {name!r}
 
 Written by `lisc export` (lisc {version}) on {when} from `{db}`. Unblinded: it maps the
@@ -337,7 +328,7 @@ def export_csv(*, store: st.Store, out_dir, study_id: int | None = None,
                     "at_step": steps(s)[s.step].kind, "virtual": s.id in virtual,
                     "final_notes": None if redact else s.final_notes,
                     "created_at": iso_utc(s.created_at),
-                    "participant_hash": _id_hash(key, s.participant_id),
+                    "participant_hash": participant_hash(key, s.participant_id),
                     "join_params": json.dumps(s.join_params) if s.join_params else None,
                     "completion_code": s.completion_code})
         if with_ids:

@@ -7,7 +7,7 @@ import dataclasses
 
 from controllers.references import TRAJECTORY_TYPES
 from controllers.runtime import CONDITIONS
-from study.protocol.enrolment import Enrolment, parse_enrolment
+from study.protocol.enrolment import Enrolment, Screening, parse_enrolment
 from study.protocol.fields import ConfigError, bounds, number
 from study.protocol.hypotheses import (DEFAULT_BOUNDS_JUSTIFICATION, TestFamily, parse_families,
                                        parse_justification)
@@ -63,7 +63,8 @@ class StudyConfig:
         d["texts"] = SubjectTexts(**d.get("texts", {}))
         e = d.get("enrolment")
         d["enrolment"] = Enrolment() if e is None else Enrolment(
-            **{**e, "keep_params": tuple(e.get("keep_params", ()))})
+            **{**e, "keep_params": tuple(e.get("keep_params", ())),
+               "screening": Screening(**e["screening"]) if e.get("screening") else None})
         if d.get("families") is not None:
             d["families"] = tuple(TestFamily(**{**f, "outcomes": tuple(f["outcomes"])})
                                   for f in d["families"])
@@ -176,6 +177,13 @@ high = "very helpful"
 # completion_url = "https://app.prolific.com/submissions/complete?cc={code}"
 # no_code_url = "https://app.prolific.com/submissions/complete?cc=NOCODE"
 # abandon_after_min = 30        # no page heard for this long: abandoned, slot freed
+# The browser and device check before consent (a person who fails takes no slot):
+# [enrolment.screening]
+# webgl = true
+# min_width = 1024
+# min_height = 600
+# input = "keyboard"            # or "gamepad", "either"
+# min_fps = 20
 '''
 
 

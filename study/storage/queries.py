@@ -26,7 +26,7 @@ __all__ = ["append_event", "insert_study", "get_study", "list_studies", "add_sub
            "get_subject", "get_subject_by_token", "list_subjects", "withdraw_subject",
            "set_subject_step", "set_final_notes", "create_run", "finish_run", "complete_run",
            "get_run", "running_run", "list_runs", "join_subject", "set_join_key",
-           "study_by_join_key", "id_key", "LinkClosed", "touch_subject", "abandon_subject", "interrupt_running_runs", "save_questionnaire",
+           "study_by_join_key", "id_key", "LinkClosed", "subject_of_participant", "touch_subject", "abandon_subject", "interrupt_running_runs", "save_questionnaire",
            "list_questionnaires", "log_event", "list_events", "get_samples", "samples_frame",
            "lateness_p99"]
 
@@ -152,6 +152,15 @@ def join_subject(*, store: Store, study_id: int, participant_id: str | None, par
         return _insert_subject(c, study_id=study_id, code=code, plan_for=plan_for,
                                participant_id=participant_id, join_params=params,
                                completion_code=completion_code), True
+
+
+def subject_of_participant(*, store: Store, study_id: int,
+                           participant_id: str) -> SubjectRow | None:
+    """The study's subject with that platform id, or None."""
+    with store.read() as c:
+        r = c.execute("SELECT * FROM subjects WHERE study_id = ? AND participant_id = ?",
+                      (study_id, participant_id)).fetchone()
+    return None if r is None else SubjectRow.from_sql(r)
 
 
 def set_join_key(*, store: Store, study_id: int, key: str | None) -> None:
@@ -421,12 +430,19 @@ def log_event(*, store: Store, kind: str, study_id: int | None = None,
 
 
 def list_events(*, store: Store, subject_id: int | None = None,
-                run_id: int | None = None) -> list[EventRow]:
+                run_id: int | None = None, study_id: int | None = None,
+                kind: str | None = None) -> list[EventRow]:
+    """The audit log, oldest first: a subject's, a run's or (``study_id``) the events logged
+    for a study itself; ``kind`` one kind only."""
     q, arg = "SELECT * FROM events", ()
     if subject_id is not None:
         q, arg = q + " WHERE subject_id = ?", (subject_id,)
     elif run_id is not None:
         q, arg = q + " WHERE run_id = ?", (run_id,)
+    elif study_id is not None:
+        q, arg = q + " WHERE study_id = ?", (study_id,)
+    if kind is not None:
+        q, arg = q + (" AND" if arg else " WHERE") + " kind = ?", (*arg, kind)
     with store.read() as c:
         return [EventRow.from_sql(r) for r in c.execute(q + " ORDER BY id", arg)]
 

@@ -84,7 +84,7 @@ def test_the_link_enrols_once_per_participant_and_closes_at_the_quota(client):
     assert client.get(path + "?PROLIFIC_PID=P2").status_code == 303
     counts = client.get("/api/x/studies/1/join-link", headers=AUTH).json()["counts"]
     assert counts == {"joined": 2, "complete": 2, "withdrawn": 0, "abandoned": 0,
-                      "in_progress": 0}
+                      "in_progress": 0, "screened_out": 0}
     # a new link: the old one stops working; a lab subject has no completion code
     new = _link(client)
     assert new != path and client.get(path + "?PROLIFIC_PID=P2").status_code == 404

@@ -34,6 +34,30 @@ class _Platform(http.server.BaseHTTPRequestHandler):
         pass
 
 
+@pytest.fixture(scope="module")
+def pw():
+    from playwright.sync_api import sync_playwright
+    with sync_playwright() as p:
+        yield p
+
+
+@pytest.fixture(scope="module")
+def browser(pw):
+    from tests.chromium import launch
+    b = launch(pw)
+    yield b
+    b.close()
+
+
+@pytest.fixture(scope="module")
+def browser_without_webgl(pw):
+    from tests.chromium import CHROMIUM, CHROMIUM_ARGS
+    b = pw.chromium.launch(executable_path=CHROMIUM,
+                           args=CHROMIUM_ARGS + ["--disable-webgl", "--disable-3d-apis"])
+    yield b
+    b.close()
+
+
 @pytest.fixture
 def platform():
     srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Platform)
@@ -185,3 +209,55 @@ def test_twenty_virtual_participants_join_at_once_and_each_is_allocated_once(tmp
         assert sorted(s.slot for s in subs) == list(range(20))
     finally:
         store.close()
+
+
+def test_screening_turns_away_a_small_window_and_a_browser_without_webgl(
+        tmp_path, browser, browser_without_webgl):
+    """Issue 24 §2 in Chromium: a 320 × 240 window and a browser with WebGL off are told why
+    and what would work, recorded as screened out, and take no slot; a 1280 × 800 window
+    with WebGL passes on to consent."""
+    study = ('name = "screened"\nseed = 4\n[enrolment]\nopen = true\nplatform = "prolific"\n'
+             'no_code_url = "https://app.prolific.com/submissions/complete?cc=NOCODE"\n'
+             '[enrolment.screening]\nmin_width = 1024\nmin_height = 600\n')
+    srv = Server(tmp_path, viewer=False, study_text=study)
+    try:
+        path = api(srv.url, "/api/x/studies/1/join-link", {})["path"]
+
+        def check(b, viewport, pid):
+            ctx = b.new_context(viewport=viewport)
+            page = ctx.new_page()
+            page.goto(f"{srv.url}{path}?PROLIFIC_PID={pid}")
+            page.wait_for_selector("#screen-key:not(.hidden)", timeout=20000)
+            page.keyboard.press("ArrowRight")
+            deadline = time.time() + 20
+            while "/s/" not in page.url and not page.is_visible("#screened-out"):
+                assert time.time() < deadline, "the check did not finish"
+                page.wait_for_timeout(100)
+            return ctx, page
+        ctx, page = check(browser, {"width": 320, "height": 240}, "SMALL1")
+        reasons = page.inner_text("#screen-reasons")
+        assert "too small (320 × 240 pixels" in reasons and "WebGL" not in reasons
+        assert page.get_attribute("#screen-link", "href").endswith("cc=NOCODE")
+        page.screenshot(path=str(tmp_path / "screened-out.png"))
+        ctx.close()
+        ctx, page = check(browser_without_webgl, {"width": 1280, "height": 800}, "NOGL1")
+        reasons = page.inner_text("#screen-reasons")
+        assert "does not show 3D graphics (WebGL" in reasons and "too small" not in reasons
+        ctx.close()
+        ctx, page = check(browser, {"width": 1280, "height": 800}, "GOOD1")
+        page.wait_for_selector("#consent.on", timeout=20000)
+        ctx.close()
+        store = st.open_store(str(srv.db))
+        try:
+            subs = st.list_subjects(store=store, study_id=1)
+            out = st.list_events(store=store, study_id=1, kind="subject_screened_out")
+        finally:
+            store.close()
+        assert [s.participant_id for s in subs] == ["GOOD1"] and subs[0].slot == 0
+        assert sorted((e.detail["webgl"], e.detail["width"]) for e in out) == \
+            [(False, 1280), (True, 320)]
+        assert all(e.detail["fps"] is None or e.detail["fps"] > 0 for e in out)
+        counts = api(srv.url, "/api/x/studies/1/join-link")["counts"]
+        assert counts["screened_out"] == 2 and counts["joined"] == 1
+    finally:
+        srv.stop()

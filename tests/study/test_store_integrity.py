@@ -102,7 +102,8 @@ def test_writer_notices_a_removed_file_and_saves_everything(tmp_path):
     db = str(tmp_path / "w.db")
     store = st.open_store(db)
     with store.tx() as c:
-        c.execute("INSERT INTO studies VALUES (1, 'x', 1, '{}', NULL, '{}', '{}', 0)")
+        c.execute("INSERT INTO studies (id, name, seed, config_json, config_toml, controllers_json, "
+                  "params_json, created_at) VALUES (1, 'x', 1, '{}', NULL, '{}', '{}', 0)")
         c.execute("INSERT INTO subjects (id, study_id, code, idx, sequence_index, order_json, "
                   "labels_json, trajectories_json, token, created_at) "
                   "VALUES (1, 1, 'S1', 0, 0, '[]', '{}', '{}', 'tok', 0)")
