@@ -229,6 +229,8 @@ class SubjectRowOut(_Out):
     withdrawn: bool
     withdrawn_reason: str | None
     worker: str | None = None    # the worker driving the subject (several workers only)
+    online: bool = False         # came through the enrolment link
+    abandoned: bool = False      # withdrawn for inactivity (an online subject)
 
 
 class LiveOut(_Out):

@@ -51,6 +51,11 @@ async function onlineLink() {
   const url = o.path ? location.origin + o.path : null;
   $("join-url").textContent = url ? `${url}?${o.id_param}=…` : "none yet: press New link";
   $("join-copy").disabled = !url;
+  $("join-qr").classList.toggle("hidden", !url);
+  if (url && $("join-qr").dataset.path !== o.path) {   // a new link: a new code
+    $("join-qr").dataset.path = o.path;
+    $("join-qr").src = `/api/x/studies/${studyId}/join-link/qr.svg?k=${encodeURIComponent(o.path)}`;
+  }
   $("join-copy").onclick = () => navigator.clipboard && navigator.clipboard.writeText(url);
   $("join-new").textContent = url ? "New link (the old one stops working)" : "Make the link";
   $("join-help").textContent = `Give the platform this address; it adds the participant id ` +
@@ -66,10 +71,23 @@ $("join-new").onclick = async () => {
   catch (e) { alert(e.message); }
 };
 
+// The subjects list's filter (its state, computed from each row as the server sends it).
+function shown(s) {
+  const f = $("filter").value;
+  const done = s.step === "done" && !s.withdrawn;
+  return f === "all" || (f === "progress" && !done && !s.withdrawn) ||
+    (f === "complete" && done) || (f === "withdrawn" && s.withdrawn && !s.abandoned) ||
+    (f === "abandoned" && s.abandoned) || (f === "online" && s.online) ||
+    (f === "lab" && !s.online);
+}
+$("filter").onchange = () => safeRefresh();
+
 async function refresh() {
   if (!studyId) return;
   await onlineLink();
-  const subs = await j(`/api/x/studies/${studyId}/subjects`);
+  const all = await j(`/api/x/studies/${studyId}/subjects`);
+  const subs = all.filter(shown);
+  $("filter-count").textContent = `${subs.length} of ${all.length}`;
   const tb = $("subjects").querySelector("tbody");
   tb.replaceChildren();
   for (const s of subs) {

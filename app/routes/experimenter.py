@@ -154,7 +154,8 @@ def _subject_row(s, study, sessions):
                                                "run_id": live.run_id},
             "can": can, "connected": connected,
             "slot": s.slot, "withdrawn": withdrawn,
-            "withdrawn_reason": s.withdrawn_reason, "worker": worker}
+            "withdrawn_reason": s.withdrawn_reason, "worker": worker,
+            "online": s.completion_code is not None, "abandoned": s.abandoned_at is not None}
 
 
 @router.get("/api/x/studies/{study_id}/subjects", response_model=list[SubjectRowOut])
@@ -213,6 +214,24 @@ def new_join_link(study_id: RowId, _: ExperimenterDep, state: StateDep):
     import secrets
     st.set_join_key(store=state.store, study_id=study_id, key=secrets.token_urlsafe(18))
     return _join_link(study_id, state)
+
+
+def join_url(request: Request, path: str) -> str:
+    """The enrolment link's full address as people reach this server (behind a proxy, its
+    forwarded scheme and host)."""
+    return str(request.base_url).rstrip("/") + path
+
+
+@router.get("/api/x/studies/{study_id}/join-link/qr.svg", include_in_schema=False)
+def join_link_qr(study_id: RowId, request: Request, _: ExperimenterDep, state: StateDep):
+    """A QR code of the enrolment link (for a class or a poster), as SVG (segno)."""
+    import segno
+    link = _join_link(study_id, state)
+    if link["path"] is None:
+        raise HTTPException(404, "no enrolment link yet")
+    svg = segno.make(join_url(request, link["path"]), error="m").svg_inline(
+        scale=4, dark="#111", light="#fff")
+    return Response(svg, media_type="image/svg+xml", headers={"Cache-Control": "no-store"})
 
 
 @router.get("/api/x/studies/{study_id}/runs", response_model=list[st.RunRow])

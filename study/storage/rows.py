@@ -60,7 +60,9 @@ class SubjectRow:
     participant_id: str | None = dataclasses.field(default=None, repr=False)
     join_params: dict = dataclasses.field(default_factory=dict, repr=False)
     completion_code: str | None = None
-    last_seen_at: float | None = None       # their page's last request or socket
+    #: their page's last request or socket (not part of the row's identity: it moves with
+    #: every visit)
+    last_seen_at: float | None = dataclasses.field(default=None, compare=False)
     abandoned_at: float | None = None       # withdrawn for inactivity (issue 24 §3)
 
     @property

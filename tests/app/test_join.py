@@ -261,3 +261,17 @@ def test_an_idle_participant_is_abandoned_and_their_slot_goes_to_the_next(client
     assert counts["abandoned"] == 1 and counts["complete"] == 1
     # the app's sweep uses the same rule, with the open sockets as the active ones
     assert abandon_now(state) == []       # everyone left was heard from just now
+
+
+def test_the_link_has_a_qr_code_of_its_full_address(client):
+    import segno
+    qr = "/api/x/studies/1/join-link/qr.svg"
+    assert client.get(qr, headers=AUTH).status_code == 404           # no link yet
+    path = _link(client)
+    r = client.get(qr, headers=AUTH)
+    assert r.status_code == 200 and r.headers["content-type"].startswith("image/svg+xml")
+    assert r.text == segno.make("http://testserver" + path, error="m").svg_inline(
+        scale=4, dark="#111", light="#fff")
+    _link(client)                                                      # a new link
+    assert client.get(qr, headers=AUTH).text != r.text
+    assert client.get(qr).status_code == 401                           # the experimenter's

@@ -94,6 +94,7 @@ def test_a_participant_joins_completes_and_is_sent_back_to_the_platform(tmp_path
         dash.wait_for_selector("#online:not(.hidden)")
         dash.click("#join-new")
         wait_js(dash, "document.getElementById('join-url').textContent.includes('/join/')")
+        wait_js(dash, "document.getElementById('join-qr').naturalWidth > 0")   # its QR code
         shown = dash.inner_text("#join-url")
         path = shown[shown.index("/join/"):].split("?")[0]
         link = f"{srv.url}{path}?PROLIFIC_PID=60ab12cd34ef56ab78cd90ef&STUDY_ID=st1&SESSION_ID=se1"
@@ -152,6 +153,12 @@ def test_a_participant_joins_completes_and_is_sent_back_to_the_platform(tmp_path
         wait_js(dash, "document.getElementById('join-counts').textContent"
                       ".includes('1 complete of 1')", 10000)
         assert "the link is closed" in dash.inner_text("#join-counts")
+        # the subjects list's filter: the one online subject is complete; none was added here
+        for value, rows in (("complete", 1), ("online", 1), ("lab", 0), ("progress", 0)):
+            dash.select_option("#filter", value)
+            wait_js(dash, "document.querySelectorAll('#subjects tbody tr').length === "
+                          f"{rows} && document.getElementById('filter-count').textContent"
+                          f".startsWith('{rows} of 1')", 10000)
         dash.screenshot(path=str(tmp_path / "dashboard.png"), full_page=True)
         store = st.open_store(str(srv.db))
         subs = st.list_subjects(store=store, study_id=1)

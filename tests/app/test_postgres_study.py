@@ -83,9 +83,11 @@ def test_a_study_on_postgresql_copies_to_sqlite_and_back_with_the_same_numbers(
             assert _close(base, r.to_dict()) == []
         # the report's text and tables are the same but for the line naming the database
         # and its hash (its figures are drawn from the same numbers, with random SVG ids)
+        # and the minute each was generated (the three may straddle one)
         reports = [build_report(store=s, analysis=r)
                    for s, r in zip((pg, copy, again), results)]
-        strip = [[ln for ln in re.sub(r"<svg.*?</svg>", "", rep, flags=re.S).splitlines()
+        strip = [[re.sub(r"Generated \d{4}-\d\d-\d\d \d\d:\d\d", "Generated …", ln)
+                  for ln in re.sub(r"<svg.*?</svg>", "", rep, flags=re.S).splitlines()
                   if "SHA-256 of its" not in ln] for rep in reports]
         assert len(strip[0]) > 100 and any("<td" in ln for ln in strip[0])
         assert strip[0] == strip[1] == strip[2]
