@@ -229,9 +229,12 @@ def join_link_qr(study_id: RowId, request: Request, _: ExperimenterDep, state: S
     link = _join_link(study_id, state)
     if link["path"] is None:
         raise HTTPException(404, "no enrolment link yet")
-    svg = segno.make(join_url(request, link["path"]), error="m").svg_inline(
-        scale=4, dark="#111", light="#fff")
-    return Response(svg, media_type="image/svg+xml", headers={"Cache-Control": "no-store"})
+    buf = io.BytesIO()
+    # a whole SVG document (svg_inline leaves out the namespace an <img> needs)
+    segno.make(join_url(request, link["path"]), error="m").save(
+        buf, kind="svg", scale=4, dark="#111", light="#fff")
+    return Response(buf.getvalue(), media_type="image/svg+xml",
+                    headers={"Cache-Control": "no-store"})
 
 
 @router.get("/api/x/studies/{study_id}/runs", response_model=list[st.RunRow])

@@ -270,8 +270,10 @@ def test_the_link_has_a_qr_code_of_its_full_address(client):
     path = _link(client)
     r = client.get(qr, headers=AUTH)
     assert r.status_code == 200 and r.headers["content-type"].startswith("image/svg+xml")
-    assert r.text == segno.make("http://testserver" + path, error="m").svg_inline(
-        scale=4, dark="#111", light="#fff")
+    want = io.BytesIO()
+    segno.make("http://testserver" + path, error="m").save(want, kind="svg", scale=4,
+                                                            dark="#111", light="#fff")
+    assert r.content == want.getvalue() and b'xmlns="http://www.w3.org/2000/svg"' in r.content
     _link(client)                                                      # a new link
     assert client.get(qr, headers=AUTH).text != r.text
     assert client.get(qr).status_code == 401                           # the experimenter's
