@@ -24,6 +24,7 @@ from .config import Settings, experimenter_token
 from .auth import AuthLimiter
 from .limits import BodyLimit
 from .pages import STATIC
+from .probe import Probes
 from .replay import Replays
 from .security import SecurityHeaders
 from .routes import experimenter, join, status, subject, viewer
@@ -105,6 +106,7 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
                          logins=ExperimenterSessions(settings.session_hours * 3600.0))
         if hub is not None:
             state.replays = Replays(store, hub, state.study)
+            state.probes = Probes(hub)
         app.state.lisc = state
         if cluster is not None:
             from .controls import run_command
@@ -131,6 +133,7 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
             await sessions.shutdown(timeout=0.6)
             if state.replays is not None:
                 state.replays.close_all()
+                state.probes.close_all()
             await asyncio.to_thread(writer.close, 0.6)
             if cluster is not None:   # after the samples are in: the next worker replays them
                 await asyncio.to_thread(cluster.close)

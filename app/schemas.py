@@ -128,6 +128,9 @@ class ScreenIn(_Strict):
     height: int = Field(ge=0, le=100_000)
     input: Literal["keyboard", "gamepad"] | None  # the device a key was pressed on
     fps: float | None = Field(default=None, ge=0, le=10_000)
+    # what ``fps`` counts: the study's own 3D view, or (a server without the view) a canvas
+    # redrawn with WebGL
+    probe: Literal["view", "canvas"] | None = None
     user_agent: str = Field(default="", max_length=1000)
 
 
@@ -136,6 +139,14 @@ class ScreenOut(_Out):
     reasons: list[str]         # what the device lacks, each with what would work
     link: str | None           # the platform's no-code address, for one who failed
     next: str | None           # the subject's own link, for one who passed
+
+
+class ProbeOut(_Out):
+    """A frame-rate probe of the study's view for the screening page: ``view`` is the
+    websocket path of its viser client (None on a server without the 3D view)."""
+    view: str | None
+    wait_s: float     # from the view's load to the first counted frame
+    count_s: float    # how long frames are counted
 
 
 class JoinLinkOut(_Out):

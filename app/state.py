@@ -13,6 +13,7 @@ from study.storage.writer import SampleWriter
 from .auth import AuthLimiter, ExperimenterSessions
 from .config import Settings
 from .live import SessionManager
+from .probe import Probes
 from .replay import Replays
 
 if TYPE_CHECKING:   # the viewer imports the app's heavier parts (viser)
@@ -24,7 +25,7 @@ __all__ = ["AppState"]
 @dataclasses.dataclass
 class AppState:
     """The server's parts: the settings, the store and its sample writer, the live runs,
-    the viewer hub (None with --no-viewer) and the replays, the experimenter token and its
+    the viewer hub (None with --no-viewer), the replays and the screening's view probes, the experimenter token and its
     failed-attempt backoff, and a cache of the loaded studies."""
     settings: Settings
     store: st.Store
@@ -34,6 +35,7 @@ class AppState:
     replays: Replays | None
     token: str
     limiter: AuthLimiter
+    probes: Probes | None = None
     logins: ExperimenterSessions = dataclasses.field(default_factory=ExperimenterSessions)
     _studies: dict = dataclasses.field(default_factory=dict)
     _lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)

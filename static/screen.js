@@ -1,6 +1,7 @@
 "use strict";
 // The browser and device check before consent (issue 24 §2): WebGL, the viewport, a key
-// or gamepad button pressed, and 3 s of WebGL drawing. The server judges the figures and
+// or gamepad button pressed, and the frame rate of the study's own 3D view over 3 s (a
+// WebGL canvas only on a server without the view). The server judges the figures and
 // either enrols the person (their own link follows) or records them as screened out.
 const $ = (id) => document.getElementById(id);
 const key = location.pathname.split("/")[2];
@@ -8,6 +9,56 @@ const key = location.pathname.split("/")[2];
 function webglContext() {
   try { return $("probe").getContext("webgl2") || $("probe").getContext("webgl"); }
   catch (_) { return null; }
+}
+
+const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+
+// Animation frames a second of window `w` over `ms`: how the subject page measures the
+// view's rendering during a run (viser draws on each animation frame of its window).
+function countFrames(w, ms) {
+  return new Promise((resolve) => {
+    let frames = 0, t0 = null;
+    const step = (t) => {
+      if (t0 === null) t0 = t;
+      else frames++;
+      if (t - t0 >= ms) resolve(Math.round(10 * frames * 1000 / (t - t0)) / 10);
+      else w.requestAnimationFrame(step);
+    };
+    w.requestAnimationFrame(step);
+  });
+}
+
+// The study's own view, moving as in a run (the server's probe), in a frame as large as
+// the subject page's: its frames a second, or null when it did not load within 30 s.
+// undefined when this server has no 3D view.
+async function viewProbe() {
+  let p;
+  for (let i = 0; ; i++) {
+    try { p = await lisc.request(`/api/join/${key}/probe`, {}); break; }
+    catch (e) {   // 503: as many checks as the server allows are running; wait a little
+      if (e.status !== 503 || i >= 150) throw e;
+      $("screen-status").textContent = "Many people are starting right now: the check " +
+        "begins in a moment…";
+      await sleep(2000);
+    }
+  }
+  if (!p.view) return undefined;
+  $("screen-status").textContent = "Checking the 3D view…";
+  const wrap = $("probe-wrap"), frame = $("probe-view");
+  $("probe").classList.add("hidden");
+  wrap.classList.remove("hidden");
+  const loaded = await Promise.race([
+    new Promise((r) => {
+      frame.addEventListener("load", () => r(true), {once: true});
+      frame.src = `/viewer/?websocket=${lisc.socketUrl(p.view)}`;
+    }),
+    sleep(30000).then(() => false)]);
+  if (!loaded) return null;
+  await sleep(1000 * p.wait_s);   // the scene arrives over the view's socket
+  const fps = await countFrames(frame.contentWindow, 1000 * p.count_s);
+  wrap.classList.add("hidden");
+  frame.src = "about:blank";
+  return fps;
 }
 
 // Frames a second of a canvas redrawn with WebGL on every animation frame, for `ms`.
@@ -61,7 +112,13 @@ async function run() {
   const figures = {webgl: !!gl, width: Math.round(window.innerWidth),
                    height: Math.round(window.innerHeight), input: null, fps: null,
                    user_agent: navigator.userAgent.slice(0, 300)};
-  if (gl) figures.fps = await fpsProbe(gl, 3000);
+  if (gl) {
+    let fps;
+    try { fps = await viewProbe(); }
+    catch (e) { $("page-err").textContent = e.message; return; }
+    if (fps === undefined) { figures.probe = "canvas"; figures.fps = await fpsProbe(gl, 3000); }
+    else { figures.probe = "view"; figures.fps = fps; }
+  }
   $("screen-status").textContent = "One more step:";
   figures.input = await inputCheck(60000);
   $("screen-status").textContent = "Thank you, one moment…";

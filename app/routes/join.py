@@ -9,6 +9,7 @@ log's lines of ``/join/…`` are redacted, query included).
 """
 from __future__ import annotations
 
+import asyncio
 from pathlib import Path
 
 import jinja2
@@ -24,7 +25,8 @@ from study.protocol.service import join
 
 from ..deps import StateDep
 from ..pages import STATIC
-from ..schemas import ScreenIn, ScreenOut
+from ..probe import ProbesFull
+from ..schemas import ProbeOut, ScreenIn, ScreenOut
 
 router = APIRouter()
 
@@ -125,6 +127,22 @@ def join_link(key: str, request: Request, state: StateDep):
                             headers={"Cache-Control": "no-store"})
 
 
+@router.post("/api/join/{key}/probe", response_model=ProbeOut)
+async def probe(key: str, state: StateDep):
+    """A frame-rate probe of the study's own view for the screening page (:mod:`app.probe`):
+    the page counts the frames of that view, the one the person would drive in."""
+    study = await asyncio.to_thread(_link_of, key, state)
+    if study is None:
+        raise HTTPException(404, "unknown link")
+    if state.probes is None:
+        return {"view": None, "wait_s": 0.0, "count_s": 3.0}
+    try:
+        k = state.probes.open(study)
+    except ProbesFull as e:
+        raise HTTPException(503, f"{e}: please wait a few seconds") from None
+    return {"view": f"/v/{k}", "wait_s": 2.5, "count_s": 3.0}
+
+
 @router.post("/api/join/{key}/screen", response_model=ScreenOut)
 def screen(key: str, body: ScreenIn, request: Request, state: StateDep):
     """The screening page's figures (issue 24 §2): judged here against the study's needs.
@@ -153,4 +171,9 @@ def screen(key: str, body: ScreenIn, request: Request, state: StateDep):
         subject = _enrol(state, study, request, pid)
     except Refused as r:
         raise HTTPException(r.status, str(r)) from None
+    if not known:   # the device the subject takes part on, for the study's records
+        st.log_event(store=state.store, kind="subject_screened_in", study_id=study.id,
+                     subject_id=subject.id,
+                     detail={**{k: v for k, v in figures.items() if k != "user_agent"},
+                             "user_agent": figures["user_agent"][:200]})
     return {"passed": True, "reasons": [], "link": None, "next": f"/s/{subject.token}"}

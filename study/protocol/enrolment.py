@@ -47,7 +47,7 @@ class Screening:
     min_width: int = 1024       # px of the browser's viewport
     min_height: int = 600
     input: str = "keyboard"     # one of INPUTS: the device the person must press a key on
-    min_fps: float = 20.0       # frames per second of a 3 s WebGL drawing probe
+    min_fps: float = 20.0       # frames per second of the study's 3D view over 3 s
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,9 +170,14 @@ def screening_problems(cfg: Screening, figures: dict) -> list[str]:
     fps = figures.get("fps")
     if cfg.webgl and figures.get("webgl") is True and cfg.min_fps > 0 and \
             (not isinstance(fps, (int, float)) or fps < cfg.min_fps):
-        out.append(f"The 3D view runs too slowly on this device ({fps} frames a second; the "
-                   f"study needs {cfg.min_fps:.0f}). Close other programs and tabs, or use a "
-                   "faster computer.")
+        if isinstance(fps, (int, float)):
+            out.append(f"The 3D view runs too slowly on this device ({fps:g} frames a second; "
+                       f"the study needs {cfg.min_fps:.0f}). Close other programs and tabs, "
+                       "or use a faster computer.")
+        else:
+            out.append("The 3D view did not start on this device. A current Chrome, Firefox, "
+                       "Edge or Safari on a computer shows it; check the connection and try "
+                       "again.")
     return out
 
 

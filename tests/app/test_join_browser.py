@@ -12,6 +12,7 @@ import pytest
 from study import storage as st
 
 from .conftest import TOKEN, Server, api
+from .pixels import classes, load
 from .test_web import Recorder, scan_blinding, wait_js
 
 pytestmark = pytest.mark.e2e   # a real server process and a real browser
@@ -222,18 +223,26 @@ def test_screening_turns_away_a_small_window_and_a_browser_without_webgl(
         tmp_path, browser, browser_without_webgl):
     """Issue 24 §2 in Chromium: a 320 × 240 window and a browser with WebGL off are told why
     and what would work, recorded as screened out, and take no slot; a 1280 × 800 window
-    with WebGL passes on to consent."""
+    with WebGL passes on to consent. The frame rate is the study's own 3D view's, moving
+    as in a run (the screenshot during the check shows its scene), and the figures of the
+    one who passed are recorded with their subject. (min_fps is 1: software WebGL draws
+    the view at 1280 × 800 at about 15 fps, which is the point of probing the real view.)"""
     study = ('name = "screened"\nseed = 4\n[enrolment]\nopen = true\nplatform = "prolific"\n'
              'no_code_url = "https://app.prolific.com/submissions/complete?cc=NOCODE"\n'
-             '[enrolment.screening]\nmin_width = 1024\nmin_height = 600\n')
-    srv = Server(tmp_path, viewer=False, study_text=study)
+             '[enrolment.screening]\nmin_width = 1024\nmin_height = 600\nmin_fps = 1\n')
+    srv = Server(tmp_path, study_text=study)
     try:
         path = api(srv.url, "/api/x/studies/1/join-link", {})["path"]
 
-        def check(b, viewport, pid):
+        def check(b, viewport, pid, shot=None):
             ctx = b.new_context(viewport=viewport)
             page = ctx.new_page()
             page.goto(f"{srv.url}{path}?PROLIFIC_PID={pid}")
+            if shot is not None:   # the probe's view, while its frames are counted
+                page.wait_for_selector("#probe-wrap:not(.hidden)", timeout=20000)
+                box = page.locator("#probe-wrap").bounding_box()
+                page.wait_for_timeout(2000)
+                page.screenshot(path=str(shot), clip=box)
             page.wait_for_selector("#screen-key:not(.hidden)", timeout=20000)
             page.keyboard.press("ArrowRight")
             deadline = time.time() + 20
@@ -251,16 +260,25 @@ def test_screening_turns_away_a_small_window_and_a_browser_without_webgl(
         reasons = page.inner_text("#screen-reasons")
         assert "does not show 3D graphics (WebGL" in reasons and "too small" not in reasons
         ctx.close()
-        ctx, page = check(browser, {"width": 1280, "height": 800}, "GOOD1")
+        shot = tmp_path / "probe.png"
+        ctx, page = check(browser, {"width": 1280, "height": 800}, "GOOD1", shot=shot)
         page.wait_for_selector("#consent.on", timeout=20000)
         ctx.close()
+        seen = classes(load(shot))
+        assert seen["road"] > 5000 and seen["ground"] > 50000 and seen["reference"] > 100 \
+            and seen["tractor"] > 100, seen
         store = st.open_store(str(srv.db))
         try:
             subs = st.list_subjects(store=store, study_id=1)
             out = st.list_events(store=store, study_id=1, kind="subject_screened_out")
+            passed = st.list_events(store=store, study_id=1, kind="subject_screened_in")
         finally:
             store.close()
         assert [s.participant_id for s in subs] == ["GOOD1"] and subs[0].slot == 0
+        assert [e.subject_id for e in passed] == [subs[0].id]
+        d = passed[0].detail
+        assert d["probe"] == "view" and 1 <= d["fps"] <= 240 and d["width"] == 1280, d
+        assert "GOOD1" not in repr(d)
         assert sorted((e.detail["webgl"], e.detail["width"]) for e in out) == \
             [(False, 1280), (True, 320)]
         assert all(e.detail["fps"] is None or e.detail["fps"] > 0 for e in out)

@@ -93,3 +93,85 @@ def test_the_rule_says_what_would_work():
         parse_config({"enrolment": {"open": True, "screening": {"input": "mouse"}}})
     with pytest.raises(ConfigError, match="enrolment.screening: unknown field"):
         parse_config({"enrolment": {"open": True, "screening": {"min_dpi": 1}}})
+
+
+def test_the_probe_and_the_passers_figures(client):
+    """Without the 3D view the server offers no view to probe (the page then draws a WebGL
+    canvas, and says so in ``probe``); one who passes has their figures recorded with their
+    subject, never their id."""
+    key = client.join_path.rsplit("/", 1)[-1]
+    r = client.post(f"/api/join/{key}/probe", json={})
+    assert r.status_code == 200 and r.json()["view"] is None, r.text
+    assert client.post("/api/join/" + "y" * 24 + "/probe", json={}).status_code == 404
+    r = client.post(f"/api/join/{key}/screen?PROLIFIC_PID=FIT1",
+                    json={**GOOD, "probe": "canvas"}).json()
+    assert r["passed"]
+    store = client.app.state.lisc.store
+    ev = st.list_events(store=store, study_id=1, kind="subject_screened_in")
+    (sub,) = st.list_subjects(store=store, study_id=1)
+    assert [e.subject_id for e in ev] == [sub.id]
+    assert ev[0].detail["probe"] == "canvas" and ev[0].detail["fps"] == 58.0
+    assert "FIT1" not in repr(ev[0].detail)
+    bad = client.post(f"/api/join/{key}/screen?PROLIFIC_PID=X2", json={**GOOD, "probe": "x"})
+    assert bad.status_code == 422
+    # a view that never started is told apart from a slow one
+    (why,) = screening_problems(Screening(), {**GOOD, "fps": None})
+    assert "did not start" in why and "None" not in why
+
+
+class _Hub:
+    """The viewer hub's key book, without viser."""
+
+    def __init__(self):
+        self.keys, self.dropped = {}, []
+
+    def new_key(self, on_connect, on_disconnect, **_):
+        k = f"k{len(self.keys)}"
+        self.keys[k] = (on_connect, on_disconnect)
+        return k
+
+    def drop_key(self, key):
+        self.dropped.append(key)
+
+
+def test_probes_are_bounded_and_end(monkeypatch):
+    """At most MAX_OPEN probes at once (each is a viser client and a scene); a further one is
+    refused until one ends; an unclaimed key ends by itself, and a closed view's key ends."""
+    import asyncio
+    from types import SimpleNamespace
+
+    from app import probe as pr
+    from study.protocol.config import StudyConfig
+    monkeypatch.setattr(pr, "UNCLAIMED_S", 0.2)
+    study = SimpleNamespace(config=StudyConfig(), params=SimpleNamespace(v=3.0))
+
+    async def go():
+        hub = _Hub()
+        probes = pr.Probes(hub)
+        keys = [probes.open(study) for _ in range(pr.MAX_OPEN)]
+        with pytest.raises(pr.ProbesFull):
+            probes.open(study)
+        hub.keys[keys[0]][1]()            # its view closed: the key ends, a place is free
+        assert keys[0] in hub.dropped and len(probes) == pr.MAX_OPEN - 1
+        probes.open(study)
+        await asyncio.sleep(0.4)          # nobody connected: every key ended by itself
+        assert len(probes) == 0 and len(set(hub.dropped)) == pr.MAX_OPEN + 1
+    asyncio.run(go())
+
+
+def test_the_probe_route_gives_the_view_and_refuses_past_the_limit(tmp_path):
+    """With the 3D view, the probe is a viewer key of this server's own relay (``/v/…``);
+    past MAX_OPEN at once the route answers 503 with what to do, and the server goes on."""
+    from app.probe import MAX_OPEN
+    (tmp_path / "study.toml").write_text(STUDY)
+    app = create_app(Settings(db=str(tmp_path / "lisc.db"), study=str(tmp_path / "study.toml"),
+                              viewer=True, viewer_port=0, token=TOKEN))
+    with TestClient(app, follow_redirects=False) as c:
+        key = c.post("/api/x/studies/1/join-link", json={},
+                     headers=AUTH).json()["path"].rsplit("/", 1)[-1]
+        views = [c.post(f"/api/join/{key}/probe", json={}).json() for _ in range(MAX_OPEN)]
+        assert all(v["view"].startswith("/v/") and v["count_s"] == 3.0 for v in views)
+        assert len({v["view"] for v in views}) == MAX_OPEN
+        r = c.post(f"/api/join/{key}/probe", json={})
+        assert r.status_code == 503 and "wait a few seconds" in r.json()["detail"]
+        assert c.get("/api/x/health", headers=AUTH).status_code == 200
