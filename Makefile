@@ -49,7 +49,7 @@ run: $(STAMP)
 # Every test, in two layers: the fast layer (no server process, no browser) on every core,
 # then the e2e layer alone (its real-time servers and Chromium must not share the cores with
 # other tests). Both always run; the exit status fails if either did.
-FAST := -m 'not e2e' -n auto --dist loadscope
+FAST := -m 'not e2e' -n auto --dist loadscope --no-loadscope-reorder
 
 test: $(STAMP) chromium postgresql proxy
 	@rc=0; \

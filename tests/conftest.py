@@ -19,6 +19,28 @@ def _one_blas_thread():
         yield
 
 
+#: The fast layer's slowest modules, slowest first (their summed test time on the 2-core VM,
+#: 2026-12-21; docs/benchmarks.md). The Makefile runs the fast layer on two workers with
+#: whole modules as the unit (``--dist loadscope --no-loadscope-reorder``): handed out
+#: longest first, the two workers end together (xdist's own order, by the number of tests,
+#: left one worker running a long module alone at the end).
+SLOWEST_FIRST = (
+    "tests/study/test_lisc_share.py", "tests/test_cli.py", "tests/controllers/test_lisc_task.py",
+    "tests/controllers/test_nash.py", "tests/study/test_cohort.py",
+    "tests/app/test_postgres_study.py", "tests/app/test_join.py",
+    "tests/app/test_session_bot.py", "tests/study/test_end_to_end.py",
+    "tests/app/test_live_run.py", "tests/controllers/test_design.py",
+    "tests/app/test_routes.py", "tests/study/test_virtual_subject.py",
+    "tests/study/test_statistics.py", "tests/study/test_store_contract.py",
+    "tests/app/test_cluster.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {m: i for i, m in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(20261214)

@@ -22,8 +22,12 @@ from study.storage.copy import content_digest, table_digests
 from .test_session_bot import AUTH, STUDY, TOKEN, _sessions
 
 
-@pytest.fixture
-def pg_study(pg_url, tmp_path):
+@pytest.fixture(scope="module")
+def pg_study(pg_cluster, tmp_path_factory):
+    """A study of 3 headless subjects on PostgreSQL, made once: the tests only read it (a
+    copy over it is refused and leaves it as it was)."""
+    pg_url = pg_cluster.new_database()
+    tmp_path = tmp_path_factory.mktemp("pg_study")
     (tmp_path / "study.toml").write_text(STUDY)
     app = create_app(Settings(db=pg_url, study=str(tmp_path / "study.toml"), viewer=False,
                               token=TOKEN, countdown_s=0.0, state_every=1))
@@ -136,7 +140,7 @@ def test_the_cli_reads_a_postgresql_study_and_refuses_a_copy_over_one(pg_study, 
         assert main(argv) == 2, argv
         err = capsys.readouterr().err
         assert err.startswith("lisc: error: --") and "cannot connect" in err, (argv, err)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.db", "r.html", "study.toml"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.db", "r.html"]
 
 
 def test_a_pilot_into_postgresql_analyses_as_its_sqlite_twin(pg_url, tmp_path, capsys):

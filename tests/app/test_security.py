@@ -426,8 +426,11 @@ def test_stored_scripts_do_not_run_in_any_page(srv, browser):
 
 def test_slow_or_idle_connections_are_closed(srv):
     """Slowloris: a connection that sends nothing, or trickles its headers, is closed
-    10 s after it opened (uvicorn alone kept both open for good)."""
-    for mode in ("idle", "trickle"):
+    10 s after it opened (uvicorn alone kept both open for good). Both at once: each waits
+    out its own 10 s."""
+    closed_after = {}
+
+    def watch(mode):
         s = socket.create_connection(("127.0.0.1", srv.port))
         s.settimeout(0.5)
         t0, closed = time.monotonic(), None
@@ -447,6 +450,14 @@ def test_slow_or_idle_connections_are_closed(srv):
                 break
             time.sleep(0.5)
         s.close()
+        closed_after[mode] = closed
+    threads = [threading.Thread(target=watch, args=(m,)) for m in ("idle", "trickle")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for mode in ("idle", "trickle"):
+        closed = closed_after[mode]
         assert closed is not None and 9 <= closed <= 12, (mode, closed)
         count("slow connections closed after 10 s")
 

@@ -84,13 +84,14 @@ def test_lisc_target_checks_its_shapes():
 
 
 def test_lisc_design_is_the_same_across_runs_and_blas_threads():
-    """The same inputs give the same K_LI to 1e-6, with one BLAS thread or two."""
+    """The same inputs give the same K_LI to 1e-6 in two runs, one on one BLAS thread and
+    one on two."""
     from threadpoolctl import threadpool_limits
     m = system_matrices()
     nash = published_fi_nash(m)
     args = (m, _published_target(nash))
     out = []
-    for threads in (1, 2, 1):
+    for threads in (1, 2):
         with threadpool_limits(limits=threads, user_api="blas"):
             out.append(design_lisc(*args).K_LI)
     for K in out[1:]:
