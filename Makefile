@@ -46,15 +46,22 @@ proxy:
 run: $(STAMP)
 	$(BIN)/lisc serve --db data/lisc.db
 
-# Every test, in two layers: the fast layer (no server process, no browser) on every core,
-# then the e2e layer alone (its real-time servers and Chromium must not share the cores with
-# other tests). Both always run; the exit status fails if either did.
+# Every test, in three passes: the fast layer (no server process, no browser) on every core;
+# the e2e tests (real servers, Chromium) on two workers, whole modules at a time (they wait
+# on real time far more than they compute: 0.5 of a core on average); then, one at a time,
+# the e2e tests marked `alone`, whose figures are real-time ones (a bystander's missed
+# ticks, the scheduler's drift) and must not share the cores with other tests. Modules go
+# out slowest first (tests/conftest.py). Every pass always runs; the exit status fails if
+# any did.
 FAST := -m 'not e2e' -n auto --dist loadscope --no-loadscope-reorder
+E2E := -m 'e2e and not alone' -n 2 --dist loadscope --no-loadscope-reorder
+ALONE := -m 'e2e and alone'
 
 test: $(STAMP) chromium postgresql proxy
 	@rc=0; \
 	$(BIN)/python -m pytest $(FAST) || rc=$$?; \
-	$(BIN)/python -m pytest -m e2e || rc=$$?; \
+	$(BIN)/python -m pytest $(E2E) || rc=$$?; \
+	$(BIN)/python -m pytest $(ALONE) || rc=$$?; \
 	exit $$rc
 
 test-fast: $(STAMP) postgresql proxy

@@ -33,6 +33,9 @@ SLOWEST_FIRST = (
     "tests/app/test_routes.py", "tests/study/test_virtual_subject.py",
     "tests/study/test_statistics.py", "tests/study/test_store_contract.py",
     "tests/app/test_cluster.py",
+    # the e2e pass on two workers (slowest first, 2026-12-21)
+    "tests/app/test_pages.py", "tests/app/test_workers.py", "tests/app/test_join_browser.py",
+    "tests/app/test_web.py", "tests/app/test_postgres_server.py",
 )
 
 

@@ -141,6 +141,8 @@ def viewer_key(srv: Server, tok: str) -> str:
                     await asyncio.wait_for(ws.recv(), 0.5)
                 except asyncio.TimeoutError:
                     pass
+                except websockets.exceptions.ConnectionClosed:
+                    return   # the server stopped (a SIGTERM test): 1012, as it should
     t = threading.Thread(target=lambda: asyncio.run(go()), daemon=True)
     t.start()
     if not ready.wait(20):

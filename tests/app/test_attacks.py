@@ -14,7 +14,9 @@ import pytest
 from .attacks import Bystanders, header_flood, missed_between, ticks
 from .conftest import TOKEN, Server, http
 
-pytestmark = pytest.mark.e2e   # a real server process
+pytestmark = [pytest.mark.e2e, pytest.mark.alone]   # a real server process
+# alone: it counts a bystander's missed ticks, so it runs after the parallel e2e pass, on
+# cores no other test uses
 
 STUDY = 'name = "attacks"\nfamiliarisation_s = 60.0\nrun_s = 60.0\n'
 

@@ -14,7 +14,9 @@ from .conftest import SubjectSocket, TOKEN, Server, api, new_subject, wait_writt
 from .faults import kill_cycle
 
 
-pytestmark = pytest.mark.e2e   # a real server process or a real browser
+pytestmark = [pytest.mark.e2e, pytest.mark.alone]   # a real server process or a real browser
+# alone: it counts a bystander's missed ticks, so it runs after the parallel e2e pass, on
+# cores no other test uses
 
 
 @pytest.mark.parametrize("kill_at_s", [0.9, 3.3])

@@ -15,7 +15,9 @@ from .conftest import Server, SubjectSocket, api, http, new_subject
 from .integrity import (lost_database_case, running, sigterm_case, sigterm_locked_case,
                         stall_case, two_servers_case, until)
 
-pytestmark = [pytest.mark.slow, pytest.mark.e2e]   # real server processes
+pytestmark = [pytest.mark.slow, pytest.mark.e2e, pytest.mark.alone]   # real server processes
+# alone: it counts missed ticks under load, so it runs after the parallel e2e pass, on cores
+# no other test uses
 
 
 def _busy_processes(n=2):

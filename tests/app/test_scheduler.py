@@ -66,6 +66,7 @@ def test_pause_resume_is_not_a_miss():
 
 @pytest.mark.slow
 @pytest.mark.e2e   # 30 s of real time: the whole suite runs it, not the fast layer
+@pytest.mark.alone   # a drift figure: on cores no other test uses
 def test_real_time_drift_over_30_s():
     """30 s at 25 Hz on the monotonic clock: no drift, lateness recorded (generous bound)."""
     s = FixedRateScheduler(0.04, MonotonicClock())

@@ -19,7 +19,9 @@ from .attacks import run_async
 from .conftest import TOKEN, Server, SubjectSocket, api, http, new_subject, wait_written
 
 
-pytestmark = pytest.mark.e2e   # a real server process or a real browser
+pytestmark = [pytest.mark.e2e, pytest.mark.alone]   # a real server process or a real browser
+# alone: it counts a bystander's missed ticks, so it runs after the parallel e2e pass, on
+# cores no other test uses
 
 COUNTS: dict = {}
 
