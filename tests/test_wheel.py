@@ -56,7 +56,7 @@ def test_the_installed_package_is_the_wheel(installed):
     assert app_file.startswith(str(venv)) and static.startswith(str(venv))
     assert {f.name for f in Path(static).iterdir()} >= {
         "subject.html", "subject.js", "dashboard.html", "dashboard.js", "login.html",
-        "login.js", "socket-worker.js", "style.css", "unknown-link.html"}
+        "login.js", "socket-worker.js", "style.css"}
 
 
 def test_the_wheel_serves_every_page(installed):

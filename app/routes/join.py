@@ -10,38 +10,20 @@ log's lines of ``/join/…`` are redacted, query included).
 from __future__ import annotations
 
 import asyncio
-from pathlib import Path
 
-import jinja2
-from fastapi import APIRouter, Request
-from fastapi.responses import HTMLResponse, RedirectResponse
-
-from fastapi import HTTPException
-from fastapi.responses import FileResponse
+from fastapi import APIRouter, HTTPException, Request
+from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 
 from study import storage as st
 from study.protocol.enrolment import participant_hash, participant_id_problem, screening_problems
 from study.protocol.service import join
 
 from ..deps import StateDep
-from ..pages import STATIC
+from ..pages import STATIC, message_page
 from ..probe import ProbesFull
 from ..schemas import ProbeOut, ScreenIn, ScreenOut
 
 router = APIRouter()
-
-_PAGES = jinja2.Environment(loader=jinja2.FileSystemLoader(Path(__file__).parent.parent /
-                                                           "templates"),
-                            autoescape=True, undefined=jinja2.StrictUndefined)
-
-
-def message_page(status: int, page_id: str, title: str, *paragraphs: str,
-                 link: str | None = None, link_text: str = "") -> HTMLResponse:
-    """A page that says what happened (autoescaped: no text becomes markup)."""
-    html = _PAGES.get_template("message.html").render(
-        page_id=page_id, title=title, paragraphs=paragraphs, link=link, link_text=link_text)
-    return HTMLResponse(html, status_code=status, headers={"Cache-Control": "no-store"})
-
 
 def _unknown() -> HTMLResponse:
     return message_page(404, "unknown-link", "This link does not work",

@@ -18,7 +18,7 @@ from study import storage as st
 from study.protocol.texts import subject_texts
 from study.protocol.steps import ProtocolError, n_runs, steps
 
-from ..pages import STATIC
+from ..pages import STATIC, message_page
 from ..deps import StateDep, StoreDep
 from ..schemas import (ClientMessage, FinalIn, OkOut, QuestionnaireIn, QuestionnaireOut,
                        SubjectStateOut)
@@ -47,15 +47,20 @@ SubjectDep = Annotated[st.SubjectRow, Depends(subject_of)]
 @router.get("/s/", include_in_schema=False)
 def subject_page_without_token():
     """A subject link cut before its token: the same page as an unknown link, not JSON."""
-    return FileResponse(STATIC / "unknown-link.html", media_type="text/html", status_code=404)
+    return _unknown_link()
+
+
+def _unknown_link():
+    return message_page(404, "unknown-link", "This link does not work",
+                        "The address may be incomplete or mistyped, or it belongs to a session "
+                        "that no longer exists. Please ask the experimenter for your link.")
 
 
 @router.get("/s/{token}", include_in_schema=False)
 def subject_page(token: str, store: StoreDep):
     s = st.get_subject_by_token(store=store, token=token) if len(token) < 100 else None
     if s is None:   # a person opened this link: a page that says what to do, not JSON
-        return FileResponse(STATIC / "unknown-link.html", media_type="text/html",
-                            status_code=404)
+        return _unknown_link()
     return FileResponse(STATIC / "subject.html", media_type="text/html")
 
 

@@ -31,7 +31,7 @@ from study.storage.queries import (add_subject, append_event, complete_run, crea
                                    lateness_p99, list_events, list_questionnaires, list_runs,
                                    list_studies, list_subjects, log_event, running_run,
                                    join_subject, set_join_key, study_by_join_key, id_key,
-                                   touch_subject, abandon_subject, subject_of_participant,
+                                   abandon_subject, subject_of_participant,
                                    samples_frame,
                                    save_questionnaire, set_final_notes, set_subject_step,
                                    withdraw_subject)
@@ -77,7 +77,7 @@ def lock_for_server(db: str, worker: str | None = None):
 
 __all__ = ["Store", "beside", "describe", "is_url", "DatabaseInUse", "NotFound", "StoreError",
            "DRIVER_ERRORS", "first_line", "LinkClosed", "join_subject", "set_join_key",
-           "study_by_join_key", "id_key", "touch_subject", "abandon_subject", "subject_of_participant", "DatabaseLock", "file_identity", "lock_database", "MIGRATIONS",
+           "study_by_join_key", "id_key", "abandon_subject", "subject_of_participant", "DatabaseLock", "file_identity", "lock_database", "MIGRATIONS",
            "SAMPLE_COLUMNS", "SCHEMA_VERSION", "migrate", "RUN_QUALITY", "EventRow",
            "QuestionnaireRow", "RunRow", "StudyRow", "SubjectRow", "DEFAULT_DB", "SqliteStore",
            "connect", "insert_samples", "lisc_database_problem", "open_sqlite", "open_store",

@@ -26,7 +26,7 @@ __all__ = ["append_event", "insert_study", "get_study", "list_studies", "add_sub
            "get_subject", "get_subject_by_token", "list_subjects", "withdraw_subject",
            "set_subject_step", "set_final_notes", "create_run", "finish_run", "complete_run",
            "get_run", "running_run", "list_runs", "join_subject", "set_join_key",
-           "study_by_join_key", "id_key", "LinkClosed", "subject_of_participant", "touch_subject", "abandon_subject", "interrupt_running_runs", "save_questionnaire",
+           "study_by_join_key", "id_key", "LinkClosed", "subject_of_participant", "abandon_subject", "interrupt_running_runs", "save_questionnaire",
            "list_questionnaires", "log_event", "list_events", "get_samples", "samples_frame",
            "lateness_p99"]
 
@@ -204,15 +204,6 @@ def withdraw_subject(*, store: Store, subject_id: int, reason: str) -> SubjectRo
                detail={"reason": reason.strip(), "slot": r["slot"]})
         return SubjectRow.from_sql(c.execute("SELECT * FROM subjects WHERE id = ?",
                                              (subject_id,)).fetchone())
-
-
-def touch_subject(*, store: Store, subject_id: int, now: float | None = None,
-                  every_s: float = 30.0) -> None:
-    """The subject's page was heard from (at most one write per ``every_s``)."""
-    now = time.time() if now is None else now
-    with store.tx() as c:
-        c.execute("UPDATE subjects SET last_seen_at = ? WHERE id = ? AND "
-                  "(last_seen_at IS NULL OR last_seen_at < ?)", (now, subject_id, now - every_s))
 
 
 def abandon_subject(*, store: Store, subject_id: int, idle_s: float, now: float) -> bool:
