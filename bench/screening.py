@@ -11,19 +11,17 @@ the run's: a device it lets through must draw the run at the study's ``min_fps``
 """
 from __future__ import annotations
 
-import json
 import os
 import platform
 import sys
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from study import storage as st
-from tests.app.conftest import CHROMIUM, CHROMIUM_ARGS, TOKEN, Server
+from tests.app.conftest import CHROMIUM, CHROMIUM_ARGS, Server, api
 
 STUDY = ('familiarisation_s = 600.0\nrun_s = 10.0\n[enrolment]\nopen = true\n'
          'platform = "prolific"\n[enrolment.screening]\nmin_width = 200\nmin_height = 200\n'
@@ -31,17 +29,9 @@ STUDY = ('familiarisation_s = 600.0\nrun_s = 10.0\n[enrolment]\nopen = true\n'
 WINDOWS = ((1280, 900), (1024, 700), (640, 480))
 
 
-def api(url, body=None):
-    req = urllib.request.Request(url, data=None if body is None else json.dumps(body).encode(),
-                                 headers={"Authorization": f"Bearer {TOKEN}",
-                                          "Content-Type": "application/json"},
-                                 method="POST" if body is not None else "GET")
-    return json.loads(urllib.request.urlopen(req).read())
-
-
 def probe(b, srv, vp, pid) -> dict:
     """The screening page's figures for one window (read back from the audit log)."""
-    path = api(f"{srv.url}/api/x/studies/1/join-link", {})["path"]
+    path = api(srv.url, "/api/x/studies/1/join-link", {})["path"]
     ctx = b.new_context(viewport={"width": vp[0], "height": vp[1]})
     page = ctx.new_page()
     page.goto(f"{srv.url}{path}?PROLIFIC_PID={pid}")
@@ -60,7 +50,7 @@ def probe(b, srv, vp, pid) -> dict:
 def run_fps(b, srv, vp) -> float:
     """The subject page's own frame count (frames a second of the view's window, averaged
     over 8 s of a familiarisation run)."""
-    link = api(f"{srv.url}/api/x/studies/1/subjects", {"code": f"R{vp[0]}x{vp[1]}"})["link"]
+    link = api(srv.url, "/api/x/studies/1/subjects", {"code": f"R{vp[0]}x{vp[1]}"})["link"]
     ctx = b.new_context(viewport={"width": vp[0], "height": vp[1]})
     page = ctx.new_page()
     page.goto(srv.url + link)
