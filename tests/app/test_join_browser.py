@@ -238,11 +238,15 @@ def test_screening_turns_away_a_small_window_and_a_browser_without_webgl(
             ctx = b.new_context(viewport=viewport)
             page = ctx.new_page()
             page.goto(f"{srv.url}{path}?PROLIFIC_PID={pid}")
-            if shot is not None:   # the probe's view, while its frames are counted
+            if shot is not None:   # the probe's view, once its scene is in (a loaded
+                # machine takes longer to build it), while its frames are counted
                 page.wait_for_selector("#probe-wrap:not(.hidden)", timeout=20000)
                 box = page.locator("#probe-wrap").bounding_box()
-                page.wait_for_timeout(2000)
-                page.screenshot(path=str(shot), clip=box)
+                while page.is_visible("#probe-wrap"):
+                    page.screenshot(path=str(shot), clip=box)
+                    if classes(load(shot))["ground"] > 50000:
+                        break
+                    page.wait_for_timeout(300)
             page.wait_for_selector("#screen-key:not(.hidden)", timeout=20000)
             page.keyboard.press("ArrowRight")
             deadline = time.time() + 20
