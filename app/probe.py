@@ -21,6 +21,7 @@ import logging
 
 import numpy as np
 
+from controllers.references import TICK_S   # the scene moves as often as a run's does
 from study.protocol.steps import StepKind, course
 
 from .scene import SceneView
@@ -35,9 +36,6 @@ MAX_OPEN = 8
 PROBE_S = 8.0
 #: A key whose client has not connected by then ends (s).
 UNCLAIMED_S = 20.0
-#: The run's tick (s): the probe's scene moves as often as a run's does.
-TICK_S = 0.04
-
 log = logging.getLogger("lisc.probe")
 
 

@@ -138,6 +138,7 @@ def screen(key: str, body: ScreenIn, request: Request, state: StateDep):
         raise HTTPException(400, problem)
     e = study.config.enrolment
     figures = body.model_dump()
+    recorded = {**figures, "user_agent": figures["user_agent"][:200]}   # what the log keeps
     problems = screening_problems(e.screening, figures) if e.screening is not None else []
     known = pid is not None and st.subject_of_participant(
         store=state.store, study_id=study.id, participant_id=pid) is not None
@@ -145,9 +146,7 @@ def screen(key: str, body: ScreenIn, request: Request, state: StateDep):
         st.log_event(store=state.store, kind="subject_screened_out", study_id=study.id,
                      detail={"participant_hash": participant_hash(
                                  st.id_key(store=state.store, study_id=study.id), pid),
-                             "reasons": len(problems),
-                             **{k: v for k, v in figures.items() if k != "user_agent"},
-                             "user_agent": figures["user_agent"][:200]})
+                             "reasons": len(problems), **recorded})
         return {"passed": False, "reasons": problems, "link": e.no_code_url, "next": None}
     try:
         subject = _enrol(state, study, request, pid)
@@ -156,6 +155,5 @@ def screen(key: str, body: ScreenIn, request: Request, state: StateDep):
     if not known:   # the device the subject takes part on, for the study's records
         st.log_event(store=state.store, kind="subject_screened_in", study_id=study.id,
                      subject_id=subject.id,
-                     detail={**{k: v for k, v in figures.items() if k != "user_agent"},
-                             "user_agent": figures["user_agent"][:200]})
+                     detail=recorded)
     return {"passed": True, "reasons": [], "link": None, "next": f"/s/{subject.token}"}
