@@ -182,8 +182,11 @@ def insert_samples(conn: sqlite3.Connection, run_id: int, rows) -> None:
 def _insert_batches(conn: sqlite3.Connection, batches) -> None:
     # One executemany for the whole commit: a live commit holds one batch per run and tick
     # (3,750 one-row batches at 300 sessions), and a call per batch cost more than its row.
-    conn.executemany(_INSERT_SAMPLES, [(run_id, int(r[0]), *r[1:]) for run_id, rows in batches
-                                       for r in rows.tolist()])
+    # A generator, not a list: each row's parameters are made just before sqlite binds them
+    # and freed after, between steps that release the GIL. A list of a commit's rows was
+    # one long hold of the GIL and enough new objects to set off the GC in this thread.
+    conn.executemany(_INSERT_SAMPLES, ((run_id, int(r[0]), *r[1:]) for run_id, rows in batches
+                                       for r in rows.tolist()))
 
 
 #: The sample writer's commit on an SQLite connection.

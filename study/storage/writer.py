@@ -1,4 +1,4 @@
-"""The sample writer: the 25 Hz loops hand rows to a queue and never wait; one thread owns
+"""The sample writer: the 25 Hz loops hand rows over and never wait; one thread owns
 its own connection, batches the rows and commits at least every ``flush_interval`` seconds
 (default 0.5 s), so a crash loses at most the last second.
 
@@ -9,7 +9,7 @@ database takes writes again, each run's dropped rows are written to the audit lo
 (``samples_dropped``, with the count and the error).
 
 Audit events raised on the server's event loop (pauses, sockets, rejected messages) go
-through the same queue (:meth:`event`), so the loop never waits on a locked database.
+through a queue (:meth:`event`), so the loop never waits on a locked database.
 
 The database file removed or replaced under the server (``rm``, ``mv other.db lisc.db``, a
 copy over it in place) is noticed at the next commit interval: the path no longer names the
@@ -88,6 +88,13 @@ class SampleWriter:
         self.flush_interval = float(flush_interval)
         self.max_buffer_rows = int(max_buffer_rows)
         self._q: queue.SimpleQueue = queue.SimpleQueue()
+        # Rows come through a list of their own, not the queue: a live run submits one row
+        # per tick (3,750 items a second at 150 sessions), and taking them one by one off a
+        # queue was the thread's longest hold of the GIL, which the loop waits for after
+        # each of its system calls. The thread takes the whole list at once.
+        self._handed: list = []        # [(run_id, ndarray)] submitted, not yet taken
+        self._handed_rows = 0
+        self._hand_lock = threading.Lock()
         self._pending: list = []       # [(run_id, ndarray)] not yet committed
         self._pending_rows = 0
         self.committed_rows = 0
@@ -107,7 +114,9 @@ class SampleWriter:
         """
         if copy or not isinstance(rows, np.ndarray) or rows.ndim != 2:
             rows = np.array(rows, dtype=float, copy=True, ndmin=2)
-        self._q.put((int(run_id), rows))
+        with self._hand_lock:
+            self._handed.append((int(run_id), rows))
+            self._handed_rows += len(rows)
 
     def event(self, kind: str, *, study_id=None, subject_id=None, run_id=None,
               detail=None) -> None:
@@ -130,7 +139,7 @@ class SampleWriter:
 
     def status(self) -> dict:
         return {"error": self.fatal or self.error, "fatal": self.fatal is not None,
-                "rescue_path": self.rescue_path, "unsaved_path": self.unsaved_path, "pending_rows": self._pending_rows + self._q.qsize(),
+                "rescue_path": self.rescue_path, "unsaved_path": self.unsaved_path, "pending_rows": self._pending_rows + self._handed_rows,
                 "committed_rows": self.committed_rows, "dropped_rows": self.dropped_rows,
                 "pending_events": len(self._events), "dropped_events": self.dropped_events,
                 "seconds_since_commit": time.monotonic() - self.last_commit,
@@ -148,6 +157,18 @@ class SampleWriter:
         self._q.put(("stop", None))
         self._wake.set()
         self._thread.join(max(0.0, t_end - time.monotonic()))
+
+    def _take_handed(self) -> None:
+        """Take every row submitted so far into the pending buffer (within its bound)."""
+        with self._hand_lock:
+            handed, n = self._handed, self._handed_rows
+            self._handed, self._handed_rows = [], 0
+        if n <= self.max_buffer_rows - self._pending_rows:
+            self._pending.extend(handed)
+            self._pending_rows += n
+        else:
+            for item in handed:
+                self._take(item)
 
     def _take(self, item) -> None:
         run_id, rows = item
@@ -324,8 +345,8 @@ class SampleWriter:
                         self._events.append(payload)
                     else:
                         self.dropped_events += 1
-                else:
-                    self._take((kind, payload))
+            # after the queue: every row submitted before a flush or a stop was asked for
+            self._take_handed()
             if waiters or stop or time.monotonic() >= next_commit:
                 if stop and conn is not None and not self._pg:
                     # A shutdown must end in time whatever holds the database's lock.

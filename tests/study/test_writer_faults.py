@@ -112,3 +112,43 @@ def test_full_disk_keeps_rows_up_to_the_bound_and_reports_the_rest(run_db):
     d = dropped[0].detail
     assert d["rows"] == 500 and d["bound_rows"] == 1000 and "full" in d["error"]
     assert dropped[0].run_id == run_id
+
+
+def test_rows_from_another_thread_during_commits_all_arrive_once(run_db):
+    """Rows are handed over through a list the writer's thread swaps for an empty one at
+    each commit (not one queue item per row): a loop thread submitting one row per tick
+    while the writer commits every 10 ms and flushes are asked for from a third thread
+    loses none and writes none twice."""
+    import threading
+    db, run_id = run_db
+    w = SampleWriter(db, flush_interval=0.01)
+    n = 6000
+    flushes = []
+
+    def loop_thread():
+        for k in range(n):
+            w.submit(run_id, rows(k, 1), copy=False)
+            if k % 200 == 0:
+                time.sleep(0.001)   # let the writer's thread commit mid-stream
+
+    def flusher():
+        for _ in range(5):
+            flushes.append(w.flush(10.0))
+            time.sleep(0.005)
+
+    try:
+        threads = [threading.Thread(target=loop_thread), threading.Thread(target=flusher)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+        assert w.flush(10.0)
+        s = w.status()
+        assert s["pending_rows"] == 0 and s["committed_rows"] == n and s["dropped_rows"] == 0
+    finally:
+        w.close()
+    assert all(flushes) and len(flushes) == 5
+    store = st.open_store(db)
+    ks = st.get_samples(store=store, run_id=run_id)[:, 0].astype(int)
+    store.close()
+    assert list(ks) == list(range(n))
