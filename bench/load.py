@@ -22,7 +22,7 @@ lateness histogram are summed over the workers; server CPU is all workers' (and 
 
 Run: .venv/bin/python bench/load.py [--duration 120] [--sessions 1,10,50,100,200,300]
          [--modes state,3d,bare-orjson,bare-json] [--procs 2] [--out bench-load.json]
-         [--profile]   (py-spy: where the server's CPU goes in each window)
+         [--profile]   (py-spy, pip install -e '.[bench]': where the server's CPU goes)
          [--workers 2 --db postgresql [--proxy]]
 """
 from __future__ import annotations
@@ -265,11 +265,12 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
             # py-spy samples the server from outside (no change to its timing but the
             # sampling's own ~1 % of a core): where the window's CPU goes
             raw = tmp / "profile.raw"
+            spy_log = open(tmp / "py-spy.log", "w")
             spy = subprocess.Popen([str(Path(sys.executable).with_name("py-spy")), "record",
                                     "--pid", str(proc.pid), "--duration",
                                     str(max(1, int(duration) - 2)), "--rate", "200",
                                     "--format", "raw", "--nonblocking", "--output", str(raw)],
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                   stdout=subprocess.DEVNULL, stderr=spy_log)
         time.sleep(max(0.0, t_end - time.time()))
         s1, c1 = ticks_sum(mode, ports), sum(cpu_seconds(p) for p in pids)
         cc1 = sum(cpu_seconds(c.pid) for c, _ in clients if c.poll() is None)
@@ -280,6 +281,7 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
             results.extend(json.loads(op.read_text()))
         if spy is not None:
             spy.wait(60)
+            spy_log.close()
         health = None
         if not bare:
             healths = [http(f"http://127.0.0.1:{p}/api/x/health") for p in ports]
@@ -328,6 +330,10 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
         out["profile_top"] = [[round(a, 4), round(b, 4), f] for a, b, f in
                               top_frames(tmp / "profile.raw")] \
             if (tmp / "profile.raw").exists() else []
+        if not out["profile_top"]:
+            # say why (py-spy's own first line), not an empty list
+            said = (tmp / "py-spy.log").read_text(errors="replace").strip().splitlines()
+            out["profile_error"] = said[0] if said else "py-spy wrote no profile"
     if health is not None:
         out["writer"] = {k: health["writer"][k] for k in ("error", "pending_rows",
                                                           "dropped_rows", "committed_rows")}
@@ -360,7 +366,7 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="append the results as JSON lines")
     ap.add_argument("--profile", action="store_true",
                     help="sample the server with py-spy during each window and print the "
-                         "functions with the most samples (pip install py-spy)")
+                         "functions with the most samples (pip install -e '.[bench]')")
     ap.add_argument("--workers", default="1",
                     help="lisc modes on this many `lisc serve --worker` processes, or a list "
                          "(1,2: each in turn, in one run; needs --db postgresql)")
@@ -370,6 +376,9 @@ def main() -> None:
     ap.add_argument("--proxy", action="store_true",
                     help="with --workers: the sessions go through nginx")
     a = ap.parse_args()
+    if a.profile and not Path(sys.executable).with_name("py-spy").exists():
+        ap.error(f"--profile: py-spy is not installed beside {sys.executable} "
+                 f"(pip install -e '.[bench]')")
     counts = [int(v) for v in a.workers.split(",")]
     if max(counts) > 1 and a.db == "sqlite":
         ap.error("--workers: several workers share a PostgreSQL database: add --db postgresql")
@@ -395,6 +404,8 @@ def _levels(a, counts, database) -> None:
                 print(fmt(r), flush=True)
                 for own, incl, f in r.get("profile_top", []):
                     print(f"    {100 * own:5.1f} % own {100 * incl:5.1f} % incl  {f}")
+                if r.get("profile_error"):
+                    print(f"    no profile: {r['profile_error']}")
                 if a.out:
                     with open(a.out, "a") as f:
                         f.write(json.dumps(r) + "\n")
