@@ -175,7 +175,15 @@ class TickStats:
 
 
 class GcWatch:
-    """Time spent in the garbage collector (its pauses stop every loop of the process)."""
+    """Time spent in the garbage collector (its pauses stop every loop of the process).
+
+    Each collection's wall time, from the ``start`` to the ``stop`` callback, goes into a
+    histogram with :class:`TickStats`' bins, so the pauses of any window are the
+    difference of two snapshots (the maxima are since start-up or the last :meth:`reset`,
+    which a window cannot subtract). The callbacks are Python code, and the interpreter
+    may switch threads as one begins: a collection can read longer than it held the GIL,
+    never shorter.
+    """
 
     def __init__(self):
         self.count = 0
@@ -184,6 +192,7 @@ class GcWatch:
         self._t = None
         self.max_by_gen = [0.0, 0.0, 0.0]
         self.count_by_gen = [0, 0, 0]
+        self.hist = [0] * TickStats.N_BINS
         gc.callbacks.append(self._cb)
 
     def _cb(self, phase: str, info: dict) -> None:
@@ -197,10 +206,16 @@ class GcWatch:
             g = info.get("generation", 2)
             self.count_by_gen[g] += 1
             self.max_by_gen[g] = max(self.max_by_gen[g], d)
+            self.hist[min(int(d / TickStats.BIN_S), TickStats.N_BINS - 1)] += 1
 
     def reset(self) -> None:
         self.count, self.total_s, self.max_s = 0, 0.0, 0.0
         self.max_by_gen, self.count_by_gen = [0.0, 0.0, 0.0], [0, 0, 0]
+        self.hist = [0] * TickStats.N_BINS
+
+    def sparse_hist(self) -> dict:
+        """The pauses' histogram as ``{bin: count}`` (bin × :attr:`TickStats.BIN_S`)."""
+        return {i: c for i, c in enumerate(self.hist) if c}
 
     def close(self) -> None:
         if self._cb in gc.callbacks:

@@ -341,3 +341,4 @@ class TicksOut(_Out):
     gc_max_s: float
     gc_max_by_gen_s: list[float]
     gc_count_by_gen: list[int]
+    gc_hist: dict[int, int]          # each collection's pause, binned as ``hist``

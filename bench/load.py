@@ -168,18 +168,19 @@ def ticks_sum(mode, ports) -> dict:
         if k in out:
             out[k] = sum(s.get(k, 0) for s in snaps)
     out["gc_max_s"] = max(s.get("gc_max_s", 0.0) for s in snaps)
-    hist: dict = {}
-    for s in snaps:
-        for b, v in s["hist"].items():
-            hist[b] = hist.get(b, 0) + v
-    out["hist"] = hist
+    for key in ("hist", "gc_hist"):
+        hist: dict = {}
+        for s in snaps:
+            for b, v in s.get(key, {}).items():
+                hist[b] = hist.get(b, 0) + v
+        out[key] = hist
     return out
 
 
-def hist_diff(a, b) -> dict:
+def hist_diff(a, b, key: str = "hist") -> dict:
     out = {}
-    for k, v in b["hist"].items():
-        d = v - a["hist"].get(k, 0)
+    for k, v in b.get(key, {}).items():
+        d = v - a.get(key, {}).get(k, 0)
         if d:
             out[int(k)] = d
     return out
@@ -302,6 +303,7 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
                 pr.kill()
             f.close()
     h = hist_diff(s0, s1)
+    gch = hist_diff(s0, s1, "gc_hist")
     lat = np.concatenate([np.asarray(r["lat"]) for r in results]) if results else np.zeros(0)
     top = max(h) if h else None
     out = {
@@ -320,6 +322,10 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
         "sessions_running": sum(1 for r in results if r["reached_run"] or
                                 mode.startswith("bare")),
         "errors": sorted({e for r in results for e in r["errors"]})[:5],
+        # the window's collections (the cumulative max includes the start-up's)
+        "gc_window_max_ms": (1e3 * (max(gch) + 1) * TickStats.BIN_S) if gch else 0.0,
+        "gc_window_over_5ms": sum(c for b, c in gch.items() if (b + 1) * TickStats.BIN_S > 5e-3),
+        "gc_window_count": sum(gch.values()),
         "gc_max_ms": 1e3 * s1.get("gc_max_s", 0.0),
         "gc_max_by_gen_ms": [round(1e3 * v, 1) for v in s1.get("gc_max_by_gen_s", [])],
         "gc_count_by_gen": s1.get("gc_count_by_gen"),
@@ -349,7 +355,8 @@ def fmt(r: dict) -> str:
             f" p99 {r['late_p99_ms']:6.2f} max {r['late_max_ms']:6.1f} ms  in→state p50"
             f" {r['i2s_p50_ms']:6.1f} p99 {r['i2s_p99_ms']:6.1f} ms  cpu srv"
             f" {r['server_cpu_pct']:4.0f}% cli {r['clients_cpu_pct']:4.0f}%"
-            + (f" gc max {r['gc_max_ms']:.0f} ms" if r['mode'] in ('state', '3d') else "")
+            + (f" gc in window {r['gc_window_count']}, max {r['gc_window_max_ms']:.1f} ms"
+               f" ({r['gc_window_over_5ms']} > 5 ms)" if r['mode'] in ('state', '3d') else "")
             + f"  {'PASS' if r['pass'] else 'fail'}"
             + (f"  errors {r['errors']}" if r['errors'] else ""))
 

@@ -28,4 +28,4 @@ def ticks(_: ExperimenterDep, sessions: SessionsDep):
     return {**sessions.stats.snapshot(), "gc_count": sessions.gc.count,
             "gc_total_s": sessions.gc.total_s, "gc_max_s": sessions.gc.max_s,
             "gc_max_by_gen_s": sessions.gc.max_by_gen,
-            "gc_count_by_gen": sessions.gc.count_by_gen}
+            "gc_count_by_gen": sessions.gc.count_by_gen, "gc_hist": sessions.gc.sparse_hist()}

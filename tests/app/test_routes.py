@@ -52,6 +52,16 @@ def test_the_experimenter_api_needs_the_token(client):
     assert [s["name"] for s in r.json()] == ["in-process"]
 
 
+
+def test_the_ticks_route_serves_the_gc_pauses_as_a_histogram(client):
+    """A load test's window of GC pauses is the difference of two of these."""
+    import gc
+    gc.collect()
+    r = client.get("/api/x/ticks", headers=AUTH)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["gc_count"] >= 1 and sum(body["gc_hist"].values()) == body["gc_count"]
+
 def test_an_override_replaces_the_authentication(app):
     """Routes take their parts as dependencies: overriding one changes the route."""
     app.dependency_overrides[require_experimenter] = lambda: None

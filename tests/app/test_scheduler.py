@@ -157,3 +157,28 @@ def test_tick_stats_histogram_and_percentiles():
     later = s.snapshot()["hist"]
     diff = {k: v - h.get(k, 0) for k, v in later.items() if v - h.get(k, 0)}
     assert diff == {301: 1}
+
+
+def test_gc_watch_bins_every_collection():
+    """A window's GC pauses are the difference of two histograms (the maxima include the
+    server's start-up, which a window cannot subtract)."""
+    import gc
+    from app.scheduler import GcWatch, TickStats
+    w = GcWatch()
+    try:
+        for g in (0, 1, 2, 2):
+            gc.collect(g)
+        assert w.count >= 4 and w.count_by_gen[2] >= 2
+        h = w.sparse_hist()
+        assert sum(h.values()) == w.count
+        # the longest collection sits in the top bin (the last bin holds all past 100 ms)
+        assert max(h) == min(int(w.max_s / TickStats.BIN_S), TickStats.N_BINS - 1)
+        gc.collect()
+        diff = {k: v - h.get(k, 0) for k, v in w.sparse_hist().items() if v - h.get(k, 0)}
+        assert sum(diff.values()) >= 1
+        w.reset()
+        assert w.sparse_hist() == {} and w.count == 0
+    finally:
+        w.close()
+    assert w._cb not in gc.callbacks
+
