@@ -170,8 +170,9 @@ def camera_message() -> bytes:
 
 async def relay_flood(srv: Server, key: str, seconds: float, payload: bytes) -> dict:
     """Send ``payload`` as fast as the relay takes it for ``seconds``, reconnecting whenever
-    it is closed. Counts: messages sent, closes with 1008, refused reconnections."""
-    out = {"sent": 0, "closed_1008": 0, "refused": 0, "connections": 0}
+    it is closed. Counts: messages sent, closes with 1008, refused reconnections, and
+    handshakes cut off (the server going down while one was under way)."""
+    out = {"sent": 0, "closed_1008": 0, "refused": 0, "cut": 0, "connections": 0}
     t_end = time.monotonic() + seconds
     while time.monotonic() < t_end:
         try:
@@ -184,6 +185,9 @@ async def relay_flood(srv: Server, key: str, seconds: float, payload: bytes) -> 
                         await asyncio.sleep(0)
         except websockets.InvalidStatus:
             out["refused"] += 1
+            await asyncio.sleep(0.2)
+        except websockets.InvalidMessage:
+            out["cut"] += 1
             await asyncio.sleep(0.2)
         except websockets.ConnectionClosed as exc:
             if exc.rcvd is not None and exc.rcvd.code == 1008:
