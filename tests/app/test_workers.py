@@ -26,7 +26,7 @@ from study import storage as st
 
 from .conftest import TOKEN, SubjectSocket, api, http, new_subject
 from .test_web import Recorder, scan_blinding, wait_js
-from .workers import WORKER_STUDY, Workers
+from .workers import Workers, worker_study
 
 pytestmark = pytest.mark.e2e   # real server processes, a proxy and a browser
 
@@ -64,7 +64,7 @@ def test_one_worker_drives_a_subject_and_any_dashboard_controls_it(tmp_path, pg_
     # a 30 s run (it is aborted at the end): the refused socket alone waits out ~5.5 s of
     # it, and under load an 8 s run ended before the abort, which then met 409
     w = Workers(tmp_path, pg_url, proxy=False, viewer=False,
-                study=WORKER_STUDY.replace("run_s = 8.0", "run_s = 30.0"),
+                study=worker_study(run_s=30.0),
                 extra_args=["--state-every", "1", "--countdown", "1"])
     a, b = w.servers["a"], w.servers["b"]
     try:

@@ -11,14 +11,15 @@ from tests.proxy import Nginx
 
 from .conftest import Server
 
-__all__ = ["Workers", "WORKER_STUDY"]
+__all__ = ["Workers", "WORKER_STUDY", "worker_study"]
 
-WORKER_STUDY = """
-name = "workers"
-seed = 5
-familiarisation_s = 1.0
-run_s = 8.0
-"""
+
+def worker_study(run_s: float = 8.0) -> str:
+    """The workers' study config, with runs of ``run_s`` seconds."""
+    return f'name = "workers"\nseed = 5\nfamiliarisation_s = 1.0\nrun_s = {float(run_s)}\n'
+
+
+WORKER_STUDY = worker_study()
 
 
 class Workers:
