@@ -20,19 +20,18 @@ def _one_blas_thread():
 
 
 #: The fast layer's slowest modules, slowest first (their summed test time on the 2-core VM,
-#: 2026-12-21; docs/benchmarks.md). The Makefile runs the fast layer on two workers with
+#: 2026-12-22; docs/benchmarks.md). The Makefile runs the fast layer on two workers with
 #: whole modules as the unit (``--dist loadscope --no-loadscope-reorder``): handed out
 #: longest first, the two workers end together (xdist's own order, by the number of tests,
 #: left one worker running a long module alone at the end).
 SLOWEST_FIRST = (
-    "tests/study/test_lisc_share.py", "tests/test_cli.py", "tests/controllers/test_lisc_task.py",
-    "tests/controllers/test_nash.py", "tests/study/test_cohort.py",
-    "tests/app/test_postgres_study.py", "tests/app/test_join.py",
-    "tests/app/test_session_bot.py", "tests/study/test_end_to_end.py",
-    "tests/app/test_live_run.py", "tests/controllers/test_design.py",
-    "tests/app/test_routes.py", "tests/study/test_virtual_subject.py",
-    "tests/study/test_statistics.py", "tests/study/test_store_contract.py",
-    "tests/app/test_cluster.py",
+    "tests/test_cli.py", "tests/study/test_lisc_share.py", "tests/controllers/test_nash.py",
+    "tests/controllers/test_lisc_task.py", "tests/app/test_postgres_study.py",
+    "tests/study/test_end_to_end.py", "tests/app/test_session_bot.py", "tests/app/test_join.py",
+    "tests/app/test_live_run.py", "tests/study/test_cohort.py", "tests/app/test_routes.py",
+    "tests/study/test_statistics.py", "tests/app/test_cluster.py",
+    "tests/controllers/test_design.py", "tests/study/test_store_contract.py",
+    "tests/study/test_virtual_subject.py",
     # the e2e pass on two workers (slowest first, 2026-12-21)
     "tests/app/test_pages.py", "tests/app/test_workers.py", "tests/app/test_join_browser.py",
     "tests/app/test_web.py", "tests/app/test_postgres_server.py",

@@ -173,10 +173,11 @@ class VirtualSubject:
         # NC's best response and internal model whatever runs
         believed = "NC" if traits.blind else condition
         self.K = best_response_gain(believed, cs, params, human, traits.q_scale)
+        self._negK = -self.K
         self._uses_ua = self.K.shape[1] == 5
         self._delay = max(0, int(round(traits.delay_s / dt)))
-        self._buf = [np.zeros(self.K.shape[1])] * (self._delay + 1)
-        self._cmd = [np.zeros(2)] * max(self._delay, 1)
+        self._zero = np.zeros(self.K.shape[1])
+        self._buf = [self._zero] * (self._delay + 1)
         self._M, self._N = internal_model(believed, cs, params, dt)
         self._i = 0
         # Each run its own noise stream (run_index None: the subject's one stream).
@@ -188,43 +189,56 @@ class VirtualSubject:
                              * math.sqrt(1 - self._rho ** 2))
         self._noise_gain = traits.noise_gain * (1 + traits.fatigue * r) * math.sqrt(1 - self._rho ** 2)
         self._threshold = traits.threshold_m * (1 - traits.learning * (1 - math.exp(-r / 2)))
-        self._predict = max(0, min(self._delay, int(round(traits.prediction * self._delay))))
+        self._predict = p = max(0, min(self._delay, int(round(traits.prediction * self._delay))))
+        # The prediction over p ticks in one step (the pilot's hottest line when it was p
+        # steps of the model): M^p s + Σ_k M^(p−1−k) N c_k over the last p commands c_k,
+        # oldest first, which _recent holds.
+        self._Mp = np.linalg.matrix_power(self._M, p)
+        H, Mk = [], np.eye(self._M.shape[0])
+        for _ in range(p):
+            H.append(Mk @ self._N)
+            Mk = Mk @ self._M
+        self._H = np.hstack(H[::-1]) if p else None
+        self._recent = np.zeros((p, 2))
         self._lapse_p = traits.lapse_per_min / 60.0 * dt     # a lapse starts this tick
         self._lapse_left = 0
         self._lapse_mean = max(1.0, traits.lapse_s / dt)
-        self._n = np.zeros(2)
+        self._n0 = self._n1 = 0.0      # the motor noise's two axes (AR(1))
 
     def act(self, x, u_a: float) -> tuple:
         z = np.empty(self.K.shape[1])
         z[:4] = x
         if self._uses_ua:
             z[4] = u_a
-        n = len(self._buf)
-        self._buf[self._i % n] = z
-        seen = self._buf[(self._i + 1) % n] if self._i >= self._delay else np.zeros_like(z)
+        i, n = self._i, self._delay + 1
+        self._buf[i % n] = z
+        seen = self._buf[(i + 1) % n] if i >= self._delay else self._zero
         # Predict the present from the delayed picture and the commands given since (as
         # much of the delay as this subject predicts).
-        d = self._delay
-        for j in range(d - self._predict, d):
-            seen = self._M @ seen + self._N @ self._cmd[(self._i - d + j) % d]
+        p = self._predict
+        if p:
+            seen = self._Mp @ seen + self._H @ self._recent.reshape(-1)
         if self._threshold > 0:   # errors below the threshold go unnoticed
-            e = seen[0]
-            seen = seen.copy()
+            e = float(seen[0])
+            if not p:
+                seen = seen.copy()
             seen[0] = math.copysign(max(abs(e) - self._threshold, 0.0), e)
-        u_h = -self.K @ seen
-        if d:
-            self._cmd[self._i % d] = u_h
-        self._i += 1
-        ax = self.input_map.to_axes(u_h)
-        ax = (ax[0] + self.traits.bias, ax[1])
-        w = self._rng.standard_normal(2)
-        scale = self._noise_scale + self._noise_gain * np.abs(np.asarray(ax))
-        self._n = self._rho * self._n + scale * w
+        u_h = self._negK @ seen
+        if p:
+            self._recent[:-1] = self._recent[1:]
+            self._recent[-1] = u_h
+        self._i = i + 1
+        ax0, ax1 = self.input_map.to_axes(u_h)
+        ax0 += self.traits.bias
+        w0, w1 = self._rng.standard_normal(2).tolist()
+        rho, ns, ng = self._rho, self._noise_scale, self._noise_gain
+        self._n0 = rho * self._n0 + (ns + ng * abs(ax0)) * w0
+        self._n1 = rho * self._n1 + (ns + ng * abs(ax1)) * w1
         if self._lapse_left <= 0 and self._lapse_p > 0 and self._rng.random() < self._lapse_p:
             self._lapse_left = int(self._rng.exponential(self._lapse_mean)) + 1
         if self._lapse_left > 0:     # a lapse: the hands rest
             self._lapse_left -= 1
-            if d:
-                self._cmd[(self._i - 1) % d] = np.zeros(2)
+            if p:
+                self._recent[-1] = 0.0
             return (0.0, 0.0)
-        return (max(-1.0, min(1.0, ax[0] + self._n[0])), max(-1.0, min(1.0, ax[1] + self._n[1])))
+        return (max(-1.0, min(1.0, ax0 + self._n0)), max(-1.0, min(1.0, ax1 + self._n1)))

@@ -90,3 +90,51 @@ def test_pilot_12_subjects_nc_worst():
         # the two runs of a condition are consecutive
         order = [r.condition for r in sorted(rs, key=lambda r: r.position)]
         assert order[0] == order[1] and order[2] == order[3] and order[4] == order[5]
+
+
+@pytest.mark.parametrize("prediction,threshold,lapses", [(1.0, 0.0, 0.0), (0.5, 0.02, 0.0),
+                                                         (0.7, 0.0, 20.0), (0.0, 0.02, 0.0)])
+@pytest.mark.parametrize("cond", ["NC", "LISC"])
+def test_the_one_step_prediction_is_the_model_stepped_over_the_delay(cond, prediction,
+                                                                     threshold, lapses):
+    """VirtualSubject predicts p ticks ahead in one product (M^p s + Σ M^(p−1−k) N c_k); its
+    axes are those of stepping the internal model p times through the commands given since
+    (the definition, written out here), to 1e-12, with a threshold and lapses on."""
+    from study.simulation.virtual_subject import VirtualSubject
+    cs = published_controller_set()
+    tr = SubjectTraits(seed=5, delay_s=0.28, prediction=prediction, threshold_m=threshold,
+                       lapse_per_min=lapses, noise_sd=0.05, noise_gain=0.1, bias=0.03)
+    vs = VirtualSubject(tr, cond, cs, PAPER_PARAMS, run_index=2)
+    M, N, K, d, p = vs._M, vs._N, vs.K, vs._delay, vs._predict
+    assert d == 7 and p == round(prediction * d)
+    rng = np.random.default_rng([tr.seed, 2])   # the subject's stream of run 2
+    ref_n, cmds, seen_buf = np.zeros(2), [np.zeros(2)] * 200, []
+    lapse_left, mean = 0, max(1.0, tr.lapse_s / 0.04)
+    x_rng = np.random.default_rng(1)
+    rested = 0
+    for i in range(150):
+        x, u_a = x_rng.normal(size=4) * 0.2, float(x_rng.normal() * 0.05)
+        got = vs.act(x, u_a)
+        z = np.r_[x, u_a] if K.shape[1] == 5 else x.copy()
+        seen_buf.append(z)
+        seen = seen_buf[i - d] if i >= d else np.zeros_like(z)
+        for j in range(i - p, i):                   # the model, one tick at a time
+            seen = M @ seen + N @ (cmds[j] if j >= 0 else np.zeros(2))
+        if vs._threshold > 0:
+            seen = seen.copy()
+            seen[0] = np.copysign(max(abs(seen[0]) - vs._threshold, 0.0), seen[0])
+        u_h = -K @ seen
+        cmds[i] = u_h
+        ax = np.array(vs.input_map.to_axes(u_h)) + [tr.bias, 0.0]
+        ref_n = vs._rho * ref_n + (vs._noise_scale + vs._noise_gain * np.abs(ax)) * rng.standard_normal(2)
+        if lapse_left <= 0 and vs._lapse_p > 0 and rng.random() < vs._lapse_p:
+            lapse_left = int(rng.exponential(mean)) + 1
+        if lapse_left > 0:
+            lapse_left -= 1
+            cmds[i] = np.zeros(2)
+            want = (0.0, 0.0)
+            rested += 1
+        else:
+            want = tuple(np.clip(ax + ref_n, -1.0, 1.0))
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert (rested > 0) == (lapses > 0)
