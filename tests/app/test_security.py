@@ -19,9 +19,10 @@ from .attacks import run_async
 from .conftest import TOKEN, Server, SubjectSocket, api, http, new_subject, wait_written
 
 
-pytestmark = [pytest.mark.e2e, pytest.mark.alone]   # a real server process or a real browser
-# alone: it counts a bystander's missed ticks, so it runs after the parallel e2e pass, on
-# cores no other test uses
+pytestmark = pytest.mark.e2e   # a real server process or a real browser
+# `alone` marks the tests whose figures are real-time ones (a bystander's missed ticks, a
+# reply's or a close's time): make test runs them after the parallel e2e pass, on cores no
+# other test uses; the module's other tests run in that pass.
 
 COUNTS: dict = {}
 
@@ -167,30 +168,16 @@ def test_second_viewer_is_refused_and_share_url_is_dropped(srv):
     count("viewer client messages dropped", len(dropped))
 
 
+@pytest.mark.alone   # a bystander's missed ticks, a 413 within 1 s
 def test_huge_body_is_refused_before_it_is_read(srv):
     """A 200 MB unauthenticated POST gets 413 within 1 s, the server's memory grows < 20 MB
-    and a bystander run misses 0 ticks."""
-    _, tok = new_subject(srv.url, "B1")
+    and a bystander run (its view connected, so that it ticks) misses 0 ticks. The
+    bystander was once a bare socket: on this server, whose runs wait for their view, it
+    never ticked and its 0 missed ticks held by default."""
+    from .attacks import Bystanders, missed_between, ticks
+    by = Bystanders(srv, 1, prefix="BB")      # raises unless its run is ticking
     before = _rss(srv.proc.pid)
-    stop, ticks = threading.Event(), {}
-
-    async def bystander():
-        async with SubjectSocket(f"ws://127.0.0.1:{srv.port}/ws/s/{tok}") as ws:
-            await ws.send('{"type": "start"}')
-            while not stop.is_set():
-                try:
-                    m = json.loads(await asyncio.wait_for(ws.recv(), 0.2))
-                except asyncio.TimeoutError:
-                    continue
-                if m["type"] == "state" and m["phase"] == "running":
-                    ticks.setdefault("first", m["t"])
-                    ticks["last"] = m["t"]
-    th = threading.Thread(target=lambda: asyncio.run(bystander()), daemon=True)
-    th.start()
-    t_end = time.time() + 20
-    while "first" not in ticks and time.time() < t_end:
-        time.sleep(0.05)
-    t0 = api(srv.url, "/api/x/ticks")
+    t0 = ticks(srv)
     results = []
     for declared in (True, False):    # with a Content-Length, and chunked without one
         s = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
@@ -228,16 +215,17 @@ def test_huge_body_is_refused_before_it_is_read(srv):
         results.append((reply.split(b"\r\n", 1)[0], time.monotonic() - start, sent))
         s.close()
     time.sleep(0.5)
-    t1 = api(srv.url, "/api/x/ticks")
+    t1 = ticks(srv)
     after = _rss(srv.proc.pid)
-    stop.set()
-    th.join(5)
+    missed = by.stop()
     for status, took, sent in results:
         assert b"413" in status, results
         assert took < 1.0, results
         count("huge bodies refused (413)")
     assert after - before < 20 * 1024 * 1024, (before, after)
-    assert t1["missed"] - t0["missed"] == 0 and t1["skipped"] == t0["skipped"]
+    assert t1["ticks"] > t0["ticks"], (t0, t1)       # the bystander ticked in the window
+    assert missed_between(t0, t1) == 0 and t1["skipped"] == t0["skipped"], (t0, t1)
+    assert missed == [0], missed
 
 
 def _rss(pid: int) -> int:
@@ -248,6 +236,7 @@ def _rss(pid: int) -> int:
     return 0
 
 
+@pytest.mark.alone   # the right token's reply within 0.5 s
 def test_right_token_is_never_locked_out(srv):
     """30 wrong tokens from this address, and from rotated X-Forwarded-For values: the
     right token still works at once; the wrong ones are slowed, not the right one."""
@@ -426,6 +415,7 @@ def test_stored_scripts_do_not_run_in_any_page(srv, browser):
     count("stored-script payloads rendered inert", 6)
 
 
+@pytest.mark.alone   # the close between 9 and 12 s
 def test_slow_or_idle_connections_are_closed(srv):
     """Slowloris: a connection that sends nothing, or trickles its headers, is closed
     10 s after it opened (uvicorn alone kept both open for good). Both at once: each waits
@@ -516,6 +506,7 @@ def test_no_token_or_key_in_the_servers_log(srv):
     count("tokens and keys absent from a debug-level log", len(SECRETS) + 1)
 
 
+@pytest.mark.alone   # a bystander's missed ticks
 def test_a_viewer_flood_is_cut_off_and_costs_bystanders_nothing(srv):
     """Issue 22 §1: one relay connection flooding camera messages (12–16k/s) or a dropped
     type made two bystander runs miss 213–286 ticks in 10 s. The relay now has the subject
