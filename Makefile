@@ -50,9 +50,11 @@ run: $(STAMP)
 # the e2e tests (real servers, Chromium) on two workers, whole modules at a time (they wait
 # on real time far more than they compute: 0.5 of a core on average); then, one at a time,
 # the e2e tests marked `alone`, whose figures are real-time ones (a bystander's missed
-# ticks, the scheduler's drift) and must not share the cores with other tests. Modules go
-# out slowest first (tests/conftest.py). Every pass always runs; the exit status fails if
-# any did.
+# ticks, the scheduler's drift, a reply's or an exit's time) and must not share the cores
+# with other tests; a module's other tests run in the parallel pass. (Three workers for
+# that pass were slower: Chromium's software rendering fills the cores.) Modules go out
+# slowest first (tests/conftest.py). Every pass always runs; the exit status fails if any
+# did.
 FAST := -m 'not e2e' -n auto --dist loadscope --no-loadscope-reorder
 E2E := -m 'e2e and not alone' -n 2 --dist loadscope --no-loadscope-reorder
 ALONE := -m 'e2e and alone'

@@ -14,9 +14,10 @@ from .conftest import SubjectSocket, TOKEN, Server, api, new_subject, wait_writt
 from .faults import kill_cycle
 
 
-pytestmark = [pytest.mark.e2e, pytest.mark.alone]   # a real server process or a real browser
-# alone: it counts a bystander's missed ticks, so it runs after the parallel e2e pass, on
-# cores no other test uses
+pytestmark = pytest.mark.e2e   # a real server process or a real browser
+# `alone` marks the tests whose figures are real-time ones (a bystander's missed ticks, a
+# reply's or a close's time): make test runs them after the parallel e2e pass, on cores no
+# other test uses; the module's other tests run in that pass.
 
 
 @pytest.mark.parametrize("kill_at_s", [0.9, 3.3])
@@ -32,6 +33,7 @@ def _health(srv):
     return api(srv.url, "/api/x/health")
 
 
+@pytest.mark.alone   # a bystander's missed ticks
 def test_locked_database_is_reported_buffered_and_flushed(tmp_path):
     """Another process holds the database's write lock for 12 s (longer than the writer's
     10 s busy timeout): the dashboard's health shows the error, the run keeps ticking with

@@ -15,9 +15,10 @@ from .conftest import Server, SubjectSocket, api, http, new_subject
 from .integrity import (lost_database_case, running, sigterm_case, sigterm_locked_case,
                         stall_case, two_servers_case, until)
 
-pytestmark = [pytest.mark.slow, pytest.mark.e2e, pytest.mark.alone]   # real server processes
-# alone: it counts missed ticks under load, so it runs after the parallel e2e pass, on cores
-# no other test uses
+pytestmark = [pytest.mark.slow, pytest.mark.e2e]   # real server processes
+# `alone` marks the tests whose figures are real-time ones (a bystander's missed ticks, a
+# reply's or a close's time): make test runs them after the parallel e2e pass, on cores no
+# other test uses; the module's other tests run in that pass.
 
 
 def _busy_processes(n=2):
@@ -28,6 +29,7 @@ def _busy_processes(n=2):
                              preexec_fn=server_priority) for _ in range(n)]
 
 
+@pytest.mark.alone   # it loads both cores itself
 def test_many_short_runs_under_load_are_all_complete(tmp_path):
     """8 subjects × 7 runs of 2 s (56 runs) through the real server while two busy processes
     load both cores: every run that has all its samples is complete, none is interrupted,
@@ -84,6 +86,7 @@ def test_many_short_runs_under_load_are_all_complete(tmp_path):
         assert len(steps) == 7 and len(set(steps)) == 7 and all(b == a + 1 for a, b in steps)
 
 
+@pytest.mark.alone   # the pause within 1 s, the stale ticks counted
 def test_silent_input_stall_pauses_the_run(tmp_path):
     r = stall_case(tmp_path, stall_s=2.0)
     # the page fell silent: the run paused within the timeout (0.5 s) plus a tick or two
@@ -138,6 +141,7 @@ def test_database_file_removed_or_replaced(tmp_path, how):
     assert "run_paused" in r["events"] and "run_interrupted" in r["events"]
 
 
+@pytest.mark.alone   # a bystander's missed ticks
 def test_the_loop_never_waits_on_a_locked_database(tmp_path):
     """Another process holds the write lock for 12 s while the experimenter restarts one
     subject's run and another subject loads their page: a third subject's run misses 0
@@ -202,6 +206,7 @@ def _lock_in_other_process(db, hold_s: float):
 
 
 @pytest.mark.parametrize("viewer", [False, True])
+@pytest.mark.alone   # the exit within 1 s
 def test_sigterm_is_quick_and_loses_nothing(tmp_path, viewer):
     r = sigterm_case(tmp_path, viewer=viewer)
     assert r["rc"] == 0, r
@@ -211,6 +216,7 @@ def test_sigterm_is_quick_and_loses_nothing(tmp_path, viewer):
     assert r["run"].n_samples == r["in_db"]
 
 
+@pytest.mark.alone   # the exit within 2 s
 def test_sigterm_with_the_database_locked_is_bounded_and_keeps_the_rows(tmp_path):
     """Another program holds the write lock when SIGTERM comes: the server still exits
     within 2 s with code 0; the rows the database would not take are in a file of their own
