@@ -32,9 +32,11 @@ SLOWEST_FIRST = (
     "tests/study/test_statistics.py", "tests/app/test_cluster.py",
     "tests/controllers/test_design.py", "tests/study/test_store_contract.py",
     "tests/study/test_virtual_subject.py",
-    # the e2e pass on two workers (slowest first, 2026-12-21)
-    "tests/app/test_pages.py", "tests/app/test_workers.py", "tests/app/test_join_browser.py",
-    "tests/app/test_web.py", "tests/app/test_postgres_server.py",
+    # the e2e pass on two workers (slowest first, 2026-12-22)
+    "tests/app/test_pages.py", "tests/app/test_workers.py", "tests/app/test_web.py",
+    "tests/app/test_join_browser.py", "tests/app/test_faults.py",
+    "tests/app/test_postgres_server.py", "tests/app/test_integrity.py",
+    "tests/app/test_serve_errors.py", "tests/app/test_security.py",
 )
 
 
