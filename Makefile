@@ -46,7 +46,9 @@ proxy:
 run: $(STAMP)
 	$(BIN)/lisc serve --db data/lisc.db
 
-# Every test, in three passes: the fast layer (no server process, no browser) on every core;
+# Every test, in three passes: the fast layer (no server process, no browser) on one worker
+# more than the machine has cores (a sixth of its test time waits: a PostgreSQL cluster's
+# start, leases expiring, sockets; the extra worker computes meanwhile: 2:57 → 2:42 on 2 cores);
 # the e2e tests (real servers, Chromium) on two workers, whole modules at a time (they wait
 # on real time far more than they compute: 0.5 of a core on average); then, one at a time,
 # the e2e tests marked `alone`, whose figures are real-time ones (a bystander's missed
@@ -55,7 +57,7 @@ run: $(STAMP)
 # that pass were slower: Chromium's software rendering fills the cores.) Modules go out
 # slowest first (tests/conftest.py). Every pass always runs; the exit status fails if any
 # did.
-FAST := -m 'not e2e' -n auto --dist loadscope --no-loadscope-reorder
+FAST := -m 'not e2e' -n $(shell echo $$(( $$(nproc) + 1 ))) --dist loadscope --no-loadscope-reorder
 E2E := -m 'e2e and not alone' -n 2 --dist loadscope --no-loadscope-reorder
 ALONE := -m 'e2e and alone'
 

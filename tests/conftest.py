@@ -20,10 +20,11 @@ def _one_blas_thread():
 
 
 #: The fast layer's slowest modules, slowest first (their summed test time on the 2-core VM,
-#: 2026-12-22; docs/benchmarks.md). The Makefile runs the fast layer on two workers with
-#: whole modules as the unit (``--dist loadscope --no-loadscope-reorder``): handed out
-#: longest first, the two workers end together (xdist's own order, by the number of tests,
-#: left one worker running a long module alone at the end).
+#: 2026-12-22; docs/benchmarks.md). The Makefile runs the fast layer on one worker more
+#: than the cores with whole modules as the unit (``--dist loadscope
+#: --no-loadscope-reorder``): handed out longest first, the workers end together (xdist's
+#: own order, by the number of tests, left one worker running a long module alone at the
+#: end).
 SLOWEST_FIRST = (
     "tests/test_cli.py", "tests/study/test_lisc_share.py", "tests/controllers/test_nash.py",
     "tests/controllers/test_lisc_task.py", "tests/app/test_postgres_study.py",
