@@ -59,26 +59,6 @@ def add_noise(S, snr_db: float, rng: np.random.Generator) -> np.ndarray:
     return S + rng.standard_normal(S.shape) * sd
 
 
-def _bisect_grid(fn, grid):
-    """Smallest grid value for which ``fn`` succeeds (feasibility is monotone in Δ)."""
-    lo, hi = 0, len(grid) - 1
-    best = None
-    try:
-        best = (grid[hi], fn(grid[hi]))
-    except DesignError:
-        return None
-    while lo < hi:
-        mid = (lo + hi) // 2
-        try:
-            best = (grid[mid], fn(grid[mid]))
-            hi = mid
-        except DesignError:
-            lo = mid + 1
-    if best[0] != grid[lo]:
-        best = (grid[lo], fn(grid[lo]))
-    return best
-
-
 def noise_study(sys: SystemMatrices, K_players: Sequence, P_players: Sequence,
                 R_own: Sequence, *, config: NoiseStudyConfig = NoiseStudyConfig(),
                 rng: np.random.Generator) -> list:
@@ -115,13 +95,13 @@ def noise_study(sys: SystemMatrices, K_players: Sequence, P_players: Sequence,
             Un = add_noise(U, snr, rng)
             K_hat = estimate_gains(Xn, Un)
             xm = max(x_max, float(np.linalg.norm(Xn, axis=1).max()))
-            found = _bisect_grid(lambda d, K_hat=K_hat, xm=xm: identify_npdg(
-                sys.A, B, K_hat, P_players, R_own, x_max=xm, exact=False, delta_grid=[d]),
-                grid)
-            if found is None:
+            try:
+                res = identify_npdg(sys.A, B, K_hat, P_players, R_own, x_max=xm, exact=False,
+                                    delta_grid=grid, search="smallest")
+            except DesignError:
                 failed += 1
                 continue
-            delta, res = found
+            delta = res.delta
             s = differential_distance(X, U, B, P_players, R_own, res.P_care, res.R_p)
             Xp = np.vstack([closed_loop_trajectory(sys.A - Bst @ res.K_p, x0, t)
                             for x0 in config.x0s])

@@ -108,57 +108,74 @@ class NPDGResult:
     solver_warnings: tuple = ()
 
 
-def _solve_lmi(A, Bs, K_hat, P_players, x_max, delta, exact, cp):
-    n = A.shape[0]
-    B = np.hstack(Bs)
-    m = B.shape[1]
-    sizes = [Bi.shape[1] for Bi in Bs]
-    offs = np.concatenate([[0], np.cumsum(sizes)])
-    P = cp.Variable((n, n), symmetric=True)
-    Q = cp.Variable((n, n), symmetric=True)
-    R = cp.Variable((m, m), symmetric=True)
-    beta = cp.Variable()
-    rho = cp.Variable(nonneg=True)
-    Ac = A - B @ K_hat
-    # (b) in policy-evaluation form; equal to the printed (b) whenever (c) holds, and
-    # symmetric, so it stays consistent for a noisy K̂.
-    cons = [Ac.T @ P + P @ Ac + Q + K_hat.T @ R @ K_hat == 0]
-    if exact:
-        cons.append(B.T @ P - R @ K_hat == 0)  # (c)
-    M = cp.bmat([[Q, np.zeros((n, m))], [np.zeros((m, n)), R]])
-    cons += [M >> np.eye(n + m), M << beta * np.eye(n + m)]  # (d)
-    for i, Bi in enumerate(Bs):
-        rows = slice(offs[i], offs[i + 1])
-        # (e) as printed: max_i ‖B_iᵀP_p − B_iᵀP_i‖₂ x_max ≤ Δ
-        cons.append(cp.sigma_max(Bi.T @ P - Bi.T @ P_players[i]) * x_max <= delta)
-        if not exact:
-            # (c) relaxed to the differential distance to the measured players:
-            # ‖∂H_p/∂u_i‖ = ‖(B_iᵀP_p − R_p[i,:]K̂) x‖ ≤ Δ along the trajectories.
-            cons.append(cp.sigma_max(Bi.T @ P - R[rows, :] @ K_hat) * x_max <= rho)
-    if exact:
-        objective = beta  # β, not β² (SPEC erratum 6)
-    else:
-        # The stationarity residual first (it is the differential distance), β second.
-        cons.append(rho <= delta)
-        objective = rho + 1e-3 * beta
-    prob = cp.Problem(cp.Minimize(objective), cons)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            prob.solve(solver=cp.CLARABEL)
-        except cp.error.SolverError as exc:
-            return None, f"solver error: {exc}", _texts(caught)
-    said = _texts(caught)
-    if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
-        return None, prob.status, said
-    sol = (P.value, Q.value, R.value, float(beta.value))
-    # Every solution is re-checked in numpy; an "inaccurate" one is kept only if it passes
-    # (treating it as infeasible would move on to a larger Δ than needed).
-    bad = _lmi_violation(Ac, B, K_hat, *sol, exact=exact)
-    if bad is not None:
-        return None, f"{prob.status}, rejected by the re-check: {bad}", said
-    status = prob.status if prob.status == cp.OPTIMAL else f"{prob.status} (re-checked)"
-    return sol, status, said
+class _LMI:
+    """The LMI of eq. optim_find_pot_games for one K̂, built once with Δ as a cvxpy
+    parameter: re-solving it for another Δ skips cvxpy's compilation, which was 91 % of a
+    solve (the noise study solves it ~8 times per K̂)."""
+
+    def __init__(self, A, Bs, K_hat, P_players, x_max, exact, cp):
+        n = A.shape[0]
+        B = np.hstack(Bs)
+        m = B.shape[1]
+        sizes = [Bi.shape[1] for Bi in Bs]
+        offs = np.concatenate([[0], np.cumsum(sizes)])
+        P = cp.Variable((n, n), symmetric=True)
+        Q = cp.Variable((n, n), symmetric=True)
+        R = cp.Variable((m, m), symmetric=True)
+        beta = cp.Variable()
+        rho = cp.Variable(nonneg=True)
+        self.delta = delta = cp.Parameter(nonneg=True)
+        Ac = A - B @ K_hat
+        # (b) in policy-evaluation form; equal to the printed (b) whenever (c) holds, and
+        # symmetric, so it stays consistent for a noisy K̂.
+        cons = [Ac.T @ P + P @ Ac + Q + K_hat.T @ R @ K_hat == 0]
+        if exact:
+            cons.append(B.T @ P - R @ K_hat == 0)  # (c)
+        M = cp.bmat([[Q, np.zeros((n, m))], [np.zeros((m, n)), R]])
+        cons += [M >> np.eye(n + m), M << beta * np.eye(n + m)]  # (d)
+        for i, Bi in enumerate(Bs):
+            rows = slice(offs[i], offs[i + 1])
+            # (e) as printed: max_i ‖B_iᵀP_p − B_iᵀP_i‖₂ x_max ≤ Δ
+            cons.append(cp.sigma_max(Bi.T @ P - Bi.T @ P_players[i]) * x_max <= delta)
+            if not exact:
+                # (c) relaxed to the differential distance to the measured players:
+                # ‖∂H_p/∂u_i‖ = ‖(B_iᵀP_p − R_p[i,:]K̂) x‖ ≤ Δ along the trajectories.
+                cons.append(cp.sigma_max(Bi.T @ P - R[rows, :] @ K_hat) * x_max <= rho)
+        if exact:
+            objective = beta  # β, not β² (SPEC erratum 6)
+        else:
+            # The stationarity residual first (it is the differential distance), β second.
+            cons.append(rho <= delta)
+            objective = rho + 1e-3 * beta
+        self.prob = cp.Problem(cp.Minimize(objective), cons)
+        self._vars = (P, Q, R, beta)
+        self._check = (Ac, B, K_hat, exact)
+        self._cp = cp
+
+    def solve(self, delta: float):
+        """``(solution, status, solver warnings)`` at Δ = ``delta``; the solution is None
+        unless the solver found it and the numpy re-check passed."""
+        cp, prob = self._cp, self.prob
+        self.delta.value = delta
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                prob.solve(solver=cp.CLARABEL)
+            except cp.error.SolverError as exc:
+                return None, f"solver error: {exc}", _texts(caught)
+        said = _texts(caught)
+        if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+            return None, prob.status, said
+        P, Q, R, beta = self._vars
+        sol = (P.value, Q.value, R.value, float(beta.value))
+        # Every solution is re-checked in numpy; an "inaccurate" one is kept only if it
+        # passes (treating it as infeasible would move on to a larger Δ than needed).
+        Ac, B, K_hat, exact = self._check
+        bad = _lmi_violation(Ac, B, K_hat, *sol, exact=exact)
+        if bad is not None:
+            return None, f"{prob.status}, rejected by the re-check: {bad}", said
+        status = prob.status if prob.status == cp.OPTIMAL else f"{prob.status} (re-checked)"
+        return sol, status, said
 
 
 def _texts(caught) -> tuple:
@@ -189,7 +206,8 @@ def _lmi_violation(Ac, B, K_hat, P, Q, R, beta, *, exact: bool, tol: float = 1e-
 
 
 def identify_npdg(A, B: Sequence, K_hat, P_players: Sequence, R_own: Sequence, *, x_max: float,
-                  exact: bool = True, delta_grid: Sequence[float] | None = None) -> NPDGResult:
+                  exact: bool = True, delta_grid: Sequence[float] | None = None,
+                  search: str = "first") -> NPDGResult:
     """Identify a (near) potential game for the measured gain stack K̂ (eq. optim_find_pot_games).
 
     .. math::
@@ -210,8 +228,11 @@ def identify_npdg(A, B: Sequence, K_hat, P_players: Sequence, R_own: Sequence, *
     * β is minimised instead of β² (same minimiser, linear objective).
 
     Δ runs over ``delta_grid`` (default 0.05, 0.10, …, 5.0) and the first feasible value is
-    kept (the paper: "Δ is iteratively chosen"). Every solution is verified by re-solving
-    the CARE with (Q_p, R_p) and comparing its gain with K̂.
+    kept (the paper: "Δ is iteratively chosen"); ``search="smallest"`` bisects the grid for
+    its smallest feasible Δ instead (feasibility is monotone in Δ; a Δ whose verification
+    fails counts as infeasible), as the noise study does. The LMI is built once and
+    re-solved for each Δ. Every solution is verified by re-solving the CARE with (Q_p, R_p)
+    and comparing its gain with K̂.
 
     Parameters
     ----------
@@ -223,11 +244,13 @@ def identify_npdg(A, B: Sequence, K_hat, P_players: Sequence, R_own: Sequence, *
     x_max : float, keyword-only, the largest state norm over the trajectories
     exact : bool, keyword-only
     delta_grid : sequence of float, keyword-only
+    search : ``"first"`` (default) or ``"smallest"``, keyword-only
 
     Raises
     ------
     DesignError
-        Infeasible for every Δ tried (the message lists them), or the verifying CARE fails.
+        Infeasible for every Δ tried (the message lists them), or the verifying CARE fails
+        (``"first"``); infeasible at the grid's largest Δ (``"smallest"``).
     """
     import cvxpy as cp  # imported here: cvxpy is slow to import and only this step needs it
 
@@ -243,20 +266,57 @@ def identify_npdg(A, B: Sequence, K_hat, P_players: Sequence, R_own: Sequence, *
         raise ValueError(f"x_max: expected > 0, got {x_max}")
     grid = list(delta_grid) if delta_grid is not None else [round(0.05 * k, 10)
                                                              for k in range(1, 101)]
-    tried = []
-    sol, status, said = None, "not run", ()
-    for delta in grid:
+    if search not in ("first", "smallest"):
+        raise ValueError(f"search: expected 'first' or 'smallest', got {search!r}")
+    lmi = _LMI(A, Bs, K_hat, Ps, x_max, exact, cp)
+    tried: list = []
+
+    def at(delta):
+        """The verified result at Δ = ``delta``; DesignError if the LMI or the CARE fails."""
         tried.append(float(delta))
-        sol, status, said = _solve_lmi(A, Bs, K_hat, Ps, x_max, float(delta), exact, cp)
-        if sol is not None:
-            break
-    if sol is None:
-        raise DesignError(f"NPDG LMI infeasible ({status}) for every Δ tried: "
-                          f"{tried[0]:g} … {tried[-1]:g} ({len(tried)} values)")
+        sol, status, said = lmi.solve(float(delta))
+        if sol is None:
+            raise _Infeasible(status)
+        return _verified(A, Bs, Bst, K_hat, Ps, R_own, x_max, exact, sol, status, said,
+                         float(delta), tuple(tried))
+
+    if search == "smallest":
+        # Bisection, feasibility being monotone in Δ: the largest Δ first, then halves.
+        lo, hi = 0, len(grid) - 1
+        try:
+            best = (hi, at(grid[hi]))
+        except DesignError as exc:
+            raise DesignError(f"NPDG LMI infeasible at the grid's largest Δ = {grid[hi]:g}: "
+                              f"{exc}") from None
+        while lo < hi:
+            mid = (lo + hi) // 2
+            try:
+                best, hi = (mid, at(grid[mid])), mid
+            except DesignError:
+                lo = mid + 1
+        res = best[1] if best[0] == lo else at(grid[lo])
+        return dataclasses.replace(res, deltas_tried=tuple(tried))
+    status = "not run"
+    for delta in grid:
+        try:
+            return at(delta)
+        except _Infeasible as exc:
+            status = str(exc)
+    raise DesignError(f"NPDG LMI infeasible ({status}) for every Δ tried: "
+                      f"{tried[0]:g} … {tried[-1]:g} ({len(tried)} values)")
+
+
+class _Infeasible(DesignError):
+    """The LMI has no (re-checked) solution at this Δ."""
+
+
+def _verified(A, Bs, Bst, K_hat, Ps, R_own, x_max, exact, sol, status, said, delta,
+              tried) -> NPDGResult:
+    """The NPDG of an LMI solution, verified: the potential function's own optimal gain
+    must give back K̂ (DesignError if its CARE fails)."""
     P, Q, R, beta = sol
     Q = (Q + Q.T) / 2
     R = (R + R.T) / 2
-    # Verification: the potential function's own optimal gain must give back K̂.
     try:
         care = lqr(A, Bst, Q, R)
     except DesignError as exc:
@@ -264,8 +324,8 @@ def identify_npdg(A, B: Sequence, K_hat, P_players: Sequence, R_own: Sequence, *
     f_vals = tuple(float(np.linalg.norm(np.linalg.inv(R), 2) * np.linalg.norm(Ri, 2))
                    for Ri in R_own)
     bound = max(float(np.linalg.norm(Bi.T @ care.P - Bi.T @ Pi, 2)) for Bi, Pi in zip(Bs, Ps))
-    return NPDGResult(Q_p=Q, R_p=R, P_p=(P + P.T) / 2, beta=beta, delta=tried[-1],
-                      deltas_tried=tuple(tried), K_p=care.K, P_care=care.P,
+    return NPDGResult(Q_p=Q, R_p=R, P_p=(P + P.T) / 2, beta=beta, delta=delta,
+                      deltas_tried=tried, K_p=care.K, P_care=care.P,
                       gain_error=float(np.abs(care.K - K_hat).max()),
                       lemma_bound=bound * x_max, constraint_f=f_vals,
                       constraint_f_ok=all(v >= 1 - 1e-9 for v in f_vals), exact=exact,

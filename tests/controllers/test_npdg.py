@@ -53,6 +53,31 @@ def test_lmi_infeasible_names_the_deltas(game):
                       x_max=1.0, exact=True, delta_grid=[0.001, 0.002])
 
 
+def test_smallest_feasible_delta_by_bisection_is_the_scans_first(game, rng):
+    """search="smallest" (the noise study's bisection over one LMI re-solved per Δ) finds
+    the Δ the grid scan finds first, with the same solution; infeasible everywhere is a
+    DesignError naming the largest Δ; an unknown search is refused."""
+    m, nash, K, X, U = game
+    R_own = [np.eye(1), PAPER_HUMAN.R_hh]
+    K_hat = estimate_gains(add_noise(X, 5.0, rng), add_noise(U, 5.0, rng))
+    x_max = float(np.linalg.norm(X, axis=1).max())
+    grid = [round(0.05 * k, 10) for k in range(1, 21)]
+    scan = identify_npdg(m.A, [m.B_a, m.B_h], K_hat, nash.P, R_own, x_max=x_max,
+                         exact=False, delta_grid=grid)
+    bis = identify_npdg(m.A, [m.B_a, m.B_h], K_hat, nash.P, R_own, x_max=x_max,
+                        exact=False, delta_grid=grid, search="smallest")
+    assert scan.delta > grid[0]               # the search has something to find
+    assert bis.delta == scan.delta
+    below = grid[grid.index(bis.delta) - 1]     # the bisection found it infeasible
+    assert below in bis.deltas_tried and grid[-1] in bis.deltas_tried
+    np.testing.assert_allclose(bis.R_p, scan.R_p, rtol=0, atol=1e-12)
+    with pytest.raises(DesignError, match="largest Δ = 0.002"):
+        identify_npdg(m.A, [m.B_a, m.B_h], K, nash.P, R_own, x_max=1.0, exact=True,
+                      delta_grid=[0.001, 0.002], search="smallest")
+    with pytest.raises(ValueError, match="search"):
+        identify_npdg(m.A, [m.B_a, m.B_h], K, nash.P, R_own, x_max=1.0, search="last")
+
+
 def test_lemma_bound_and_epsilon(game):
     m, nash, K, X, U = game
     lb = lemma_bound([m.B_a, m.B_h], nash.P, nash.P[0], 2.0)
