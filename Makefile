@@ -48,7 +48,8 @@ run: $(STAMP)
 
 # Every test, in three passes: the fast layer (no server process, no browser) on one worker
 # more than the machine has cores (a sixth of its test time waits: a PostgreSQL cluster's
-# start, leases expiring, sockets; the extra worker computes meanwhile: 2:57 → 2:42 on 2 cores);
+# start, leases expiring, sockets; the extra worker computes meanwhile: on 2 cores, paired
+# runs took 192 and 192 s on two workers, 174 and 182 s on three);
 # the e2e tests (real servers, Chromium) on two workers, whole modules at a time (they wait
 # on real time far more than they compute: 0.5 of a core on average); then, one at a time,
 # the e2e tests marked `alone`, whose figures are real-time ones (a bystander's missed

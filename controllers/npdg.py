@@ -284,18 +284,17 @@ def identify_npdg(A, B: Sequence, K_hat, P_players: Sequence, R_own: Sequence, *
         # Bisection, feasibility being monotone in Δ: the largest Δ first, then halves.
         lo, hi = 0, len(grid) - 1
         try:
-            best = (hi, at(grid[hi]))
+            best = at(grid[hi])
         except DesignError as exc:
             raise DesignError(f"NPDG LMI infeasible at the grid's largest Δ = {grid[hi]:g}: "
                               f"{exc}") from None
-        while lo < hi:
+        while lo < hi:      # best is always the result at grid[hi]
             mid = (lo + hi) // 2
             try:
-                best, hi = (mid, at(grid[mid])), mid
+                best, hi = at(grid[mid]), mid
             except DesignError:
                 lo = mid + 1
-        res = best[1] if best[0] == lo else at(grid[lo])
-        return dataclasses.replace(res, deltas_tried=tuple(tried))
+        return dataclasses.replace(best, deltas_tried=tuple(tried))
     status = "not run"
     for delta in grid:
         try:

@@ -16,9 +16,7 @@ from .integrity import (lost_database_case, running, sigterm_case, sigterm_locke
                         stall_case, two_servers_case, until)
 
 pytestmark = [pytest.mark.slow, pytest.mark.e2e]   # real server processes
-# `alone` marks the tests whose figures are real-time ones (a bystander's missed ticks, a
-# reply's or a close's time): make test runs them after the parallel e2e pass, on cores no
-# other test uses; the module's other tests run in that pass.
+# `alone` below: a real-time figure, run on quiet cores (the Makefile's ALONE pass)
 
 
 def _busy_processes(n=2):

@@ -20,9 +20,7 @@ from .conftest import TOKEN, Server, SubjectSocket, api, http, new_subject, wait
 
 
 pytestmark = pytest.mark.e2e   # a real server process or a real browser
-# `alone` marks the tests whose figures are real-time ones (a bystander's missed ticks, a
-# reply's or a close's time): make test runs them after the parallel e2e pass, on cores no
-# other test uses; the module's other tests run in that pass.
+# `alone` below: a real-time figure, run on quiet cores (the Makefile's ALONE pass)
 
 COUNTS: dict = {}
 
