@@ -145,11 +145,15 @@ class TickStats:
         self.hist = [0] * self.N_BINS
 
     def record(self, info: TickInfo) -> None:
+        self.add(info.lateness, info.missed, info.skipped)
+
+    def add(self, late: float, missed: bool, skipped: int) -> None:
+        """One tick's figures (what :meth:`record` takes from a :class:`TickInfo`; the tick
+        groups call this without making one per run and tick)."""
         self.ticks += 1
-        if info.missed:
+        if missed:
             self.missed += 1
-        self.skipped += info.skipped
-        late = info.lateness
+        self.skipped += skipped
         if late > self.max_lateness:
             self.max_lateness = late
         self.hist[min(int(late / self.BIN_S), self.N_BINS - 1)] += 1

@@ -1,10 +1,9 @@
 """Request bodies and websocket messages (pydantic): everything a client sends is validated."""
 from __future__ import annotations
 
-import math
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 from study.protocol.service import AGE_RANGE, CODE_MAX, GENDER_MAX
 from study.storage.rows import RunRow
@@ -22,21 +21,19 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
 
+#: One axis of the subject's input: a finite number in [−1, 1].
+_Axis = Annotated[float, Field(ge=-1.0, le=1.0, allow_inf_nan=False)]
+
+
 class InputMessage(_Strict):
     type: Literal["input"]
-    axes: tuple[float, float]
+    # Bounds checked in pydantic's core, not in a Python validator: one such message per
+    # subject and tick arrives on the server's one event loop.
+    axes: tuple[_Axis, _Axis]
     device: Literal["keyboard", "gamepad", "none"] = "keyboard"
     # Optional sequence number; the state messages echo the last one applied as ``ack``,
     # so a client can measure input-to-state latency.
     seq: int | None = Field(default=None, ge=0, le=2**53)
-
-    @field_validator("axes")
-    @classmethod
-    def _range(cls, v):
-        for a in v:
-            if not math.isfinite(a) or not -1.0 <= a <= 1.0:
-                raise ValueError("axes must be finite numbers in [-1, 1]")
-        return v
 
 
 class StartMessage(_Strict):

@@ -85,13 +85,14 @@ class ClosedLoop:
         if not (math.isfinite(a0) and math.isfinite(a1)):
             raise ValueError("axes: expected finite numbers")
         u_h = self.input_map.to_rates((a0, a1))
-        u_a = float(self.controller.step(measure(self._needs, x), u_h, self.plant.dt))
+        xs = x.tolist()     # Python floats once, for the controller, the row and the plant
+        u_a = float(self.controller.step(measure(self._needs, xs), u_h, self.plant.dt))
         self.u_a = u_a
         row = self.samples[k]
-        row[:] = (k, tr.t[k], tr.s[k], x[0], x[1], x[2], x[3], tr.r_m[k], tr.kappa[k], u_a,
-                  u_h[0], u_h[1], a0, a1, float(stale), float(paused), lateness, float(view))
-        self.x = self.plant.step(x, u_a, u_h, kappa=float(tr.kappa[k]),
-                                 dr_m=float(tr.r_m[k + 1] - tr.r_m[k]))
+        kappa, r_m = tr.kappa.item(k), tr.r_m.item(k)
+        row[:] = (k, tr.t.item(k), tr.s.item(k), *xs, r_m, kappa, u_a, u_h[0], u_h[1], a0, a1,
+                  float(stale), float(paused), lateness, float(view))
+        self.x = self.plant.step(xs, u_a, u_h, kappa=kappa, dr_m=tr.r_m.item(k + 1) - r_m)
         self.k = k + 1
         return row
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -44,10 +45,23 @@ class Plant:
         kappa : road curvature over the tick (1/m); the steering that follows it is δ = κ
         dr_m : change of the red line's offset at the end of the tick (m)
         """
-        u = np.array([u_a - kappa, u_h[0], u_h[1]])
-        x1 = self.Ad @ np.asarray(x, dtype=float) + self.Bd @ u
-        x1[0] -= dr_m
-        return x1
+        x0, x1, x2, x3 = x.tolist() if isinstance(x, np.ndarray) else map(float, x)
+        u0, u1, u2 = float(u_a) - float(kappa), float(u_h[0]), float(u_h[1])
+        # Python floats, not numpy: a 4 × 7 product through numpy cost 4 µs a tick in
+        # array set-up, three times the arithmetic (the server steps every run 25 times a
+        # second on one core).
+        out = [a0 * x0 + a1 * x1 + a2 * x2 + a3 * x3 + b0 * u0 + b1 * u1 + b2 * u2
+               for a0, a1, a2, a3, b0, b1, b2 in self._rows]
+        out[0] -= float(dr_m)
+        return np.array(out)
+
+    @functools.cached_property
+    def _rows(self) -> tuple:
+        """``[A_d | B_d]`` row by row as Python floats (for :meth:`step`)."""
+        if self.Ad.shape != (4, 4) or self.Bd.shape != (4, 3):
+            raise ValueError(f"plant: expected A_d (4, 4) and B_d (4, 3), got "
+                             f"{self.Ad.shape} and {self.Bd.shape}")
+        return tuple(tuple(a) + tuple(b) for a, b in zip(self.Ad.tolist(), self.Bd.tolist()))
 
 
 @dataclasses.dataclass(frozen=True)

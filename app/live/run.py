@@ -32,7 +32,7 @@ from study.protocol.steps import Step, course, n_runs
 from study.storage.rows import RunRow, SubjectRow
 from study.protocol.runs import Phase, RunOutcome, RunQuality, RunStatus, StepKind
 
-from ..scheduler import TickInfo, TickStats
+from ..scheduler import TickStats
 from .input_gate import InputGate
 from .pauses import Pauses
 from .ports import SampleSink, TickScheduler, ViewerRegistry
@@ -78,6 +78,11 @@ class RunContext:
     snapshot: Callable[[int, LiveSnapshot], None] = lambda subject_id, snap: None
     #: a worker among several: may it drive this subject now (its lease is surely live)?
     may_tick: Callable[[int], bool] | None = None
+
+
+#: Ticks between two snapshots of a running run for other threads (0.2 s: the dashboard
+#: and the other workers may be 1 s behind; a snapshot each tick cost 2.5 µs a run).
+SNAPSHOT_TICKS = 5
 
 
 def new_loop(step: Step, study: LoadedStudy) -> ClosedLoop:
@@ -133,6 +138,9 @@ class LiveRun:
         self.label = step.label(subject.labels)
         self.run_number = step.index
         self.n_runs = n_runs(subject)
+        # The state message's constants, once: it may go out every tick.
+        self._duration = self.track.n_ticks * self.loop.dt
+        self._practice = step.kind == StepKind.FAMILIARISATION
         if ctx.viewer is not None:
             # The hub calls these on the event loop (it schedules them from viser's thread).
             self.view.key = ctx.viewer.new_key(self._viewer_connected, self._viewer_gone,
@@ -159,13 +167,12 @@ class LiveRun:
 
     def public_state(self) -> dict:
         return {"type": "state", "phase": self.phase, "countdown": self.countdown,
-                "t": round(self.loop.k * self.loop.dt, 2), "duration": self.track.n_ticks *
-                self.loop.dt, "run": self.run_number, "n_runs": self.n_runs, "label": self.label,
-                "practice": self.step.kind == StepKind.FAMILIARISATION,
-                "paused_for": self.pauses.sorted(), "ack": self.input.ack,
-                "view": self.view.mode, "view_choice": self.view.choice,
+                "t": round(self.loop.k * self.loop.dt, 2), "duration": self._duration,
+                "run": self.run_number, "n_runs": self.n_runs, "label": self.label,
+                "practice": self._practice, "paused_for": self.pauses.sorted(),
+                "ack": self.input.ack, "view": self.view.mode, "view_choice": self.view.choice,
                 # What the subject sees in the view: d_m, d_alpha, d_v, d_theta.
-                "x": [round(float(v), 4) for v in self.loop.x]}
+                "x": [round(v, 4) for v in self.loop.x.tolist()]}
 
     def _event(self, kind: str, **detail) -> None:
         self.ctx.writer.event(kind, subject_id=self.subject_id, run_id=self.run.id,
@@ -292,17 +299,17 @@ class LiveRun:
             self.set_pause("input")
             return False
         late = now - deadline
-        info = TickInfo(self.loop.k, deadline, max(late, 0.0),
-                        group_missed or late > self.loop.dt, skipped)
-        if info.missed:
+        lateness = late if late > 0.0 else 0.0
+        missed = group_missed or late > self.loop.dt
+        if missed:
             self.missed_ticks += 1
         axes, stale = self.input.read(now)
         k, samples = self.loop.k, self.loop.samples
-        self.loop.tick(axes, stale=stale, paused=self._flag_pause, lateness=info.lateness,
+        self.loop.tick(axes, stale=stale, paused=self._flag_pause, lateness=lateness,
                        view=self.view.code)
         self._flag_pause = False
         self.ctx.writer.submit(self.run.id, samples[k: k + 1], copy=False)
-        self.ctx.stats.record(info)
+        self.ctx.stats.add(lateness, missed, skipped)
         if self.loop.done:
             # This tick filled the last sample: the run leaves its group now, so no catch-up
             # tick of the same group can reach it; its task records the end.
@@ -312,9 +319,13 @@ class LiveRun:
         return True
 
     def publish(self) -> dict | None:
-        """After a tick: move this subject's view; every n ticks, return their state."""
+        """After a tick: move this subject's view; every n ticks, return their state. Other
+        threads' snapshot follows the samples every :data:`SNAPSHOT_TICKS` (every change
+        of phase or pause at once)."""
         self.draw()
-        if self.loop.k % self._every == 0:
+        k = self.loop.k
+        if k % SNAPSHOT_TICKS == 0 or self.loop.done:
             self._changed()
+        if k % self._every == 0:
             return self.public_state()
         return None
