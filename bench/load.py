@@ -23,7 +23,7 @@ lateness histogram are summed over the workers; server CPU is all workers' (and 
 Run: .venv/bin/python bench/load.py [--duration 120] [--sessions 1,10,50,100,200,300]
          [--modes state,3d,bare-orjson,bare-json] [--procs 2] [--out bench-load.json]
          [--profile]   (py-spy, pip install -e '.[bench]': where the server's CPU goes)
-         [--workers 2 --db postgresql [--proxy]]
+         [--workers 2 --db postgresql [--proxy]] [--order level]
 """
 from __future__ import annotations
 
@@ -370,6 +370,9 @@ def main() -> None:
     ap.add_argument("--nice", type=int, default=10, help="the client processes' nice value")
     ap.add_argument("--stop-after", type=int, default=2,
                     help="stop a mode after this many failing levels in a row")
+    ap.add_argument("--order", choices=["mode", "level"], default="mode",
+                    help="mode: each mode's levels in turn; level: every mode at a level, "
+                         "then the next level (the modes compared on the same minutes)")
     ap.add_argument("--out", default=None, help="append the results as JSON lines")
     ap.add_argument("--profile", action="store_true",
                     help="sample the server with py-spy during each window and print the "
@@ -400,25 +403,28 @@ def _levels(a, counts, database) -> None:
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}, window {a.duration:.0f} s per level, "
           f"{a.procs} client processes at nice {a.nice}", flush=True)
+    levels = [int(v) for v in a.sessions.split(",")]
     for workers in counts:
-        for mode in a.modes.split(","):
-            if workers > 1 and mode.startswith("bare"):
+        modes = [m for m in a.modes.split(",") if workers == 1 or not m.startswith("bare")]
+        # --order level: every mode at a level, then the next level. The machine's speed
+        # drifts over minutes; modes compared level by level see the same machine.
+        plan = [(m, n) for n in levels for m in modes] if a.order == "level" else \
+            [(m, n) for m in modes for n in levels]
+        fails = {m: 0 for m in modes}
+        for mode, n in plan:
+            if fails[mode] >= a.stop_after:
                 continue
-            fails = 0
-            for n in [int(v) for v in a.sessions.split(",")]:
-                r = run_level(mode, n, a.duration, a.procs, a.nice, a.profile,
-                              workers, database, a.proxy)
-                print(fmt(r), flush=True)
-                for own, incl, f in r.get("profile_top", []):
-                    print(f"    {100 * own:5.1f} % own {100 * incl:5.1f} % incl  {f}")
-                if r.get("profile_error"):
-                    print(f"    no profile: {r['profile_error']}")
-                if a.out:
-                    with open(a.out, "a") as f:
-                        f.write(json.dumps(r) + "\n")
-                fails = 0 if r["pass"] else fails + 1
-                if fails >= a.stop_after:
-                    break
+            r = run_level(mode, n, a.duration, a.procs, a.nice, a.profile,
+                          workers, database, a.proxy)
+            print(fmt(r), flush=True)
+            for own, incl, f in r.get("profile_top", []):
+                print(f"    {100 * own:5.1f} % own {100 * incl:5.1f} % incl  {f}")
+            if r.get("profile_error"):
+                print(f"    no profile: {r['profile_error']}")
+            if a.out:
+                with open(a.out, "a") as f:
+                    f.write(json.dumps(r) + "\n")
+            fails[mode] = 0 if r["pass"] else fails[mode] + 1
 
 
 if __name__ == "__main__":

@@ -57,10 +57,11 @@ class ClosedLoop:
         self.k = 0
         self.samples = np.zeros((track.n_ticks, len(COLUMNS)))
         self._needs = controller.needs
+        self._n_ticks = track.n_ticks   # read by every tick (a property of the track)
 
     @property
     def done(self) -> bool:
-        return self.k >= self.track.n_ticks
+        return self.k >= self._n_ticks
 
     @property
     def dt(self) -> float:

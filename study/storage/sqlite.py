@@ -4,6 +4,8 @@ are in :mod:`.queries`, written once for this store and the PostgreSQL one."""
 from __future__ import annotations
 
 import contextlib
+import functools
+import itertools
 import sqlite3
 import threading
 from pathlib import Path
@@ -180,21 +182,39 @@ def insert_samples(conn: sqlite3.Connection, run_id: int, rows) -> None:
 
 
 def _insert_batches(conn: sqlite3.Connection, batches) -> None:
-    # One executemany for the whole commit: a live commit holds one batch per run and tick
-    # (3,750 one-row batches at 300 sessions), and a call per batch cost more than its row.
-    # A generator, not a list: each row's parameters are made just before sqlite binds them
-    # and freed after, between steps that release the GIL. A list of a commit's rows was
-    # one long hold of the GIL and enough new objects to set off the GC in this thread.
-    # In run order (a stable sort keeps each run's ticks in order): a live commit's rows come
-    # tick by tick, one per run, so each went to another leaf of the (run_id, k) key; in
-    # run order they are appended leaf by leaf (−20 to −30 % of the insert's time).
-    batches = sorted(batches, key=_run_of)
-    conn.executemany(_INSERT_SAMPLES, ((run_id, int(r[0]), *r[1:]) for run_id, rows in batches
-                                       for r in rows.tolist()))
+    """Insert ``batches`` (``(run_id, rows)`` pairs: the writer's
+    :class:`~study.storage.writer.RowBuffer`, in run order) inside the caller's
+    transaction, as statements of :data:`_CHUNK` rows each."""
+    # One executemany for the whole commit: a live commit holds one one-row batch per run
+    # and tick (3,750 at 300 sessions), and a call per batch cost more than its row. Eight
+    # rows a statement: 8.3 against 9.7 µs of CPU a row in one-row statements.
+    # Generators, not lists: each statement's parameters are made just before sqlite binds
+    # them and freed after (a list of a commit's rows was one long hold of the GIL, and
+    # enough new objects to set off the GC in this thread).
+    rows = ((run_id, int(r[0]), *r[1:]) for run_id, b in batches for r in b.tolist())
+    rest = []
+
+    def statements():
+        while True:
+            chunk = list(itertools.islice(rows, _CHUNK))
+            if len(chunk) < _CHUNK:
+                rest.extend(chunk)
+                return
+            yield list(itertools.chain.from_iterable(chunk))
+    conn.executemany(_insert_rows_sql(_CHUNK), statements())
+    if rest:
+        conn.execute(_insert_rows_sql(len(rest)), list(itertools.chain.from_iterable(rest)))
 
 
-def _run_of(batch) -> int:
-    return batch[0]
+#: Rows per INSERT statement of the sample writer (19 parameters a row).
+_CHUNK = 8
+
+
+@functools.lru_cache(maxsize=_CHUNK + 1)
+def _insert_rows_sql(n: int) -> str:
+    """``INSERT OR IGNORE INTO samples … VALUES (…), …`` with ``n`` rows of parameters."""
+    one = f'({", ".join("?" * (len(SAMPLE_COLUMNS) + 1))})'
+    return _INSERT_SAMPLES.rsplit(" VALUES ", 1)[0] + " VALUES " + ", ".join([one] * n)
 
 
 #: The sample writer's commit on an SQLite connection.

@@ -47,7 +47,7 @@ from study.storage.sqlite import SQLITE_COMMIT, connect as sqlite_connect
 
 log = logging.getLogger("lisc.writer")
 
-__all__ = ["SampleWriter"]
+__all__ = ["SampleWriter", "RowBuffer"]
 
 
 class SampleWriter:
@@ -92,10 +92,10 @@ class SampleWriter:
         # per tick (3,750 items a second at 150 sessions), and taking them one by one off a
         # queue was the thread's longest hold of the GIL, which the loop waits for after
         # each of its system calls. The thread takes the whole list at once.
-        self._handed: list = []        # [(run_id, ndarray)] submitted, not yet taken
+        self._handed = RowBuffer()     # submitted, not yet taken
         self._handed_rows = 0
         self._hand_lock = threading.Lock()
-        self._pending: list = []       # [(run_id, ndarray)] not yet committed
+        self._pending = RowBuffer()    # not yet committed
         self._pending_rows = 0
         self.committed_rows = 0
         self.dropped_rows = 0
@@ -115,7 +115,7 @@ class SampleWriter:
         if copy or not isinstance(rows, np.ndarray) or rows.ndim != 2:
             rows = np.array(rows, dtype=float, copy=True, ndmin=2)
         with self._hand_lock:
-            self._handed.append((int(run_id), rows))
+            self._handed.append(int(run_id), rows)
             self._handed_rows += len(rows)
 
     def event(self, kind: str, *, study_id=None, subject_id=None, run_id=None,
@@ -162,12 +162,12 @@ class SampleWriter:
         """Take every row submitted so far into the pending buffer (within its bound)."""
         with self._hand_lock:
             handed, n = self._handed, self._handed_rows
-            self._handed, self._handed_rows = [], 0
+            self._handed, self._handed_rows = RowBuffer(), 0
         if n <= self.max_buffer_rows - self._pending_rows:
             self._pending.extend(handed)
             self._pending_rows += n
         else:
-            for item in handed:
+            for item in zip(handed.run_ids, handed.arrays):
                 self._take(item)
 
     def _take(self, item) -> None:
@@ -180,7 +180,7 @@ class SampleWriter:
             if room <= 0:
                 return
             rows = rows[:room]
-        self._pending.append((run_id, rows))
+        self._pending.append(run_id, rows)
         self._pending_rows += len(rows)
 
     def _commit(self, conn) -> bool:
@@ -383,6 +383,48 @@ class SampleWriter:
                     conn.close()
                 return
 
+
+
+class RowBuffer:
+    """Sample rows waiting in the writer: run ids and row arrays in two lists.
+
+    Not a list of ``(run_id, rows)`` pairs: a pair is a tuple, which the garbage collector
+    tracks, and numbers and arrays it does not. At 250 sessions the pairs of the rows
+    waiting for a commit (6,250 a second) set off a collection every 700 of them, each one
+    moved the waiting pairs a generation up, and enough of them reached the oldest to bring
+    on full collections of the whole server (41.7 ms at 300 sessions).
+
+    Iterating gives ``(run_id, rows)`` in run order (stable: each run's ticks in the order
+    they came), one pair at a time: a live commit's rows arrive tick by tick, one per run,
+    and inserted in that order each went to another leaf of the ``(run_id, k)`` key (in run
+    order the insert took 20–30 % less time in SQLite).
+    """
+
+    __slots__ = ("run_ids", "arrays")
+
+    def __init__(self):
+        self.run_ids: list[int] = []
+        self.arrays: list[np.ndarray] = []
+
+    def append(self, run_id: int, rows: np.ndarray) -> None:
+        self.run_ids.append(run_id)
+        self.arrays.append(rows)
+
+    def extend(self, other: "RowBuffer") -> None:
+        self.run_ids.extend(other.run_ids)
+        self.arrays.extend(other.arrays)
+
+    def clear(self) -> None:
+        self.run_ids.clear()
+        self.arrays.clear()
+
+    def __len__(self) -> int:
+        return len(self.run_ids)
+
+    def __iter__(self):
+        ids, arrays = self.run_ids, self.arrays
+        for i in sorted(range(len(ids)), key=ids.__getitem__):
+            yield ids[i], arrays[i]
 
 
 def _commit_steps(conn):

@@ -322,3 +322,30 @@ def test_a_copy_of_a_database_being_written_is_verified_as_of_one_moment(study_s
     samples = {d.table: d.rows for d in res.copied}["samples"]
     assert res.verified, res.text()
     assert k0 < samples < len(st.get_samples(store=store, run_id=run.id))
+
+
+def test_interleaved_one_row_batches_of_several_runs_read_back_bit_for_bit(study_store):
+    """A live commit's rows: one row per run and tick, the runs interleaved, a count that is
+    not a multiple of the statement's eight rows (SQLite), in one commit. Each run's rows
+    read back complete, in k order and bit for bit."""
+    store, study = study_store
+    runs = []
+    for i in range(3):
+        s = enrol(store=store, study=study, code=f"I{i}")
+        runs.append(st.create_run(store=store, subject_id=s.id, step=2, kind="trial",
+                                  condition="LISC", trajectory="v"))
+    n = {runs[0].id: 11, runs[1].id: 1, runs[2].id: 8}
+    want = {rid: _rows(0, m) * (1.0 + rid) for rid, m in n.items()}
+    for rid in want:
+        want[rid][:, 0] = np.arange(n[rid])
+    w = SampleWriter(store.db, flush_interval=60.0)   # one commit: the flush
+    try:
+        for k in range(max(n.values())):
+            for rid in reversed(list(n)):
+                if k < n[rid]:
+                    w.submit(rid, want[rid][k: k + 1], copy=False)
+        assert w.flush() and w.status()["error"] is None
+    finally:
+        w.close()
+    for rid, rows in want.items():
+        assert np.array_equal(st.get_samples(store=store, run_id=rid), rows)

@@ -152,3 +152,38 @@ def test_rows_from_another_thread_during_commits_all_arrive_once(run_db):
     ks = st.get_samples(store=store, run_id=run_id)[:, 0].astype(int)
     store.close()
     assert list(ks) == list(range(n))
+
+
+def test_handing_rows_over_makes_no_object_for_the_garbage_collector(tmp_path):
+    """A live run hands the writer one row a tick. Each hand-off kept a (run id, rows)
+    tuple until the commit, and those tuples (6,250 a second at 250 sessions) set off the
+    collector every 700 and brought on full collections of the whole server (41.7 ms at 300
+    sessions). Rows waiting in the writer must not be tracked by the collector."""
+    import gc
+    from study.storage.writer import RowBuffer
+    db = str(tmp_path / "gc.db")
+    store = st.open_store(db)
+    study = load_study(store=store, study_id=create_study(store=store, config=StudyConfig()))
+    s = enrol(store=store, study=study, code="G1")
+    run = st.create_run(store=store, subject_id=s.id, step=2, kind="trial", condition="NC",
+                        trajectory="v")
+    store.close()
+    w = SampleWriter(db, flush_interval=60.0)
+    rows = np.zeros((5000, len(st.SAMPLE_COLUMNS)))
+    rows[:, 0] = np.arange(5000)
+    try:
+        gc.disable()
+        before = gc.get_count()[0]
+        for k in range(5000):
+            w.submit(run.id, rows[k: k + 1], copy=False)
+        grew = gc.get_count()[0] - before
+    finally:
+        gc.enable()
+        w.close()
+    assert w.status()["committed_rows"] == 5000 and w.unsaved_path is None
+    assert grew < 100, f"{grew} objects for the collector from 5,000 rows"
+    # and the buffer gives each run's rows in run order, each run's in the order they came
+    b = RowBuffer()
+    for rid, tag in [(3, "a"), (1, "b"), (3, "c"), (2, "d"), (1, "e")]:
+        b.append(rid, tag)
+    assert list(b) == [(1, "b"), (1, "e"), (2, "d"), (3, "a"), (3, "c")] and len(b) == 5
