@@ -28,15 +28,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import orjson  # noqa: E402
-from threadpoolctl import threadpool_limits  # noqa: E402
+import orjson
+from threadpoolctl import threadpool_limits
 
-from app import live as sess  # noqa: E402
-from app.config import Settings  # noqa: E402
-from app.routes.subject import _msg  # noqa: E402
-from study import storage as st  # noqa: E402
-from study.storage.writer import SampleWriter  # noqa: E402
-from tests.studies import subject_ready_to_drive  # noqa: E402
+from app import live as sess
+from app.config import Settings
+from app.routes.subject import _msg
+from study import storage as st
+from study.storage.writer import SampleWriter
+from tests.studies import subject_ready_to_drive
 
 
 class _Socket:
