@@ -100,3 +100,23 @@ def test_tick_groups_tick_a_run_without_writing_into_it():
         return n, lr.ticked, sum(len(m) for m in groups.members)
     n, after, members = asyncio.run(go())
     assert 3 <= n <= 12 and after == n and members == 0
+
+
+@pytest.mark.parametrize("axes", ["[NaN, 0]", "[0, Infinity]", "[-Infinity, 0]", "[1.5, 0]",
+                                  "[0, -1.0000001]", "[1e308, 0]", '["0.5", 0]', "[true, 0]",
+                                  "[0.1, 0.2, 0.3]", "[0.1]", "null"])
+def test_the_input_message_refuses_axes_that_are_not_two_finite_numbers_in_range(axes):
+    """The bounds are pydantic's (the socket's reader validates one message a subject and
+    tick); what they refuse is what the Python validator before them refused."""
+    from pydantic import ValidationError
+    from app.routes.subject import _msg
+    with pytest.raises(ValidationError):
+        _msg.validate_json('{"type": "input", "axes": %s, "seq": 1}' % axes)
+
+
+def test_the_input_message_takes_axes_at_and_inside_the_bounds():
+    from app.routes.subject import _msg
+    for axes, want in [("[-1, 1]", (-1.0, 1.0)), ("[0.25, -0.5]", (0.25, -0.5)),
+                       ("[0, -0.0]", (0.0, -0.0))]:
+        m = _msg.validate_json('{"type": "input", "axes": %s, "seq": 7}' % axes)
+        assert m.axes == want and m.seq == 7
