@@ -179,8 +179,6 @@ def insert_samples(conn: sqlite3.Connection, run_id: int, rows) -> None:
     conn.executemany(_INSERT_SAMPLES, [(run_id, int(r[0]), *r[1:]) for r in listed])
 
 
-
-
 def _insert_batches(conn: sqlite3.Connection, batches) -> None:
     """Insert ``batches`` (``(run_id, rows)`` pairs: the writer's
     :class:`~study.storage.writer.RowBuffer`, in run order) inside the caller's

@@ -384,7 +384,6 @@ class SampleWriter:
                 return
 
 
-
 class RowBuffer:
     """Sample rows waiting in the writer: run ids and row arrays in two lists.
 
