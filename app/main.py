@@ -84,10 +84,7 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
             cfg = load_config(settings.study) if settings.study else StudyConfig()
             create_study(store=store, config=cfg, only_if_none=True,
                          config_toml=Path(settings.study).read_text() if settings.study else None)
-        # The SQLite writer follows the store to a rescue file (it holds the store's lock
-        # meanwhile); PostgreSQL has no file to lose.
-        writer = SampleWriter(settings.db, lock=store.lock, on_moved=store.reopen) \
-            if store.kind == "sqlite" else SampleWriter(settings.db)
+        writer = SampleWriter.for_server(store)
         hub = None
         if settings.viewer:
             from .scene import ViewerHub

@@ -8,6 +8,10 @@ the error, and rows past the bound are counted as dropped, never lost silently: 
 database takes writes again, each run's dropped rows are written to the audit log
 (``samples_dropped``, with the count and the error).
 
+The server's writer (:meth:`SampleWriter.for_server`) commits to SQLite through a child
+process (:class:`~study.storage.sqlite_process.SqliteProcess`): the insert's work is then
+outside the server's interpreter, and the loop no longer waits for the GIL behind it.
+
 Audit events raised on the server's event loop (pauses, sockets, rejected messages) go
 through a queue (:meth:`event`), so the loop never waits on a locked database.
 
@@ -79,7 +83,9 @@ class SampleWriter:
         self._origin = Path(path) if not self._pg else beside(self.path, "db")
         self._lost: str | None = None    # why the file is no longer the database (thread)
         self._stop_deadline: float | None = None   # set by close()
-        self._connect = connect          # path or URL -> connection (tests inject faults)
+        # path or URL -> connection (tests inject faults); its shutdown(), if it has one, is
+        # called when the writer stops
+        self._connect = connect
         self.max_events = int(max_events)
         self._events: list = []          # audit events not yet committed
         self._touches: dict = {}         # subject -> when their page was last heard
@@ -105,6 +111,18 @@ class SampleWriter:
         self._wake = threading.Event()
         self._thread = threading.Thread(target=self._run, name="lisc-sample-writer", daemon=True)
         self._thread.start()
+
+    @classmethod
+    def for_server(cls, store, **kw) -> "SampleWriter":
+        """The server's writer for ``store``. On SQLite it commits through a
+        :class:`~study.storage.sqlite_process.SqliteProcess` (the insert outside the server's
+        GIL) and follows the store to a rescue file (holding the store's lock meanwhile);
+        PostgreSQL has no file to lose, and its COPY is sent by the driver."""
+        if store.kind != "sqlite":
+            return cls(store.db, **kw)
+        from study.storage.sqlite_process import SqliteProcess
+        return cls(store.db, lock=store.lock, on_moved=store.reopen, connect=SqliteProcess(),
+                   **kw)
 
     def submit(self, run_id: int, rows, *, copy: bool = True) -> None:
         """Queue rows for ``run_id`` (an (m, ncols) array); returns at once.
@@ -381,6 +399,10 @@ class SampleWriter:
                     self._save_unsaved()
                 if conn is not None:
                     conn.close()
+                # a connect that keeps something of its own (a SqliteProcess's child)
+                shutdown = getattr(self._connect, "shutdown", None)
+                if shutdown is not None:
+                    shutdown()
                 return
 
 
@@ -420,6 +442,12 @@ class RowBuffer:
     def __len__(self) -> int:
         return len(self.run_ids)
 
+    def ordered(self) -> tuple[list[int], list[np.ndarray]]:
+        """The run ids and arrays in run order (stable), as two lists: no pair is made."""
+        ids, arrays = self.run_ids, self.arrays
+        order = sorted(range(len(ids)), key=ids.__getitem__)
+        return [ids[i] for i in order], [arrays[i] for i in order]
+
     def __iter__(self):
         ids, arrays = self.run_ids, self.arrays
         for i in sorted(range(len(ids)), key=ids.__getitem__):
@@ -427,9 +455,13 @@ class RowBuffer:
 
 
 def _commit_steps(conn):
-    """SQLite's, or PostgreSQL's for a :class:`~study.storage.postgres.PgConn`: a
-    PostgreSQL writer's unsaved rows at stop go to an SQLite file, through the same commit."""
+    """SQLite's (in this process or a :class:`~study.storage.sqlite_process.SqliteProcess`),
+    or PostgreSQL's for a :class:`~study.storage.postgres.PgConn`: a PostgreSQL writer's
+    unsaved rows at stop go to an SQLite file, through the same commit."""
     if isinstance(conn, sqlite3.Connection):
         return SQLITE_COMMIT
+    from study.storage.sqlite_process import SQLITE_PROCESS_COMMIT, SqliteProcess
+    if isinstance(conn, SqliteProcess):
+        return SQLITE_PROCESS_COMMIT
     from study.storage.postgres import PG_COMMIT
     return PG_COMMIT
