@@ -281,6 +281,13 @@ class PgServerLock:
     def release(self) -> None:
         if self.conn is not None:
             conn, self.conn = self.conn, None
+            # Unlock before closing: a closed connection's backend drops its locks only as
+            # it exits, after close() has returned, and a server started right after this
+            # one stopped found the database still "in use" (by no one it could name).
+            try:
+                conn.execute("SELECT pg_advisory_unlock_all()")
+            except psycopg.Error:   # a broken connection: its locks go with its backend
+                pass
             conn.close()
 
 
