@@ -59,9 +59,22 @@ def free_port() -> int:
 
 
 def cpu_seconds(pid: int) -> float:
-    """utime + stime of a process (all its threads), in s."""
-    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(f[11]) + int(f[12])) / CLK
+    """utime + stime of a process (all its threads) and its live children, in s.
+
+    The children count because a server's SQLite inserts run in one
+    (study/storage/sqlite_process.py): leaving it out would flatter the server."""
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except FileNotFoundError:
+        return 0.0
+    own = (int(f[11]) + int(f[12])) / CLK
+    kids = []
+    for task in Path(f"/proc/{pid}/task").glob("*/children"):
+        try:
+            kids += [int(k) for k in task.read_text().split()]
+        except FileNotFoundError:
+            pass
+    return own + sum(cpu_seconds(k) for k in kids)
 
 
 def http(url, body=None, token=TOKEN, timeout=30):

@@ -8,10 +8,12 @@ sends do). Meanwhile the writer commits into SQLite every 0.5 s. The figure is t
 thread's lag: how late each wake-up got going. A thread holding the GIL delays the loop by
 up to the switch interval after each of the loop's system calls (the server sets 1 ms:
 ``app/cli/serve.py``); ``--no-rows`` gives the same loop without the writer's work, the
-machine's own floor.
+machine's own floor. ``--writer process`` (what ``lisc serve`` uses on SQLite) commits
+through a child process (:class:`study.storage.sqlite_process.SqliteProcess`), ``thread``
+in the writer's own thread, as before Dec 22.
 
 Run: .venv/bin/python bench/writer_lag.py [--sessions 150] [--seconds 12] [--repeat 3]
-         [--switch-interval 0.001] [--no-rows]
+         [--switch-interval 0.001] [--no-rows] [--writer process|thread]
 """
 from __future__ import annotations
 
@@ -31,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from study import storage as st
 from study.protocol.config import StudyConfig
 from study.protocol.service import create_study, enrol, load_study
+from study.storage.sqlite_process import SqliteProcess
 from study.storage.writer import SampleWriter
 
 TICK_S = 0.04
@@ -53,7 +56,7 @@ def study_with_runs(path: str, n: int) -> list[int]:
     return ids
 
 
-def one(n: int, seconds: float, rows: bool) -> dict:
+def one(n: int, seconds: float, rows: bool, writer: str = "process") -> dict:
     tmp = tempfile.mkdtemp(prefix="lisc-writer-lag-")
     db = os.path.join(tmp, "lisc.db")
     run_ids = study_with_runs(db, n)
@@ -64,7 +67,8 @@ def one(n: int, seconds: float, rows: bool) -> dict:
         a = rng.random((n_ticks, len(st.SAMPLE_COLUMNS)))
         a[:, 0] = np.arange(n_ticks)
         samples[r] = a
-    w = SampleWriter(db)
+    w = SampleWriter(db, connect=SqliteProcess()) if writer == "process" else SampleWriter(db)
+    w.flush(30)     # the child started and the file open before the clock starts
     a, b = socket.socketpair()
     per_wake = int(round(TICK_S / WAKE_S))
     lags = []
@@ -107,6 +111,8 @@ def main() -> None:
     ap.add_argument("--switch-interval", type=float, default=0.001,
                     help="sys.setswitchinterval, s (the server's: 0.001)")
     ap.add_argument("--no-rows", action="store_true", help="the loop alone, no rows submitted")
+    ap.add_argument("--writer", choices=["process", "thread"], default="process",
+                    help="commit through a child process (the server's) or in the thread")
     a = ap.parse_args()
     if a.sessions < 1:
         ap.error("--sessions: expected at least 1")
@@ -114,9 +120,9 @@ def main() -> None:
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}; {a.sessions} sessions at 25 Hz "
           f"({'no rows' if a.no_rows else f'{25 * a.sessions} rows/s'}), {a.seconds:.0f} s, "
-          f"switch interval {1e3 * a.switch_interval:g} ms", flush=True)
+          f"switch interval {1e3 * a.switch_interval:g} ms, writer: {a.writer}", flush=True)
     for rep in range(a.repeat):
-        r = one(a.sessions, a.seconds, not a.no_rows)
+        r = one(a.sessions, a.seconds, not a.no_rows, a.writer)
         print(f"run {rep + 1}: loop lag p50 {r['p50']:.3f}  p99 {r['p99']:.3f}  p99.9 "
               f"{r['p999']:.3f}  max {r['max']:.2f} ms; process CPU {r['cpu_pct']:.0f} %; "
               f"{r['committed']} rows committed, flushed {r['flushed']}", flush=True)
