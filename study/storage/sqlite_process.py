@@ -190,12 +190,10 @@ class SqliteProcess:
 
 def _insert(conn, ids: bytes, counts: bytes, data: bytes, ncols: int) -> None:
     from study.storage.sqlite import _insert_batches
-    ids_a = np.frombuffer(ids, dtype=np.int64)
-    ends = np.cumsum(np.frombuffer(counts, dtype=np.int64))
+    ends = np.cumsum(np.frombuffer(counts, dtype=np.int64)).tolist()
     rows = np.frombuffer(data, dtype=np.float64).reshape(-1, ncols)
-    starts = ends - np.frombuffer(counts, dtype=np.int64)
-    _insert_batches(conn, [(int(r), rows[s:e]) for r, s, e in
-                           zip(ids_a.tolist(), starts.tolist(), ends.tolist())])
+    _insert_batches(conn, [(r, rows[s:e]) for r, s, e in
+                           zip(np.frombuffer(ids, dtype=np.int64).tolist(), [0, *ends], ends)])
 
 
 def _serve(inp, out) -> None:
