@@ -449,9 +449,7 @@ class RowBuffer:
         return [ids[i] for i in order], [arrays[i] for i in order]
 
     def __iter__(self):
-        ids, arrays = self.run_ids, self.arrays
-        for i in sorted(range(len(ids)), key=ids.__getitem__):
-            yield ids[i], arrays[i]
+        return zip(*self.ordered())
 
 
 def _commit_steps(conn):

@@ -18,6 +18,7 @@ from study.protocol.config import StudyConfig
 from study.protocol.service import create_study, enrol, load_study
 from study.storage.sqlite_process import SqliteProcess
 from study.storage.writer import SampleWriter
+from tests.polling import wait_for
 
 
 @pytest.fixture
@@ -51,15 +52,6 @@ def _alive(pid: int) -> bool:
         return f.read().rsplit(")", 1)[1].split()[0] != "Z"
 
 
-def _wait(pred, timeout=10.0) -> bool:
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return False
-
-
 def test_the_server_s_writer_commits_through_a_child_and_reads_back_bit_for_bit(runs):
     store, ids = runs
     want = {rid: _rows(n, rid) for rid, n in zip(ids, (401, 1, 57))}
@@ -78,7 +70,7 @@ def test_the_server_s_writer_commits_through_a_child_and_reads_back_bit_for_bit(
         assert isinstance(w._connect, SqliteProcess)
     finally:
         w.close()
-    assert _wait(lambda: not _alive(child)), "the child outlived the writer's close"
+    assert wait_for(lambda: not _alive(child)), "the child outlived the writer's close"
     for rid, rows in want.items():
         got = st.get_samples(store=store, run_id=rid)
         assert np.array_equal(got, rows, equal_nan=True), rid
@@ -121,13 +113,13 @@ def test_a_killed_child_loses_no_row_and_the_writer_starts_another(runs):
         assert w.flush()
         first = w._connect._proc.pid
         os.kill(first, signal.SIGKILL)
-        assert _wait(lambda: not _alive(first))
+        assert wait_for(lambda: not _alive(first))
         w.submit(rid, rows[100:200])
         # the commit after the kill fails (reported, rows kept), the next one opens a child
-        assert _wait(lambda: w.status()["error"] is not None
+        assert wait_for(lambda: w.status()["error"] is not None
                      or w.status()["committed_rows"] == 200, 5)
         w.submit(rid, rows[200:])
-        assert _wait(lambda: w.status()["committed_rows"] == 300, 10), w.status()
+        assert wait_for(lambda: w.status()["committed_rows"] == 300, 10), w.status()
         assert w.status()["error"] is None and w.status()["dropped_rows"] == 0
         assert w._connect._proc.pid != first
     finally:
@@ -178,7 +170,7 @@ def test_the_child_ends_with_its_server_and_rolls_back_what_was_not_committed(tm
         assert _alive(child)
         server.kill()
         server.wait()
-        assert _wait(lambda: not _alive(child), 5), "the child outlived its server"
+        assert wait_for(lambda: not _alive(child), 5), "the child outlived its server"
     finally:
         server.kill()
         server.wait()

@@ -11,6 +11,7 @@ from study import storage as st
 from study.protocol.config import StudyConfig
 from study.protocol.service import create_study, enrol, load_study
 from study.storage.writer import SampleWriter
+from tests.polling import wait_for
 
 
 @pytest.fixture
@@ -32,15 +33,6 @@ def rows(k0, n, ncols=len(st.SAMPLE_COLUMNS)):
     r = np.zeros((n, ncols))
     r[:, 0] = np.arange(k0, k0 + n)
     return r
-
-
-def wait_for(pred, timeout=10.0):
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def test_read_only_database_buffers_then_flushes(run_db):
