@@ -25,6 +25,8 @@ import numpy as np
 
 from controllers.plant import poses
 
+from .view_frames import WORLD, orientation_message, position_message
+
 __all__ = ["ViewerHub", "SceneView", "CameraPose", "TOP", "CHASE", "VIEWS"]
 
 
@@ -100,6 +102,34 @@ def _move(handle, position, wxyz=None) -> None:
         impl.api._queue_scene_message(_messages.SetOrientationMessage(impl.name, wxyz))
 
 
+def _pose_messages(moves) -> list:
+    """The messages :func:`_move` would queue for ``moves`` ((handle, position, wxyz or
+    None), ...), as dicts for :class:`app.view_frames.DirectView`; the handles' cached
+    poses are kept in step as there."""
+    out = []
+    for handle, position, wxyz in moves:
+        impl = handle._impl
+        owner = impl.api._owner_id
+        impl.position[:] = position
+        out.append(position_message(impl.name, position, owner))
+        if wxyz is not None:
+            impl.wxyz[:] = wxyz
+            out.append(orientation_message(impl.name, wxyz, owner))
+    return out
+
+
+def _props_message(handle, **updates):
+    """viser's own update message of a node's props (sent by a direct path), the handle's
+    props kept in step as viser's setter keeps them (the values are already cast)."""
+    from viser import _messages
+    impl = handle._impl
+    for name, value in updates.items():
+        setattr(impl.props, name, value)
+    m = _messages.SceneNodeUpdateMessage(impl.name, updates)
+    m.owner = impl.api._owner_id
+    return m
+
+
 def ribbon(x, y, width: float, z: float = 0.0):
     """A flat band of ``width`` (m) along the polyline (x, y) at height z: ``(vertices (2n,
     3), faces (2(n−1), 3))`` for a mesh, its sides offset along the polyline's normals."""
@@ -150,9 +180,13 @@ class SceneView:
     scene's root frame in front of the one fixed camera (:func:`_view_transform`).
     """
 
-    def __init__(self, client, track, *, view: str = "top"):
+    def __init__(self, client, track, *, view: str = "top", direct=None):
         self.client = client
         self.track = track
+        # The relay's direct path for the per-tick poses (app.view_frames), or None: all
+        # through viser.
+        self.direct = direct
+        self._through_viser = None   # the world's position last sent through viser
         self._view = None
         self._length = -1.0
         self._trail: list = []
@@ -168,7 +202,7 @@ class SceneView:
             sc.configure_environment_map(hdri=None)
             sc.add_light_ambient("/lights/ambient", intensity=1.0)
             self.root = sc.add_frame("/root", show_axes=False)
-            self.world = sc.add_frame("/root/world", show_axes=False)
+            self.world = sc.add_frame(WORLD, show_axes=False)
             # A pale sky behind everything (the background is otherwise white).
             sky = np.linspace((150, 190, 225), (215, 230, 240), 64).astype(np.uint8)
             sc.set_background_image(np.repeat(sky[:, None, :], 4, axis=1), format="png")
@@ -241,7 +275,9 @@ class SceneView:
             self.root.position, self.root.wxyz = pos, wxyz
 
     def update(self, k: int, x, trail=None) -> None:
-        """Move everything to sample k with state x (one atomic update, then flush).
+        """Move everything to sample k with state x: the poses through the view's direct
+        path once it is in use (:mod:`app.view_frames`), else with the rest in one atomic
+        viser update, then a flush.
 
         ``trail``: the tip's world (x, y) positions before k, for a view that jumps (a
         replay's seek); a live run's trail grows from its own updates."""
@@ -265,20 +301,40 @@ class SceneView:
             self._trail.append(p.tip_xy)
             self._trail = self._trail[-120:]
         length = max(0.1, math.hypot(tx - bx, ty - by))
+        world = (-(ch * vx + sh * vy), sh * vx - ch * vy, 0.0)
+        moves = ((self.world, world, _wxyz_z(-h)),
+                 (self.arm, ((bx + tx) / 2, (by + ty) / 2, 1.0),
+                  _wxyz_z(math.atan2(ty - by, tx - bx))),
+                 (self.head, (tx, ty, 0.3), None),
+                 (self.tip, (tx, ty, 0.75), None))
+        rescale = abs(length - self._length) > 0.01   # a props message: only when it shows
+        retrail = (trail is not None or k % 5 == 0) and len(self._trail) > 1
+        if rescale:
+            self._length = length
+        d = self.direct
+        if d is not None and d.ready(self._through_viser):
+            msgs = _pose_messages(moves)
+            if rescale:
+                msgs.append(_props_message(self.arm, scale=(length, 1.0, 1.0)))
+            if retrail:
+                msgs.append(_props_message(self.trail, points=self._segments()))
+            d.put(msgs)
+            return
         with c.atomic():
-            _move(self.world, (-(ch * vx + sh * vy), sh * vx - ch * vy, 0.0), _wxyz_z(-h))
-            _move(self.arm, ((bx + tx) / 2, (by + ty) / 2, 1.0),
-                  _wxyz_z(math.atan2(ty - by, tx - bx)))
-            _move(self.head, (tx, ty, 0.3))
-            _move(self.tip, (tx, ty, 0.75))
-            if abs(length - self._length) > 0.01:  # a props message: only when it shows
-                self._length = length
+            for handle, position, wxyz in moves:
+                _move(handle, position, wxyz)
+            self._through_viser = world
+            if rescale:
                 self.arm.scale = (length, 1.0, 1.0)
-            if (trail is not None or k % 5 == 0) and len(self._trail) > 1:
-                t = np.array(self._trail)
-                pts = np.concatenate([t, np.full((len(t), 1), 0.06)], axis=1)
-                self.trail.points = np.stack([pts[:-1], pts[1:]], axis=1)
+            if retrail:
+                self.trail.points = self._segments()
         c.flush()
+
+    def _segments(self) -> np.ndarray:
+        """(n − 1, 2, 3) float32: the trail's segments, a little above the road."""
+        t = np.array(self._trail)
+        pts = np.concatenate([t, np.full((len(t), 1), 0.06)], axis=1)
+        return np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32)
 
 
 class ViewerHub:
@@ -312,6 +368,9 @@ class ViewerHub:
         self._closers: dict = {}     # key -> callback() closing its relay connection
         self._cooldown: dict = {}    # key -> time.monotonic() until which it is refused
         self._floods: dict = {}      # key -> message floods so far
+        # key -> its relay's DirectView (touched on the loop only: the relay and the runs)
+        self._direct: dict = {}
+        self._encoder = None
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
 
@@ -341,6 +400,29 @@ class ViewerHub:
             closer = self._closers.pop(key, None)
         if closer is not None:
             self._schedule(closer)
+
+    def attach_direct(self, key: str):
+        """A new direct path for ``key``'s relay connection (:mod:`app.view_frames`); call on
+        the loop, before the relay connects to viser, so the view's scene finds it."""
+        from .view_frames import DirectView, FrameEncoder
+        if self._encoder is None:
+            self._encoder = FrameEncoder()
+        dv = self._direct[key] = DirectView(self._encoder)
+        return dv
+
+    def detach_direct(self, key: str, dv) -> None:
+        dv.close()
+        if self._direct.get(key) is dv:
+            del self._direct[key]
+
+    @property
+    def direct_frames(self) -> int:
+        """Pose frames sent by the direct paths since the server started."""
+        return self._encoder.frames if self._encoder is not None else 0
+
+    def direct(self, key: str | None):
+        """The direct path of ``key``'s open relay connection, or None (on the loop)."""
+        return self._direct.get(key) if key is not None else None
 
     def owner(self, key: str) -> dict:
         with self._lock:

@@ -339,3 +339,4 @@ class TicksOut(_Out):
     gc_max_by_gen_s: list[float]
     gc_count_by_gen: list[int]
     gc_hist: dict[int, int]          # each collection's pause, binned as ``hist``
+    view_frames_direct: int          # views' pose frames sent past viser (app.view_frames)

@@ -177,7 +177,7 @@ def ticks_sum(mode, ports) -> dict:
     """The workers' tick counters and lateness histograms, summed (gc figures: the worst)."""
     snaps = [ticks(mode, p) for p in ports]
     out = dict(snaps[0])
-    for k in ("ticks", "missed", "skipped", "gc_total_s"):
+    for k in ("ticks", "missed", "skipped", "gc_total_s", "view_frames_direct"):
         if k in out:
             out[k] = sum(s.get(k, 0) for s in snaps)
     out["gc_max_s"] = max(s.get("gc_max_s", 0.0) for s in snaps)
@@ -344,6 +344,11 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
         "gc_count_by_gen": s1.get("gc_count_by_gen"),
         "gc_ms_per_s": 1e3 * (s1.get("gc_total_s", 0.0) - s0.get("gc_total_s", 0.0)) / window,
         "viewer_MB_s": sum(r["viewer_bytes"] for r in results) / 1e6 / max(window, 1e-9),
+        # what a 3d view is for: its poses arriving, 25 a second (client side, in the window)
+        "view_poses_per_s": sum(r.get("viewer_poses", 0) for r in results) / max(n, 1)
+        / max(window, 1e-9),
+        "view_direct_per_s": (s1.get("view_frames_direct", 0) - s0.get("view_frames_direct", 0))
+        / max(n, 1) / max(window, 1e-9),
     }
     if profile:
         out["profile_top"] = [[round(a, 4), round(b, 4), f] for a, b, f in
@@ -370,6 +375,8 @@ def fmt(r: dict) -> str:
             f" {r['server_cpu_pct']:4.0f}% cli {r['clients_cpu_pct']:4.0f}%"
             + (f" gc in window {r['gc_window_count']}, max {r['gc_window_max_ms']:.1f} ms"
                f" ({r['gc_window_over_5ms']} > 5 ms)" if r['mode'] in ('state', '3d') else "")
+            + (f"  poses/s/view {r['view_poses_per_s']:.1f} (direct {r['view_direct_per_s']:.1f})"
+               if r['mode'] == '3d' else "")
             + f"  {'PASS' if r['pass'] else 'fail'}"
             + (f"  errors {r['errors']}" if r['errors'] else ""))
 

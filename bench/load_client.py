@@ -52,6 +52,7 @@ class Session:
         self.states = 0
         self.viewer_bytes = 0
         self.viewer_frames = 0
+        self.viewer_poses = 0      # frames in the window that moved the scene's world
         self.errors: list = []
         self.seq = 0
         self.reached_run = False
@@ -78,6 +79,9 @@ class Session:
 
     async def _viewer(self, key: str) -> None:
         import viser
+
+        from app.view_frames import WORLD, FrameEncoder
+        frames = FrameEncoder()
         # Through the app's own port (its relay to viser), with the page's Origin.
         base = self.target.split("/ws/")[0]
         url = f"{base}/v/{key}"
@@ -90,7 +94,12 @@ class Session:
                 async for frame in vw:
                     self.viewer_frames += 1
                     self.viewer_bytes += len(frame)
-                    if time.time() > self.spec["t_end"] + 2:
+                    now = time.time()
+                    if self.in_window(now) and isinstance(frame, bytes) and any(
+                            m.get("name") == WORLD and m.get("type") == "SetPositionMessage"
+                            for m in frames.messages(frame)):
+                        self.viewer_poses += 1
+                    if now > self.spec["t_end"] + 2:
                         return
         except Exception as exc:
             self.errors.append("viewer: " + repr(exc))
@@ -156,6 +165,7 @@ async def amain(spec: dict) -> list:
     await asyncio.gather(*tasks)
     return [{"lat": s.lat, "states": s.states, "reached_run": s.reached_run,
              "viewer_frames": s.viewer_frames, "viewer_bytes": s.viewer_bytes,
+             "viewer_poses": s.viewer_poses,
              "errors": s.errors[:5]} for s in sessions]
 
 

@@ -58,3 +58,6 @@ class ViewerRegistry(Protocol):
 
     def drop_key(self, key: str) -> None:
         """The key ends: its view connection is closed."""
+
+    def direct(self, key: str | None) -> Any:
+        """The direct path for the poses of ``key``'s open view connection, or None."""

@@ -148,10 +148,11 @@ class LiveRun:
 
     def _viewer_connected(self, client) -> None:
         self.view.client = client
+        self.view.direct = self.ctx.viewer.direct(self.view.key)
         self.clear_pause("viewer")
 
     def _viewer_gone(self) -> None:
-        self.view.client = None
+        self.view.client = self.view.direct = None
         self.set_pause("viewer")
 
     # -- the event loop ---------------------------------------------------------------

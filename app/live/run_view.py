@@ -17,6 +17,7 @@ class RunView:
         self.mode = "chase" if config_view == "chase" else "top"
         self.key = key
         self.client = None
+        self.direct = None   # the view's relay's direct path for its poses (app.view_frames)
         self.scene = None
 
     @property
@@ -37,6 +38,6 @@ class RunView:
             return
         if self.scene is None or self.scene.client is not client:
             from ..scene import SceneView
-            self.scene = SceneView(client, track, view=self.mode)
+            self.scene = SceneView(client, track, view=self.mode, direct=self.direct)
         self.scene.view = self.mode
         self.scene.update(k, x)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from ..deps import ExperimenterDep, SessionsDep, WriterDep
+from ..deps import ExperimenterDep, SessionsDep, StateDep, WriterDep
 from ..schemas import HealthOut, TicksOut
 
 router = APIRouter()
@@ -22,10 +22,12 @@ def health(_: ExperimenterDep, writer: WriterDep, sessions: SessionsDep):
 
 
 @router.get("/api/x/ticks", response_model=TicksOut)
-def ticks(_: ExperimenterDep, sessions: SessionsDep):
+def ticks(_: ExperimenterDep, sessions: SessionsDep, state: StateDep):
     """Tick counts and the lateness histogram since the server started (for load tests:
     the difference of two snapshots is a window)."""
+    hub = state.viewer
     return {**sessions.stats.snapshot(), "gc_count": sessions.gc.count,
+            "view_frames_direct": hub.direct_frames if hub is not None else 0,
             "gc_total_s": sessions.gc.total_s, "gc_max_s": sessions.gc.max_s,
             "gc_max_by_gen_s": sessions.gc.max_by_gen,
             "gc_count_by_gen": sessions.gc.count_by_gen, "gc_hist": sessions.gc.sparse_hist()}

@@ -6,7 +6,8 @@ subject's run or an experimenter's replay), an ``Origin`` that is this app's own
 must not be open already (a second connection is refused, not a takeover). Of what the
 client sends, only the messages a view needs reach viser; everything else (a
 ``ShareUrlRequest`` would make viser open a public tunnel) is dropped and written to the
-audit log.
+audit log. A live view's per-tick poses reach the browser through its relay too, encoded on
+the event loop, not through viser (:mod:`app.view_frames`).
 """
 from __future__ import annotations
 
@@ -162,8 +163,19 @@ async def _relay(state, hub, websocket: WebSocket, key: str, closing: asyncio.Ev
     when the browser sends more than ``max_viewer_messages_per_s`` (then 1008, as the
     subject socket: a flood of camera messages from one view made two bystander runs miss
     213–286 ticks in 10 s)."""
-    import websockets
     wanted = [p for p in websocket.scope.get("subprotocols", []) if p.startswith("viser-v")]
+    # Before viser hears of the client: the view's scene is built when it connects and
+    # looks its direct path up then.
+    direct = hub.attach_direct(key)
+    try:
+        await _relay_view(state, hub, websocket, key, closing, direct, wanted)
+    finally:
+        hub.detach_direct(key, direct)
+
+
+async def _relay_view(state, hub, websocket: WebSocket, key: str, closing: asyncio.Event,
+                      direct, wanted: list) -> None:
+    import websockets
     try:
         upstream = await websockets.connect(
             f"ws://127.0.0.1:{hub.port}/v/{key}", subprotocols=wanted or None,
@@ -177,12 +189,23 @@ async def _relay(state, hub, websocket: WebSocket, key: str, closing: asyncio.Ev
     limit = state.settings.max_viewer_messages_per_s
     win_t, win_n = asyncio.get_running_loop().time(), 0
 
+    sending = asyncio.Lock()   # one writer at a time: viser's frames and the direct ones
+
     async def down():   # viser → browser, as it comes
         async for msg in upstream:
+            async with sending:
+                if isinstance(msg, bytes):
+                    await websocket.send_bytes(msg)
+                else:
+                    await websocket.send_text(msg)
             if isinstance(msg, bytes):
-                await websocket.send_bytes(msg)
-            else:
-                await websocket.send_text(msg)
+                direct.saw(msg)
+
+    async def poses():  # the view's poses → browser (app.view_frames)
+        while True:
+            frame = await direct.next_frame()
+            async with sending:
+                await websocket.send_bytes(frame)
 
     async def up():     # browser → viser, filtered
         nonlocal dropped, win_t, win_n
@@ -225,7 +248,7 @@ async def _relay(state, hub, websocket: WebSocket, key: str, closing: asyncio.Ev
     async def ended():
         await closing.wait()
     tasks = [asyncio.create_task(down()), asyncio.create_task(up()),
-             asyncio.create_task(ended())]
+             asyncio.create_task(poses()), asyncio.create_task(ended())]
     try:
         await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
     except (WebSocketDisconnect, websockets.exceptions.ConnectionClosed):

@@ -29,9 +29,14 @@ def classes(img: np.ndarray) -> dict:
     return {k: int(m.sum()) for k, m in masks(img).items()}
 
 
-def centroid(img: np.ndarray, what: str) -> np.ndarray:
-    """(row, column) of the middle of one thing's pixels."""
-    rows, cols = np.nonzero(masks(img)[what])
+def centroid(img: np.ndarray, what: str, *, erode: int = 0) -> np.ndarray:
+    """(row, column) of the middle of one thing's pixels; with ``erode``, of what is left
+    after that many erosions (the tip's disc without the trail's thin line, its colour)."""
+    m = masks(img)[what]
+    if erode:
+        from scipy.ndimage import binary_erosion
+        m = binary_erosion(m, iterations=erode)
+    rows, cols = np.nonzero(m)
     assert len(rows), f"no {what} in the view"
     return np.array([rows.mean(), cols.mean()])
 

@@ -190,7 +190,7 @@ navigator.getGamepads = () => [window.__pad];
 """
 
 
-def test_gamepad_stick_moves_the_tip_and_the_selector_switches(server, browser):
+def test_gamepad_stick_moves_the_tip_and_the_selector_switches(server, browser, tmp_path):
     ctx, page, s = _subject_page(browser, server, "G01", init=GAMEPAD)
     page.click("#btn-consent")
     page.click("#btn-instructions")
@@ -202,10 +202,27 @@ def test_gamepad_stick_moves_the_tip_and_the_selector_switches(server, browser):
     assert page.inner_text("#v0") == "0.00"
     page.select_option("#device", "gamepad")
     wait_js(page, "document.getElementById('v0').textContent === '0.80'")
+    direct0 = api(server.url, "/api/x/ticks")["view_frames_direct"]
     page.click("#btn-start")
     wait_js(page, "live && live.phase === 'running' && live.t > 2", timeout=60000)
+    # what the view shows follows the run: the tip drawn out, then back (its poses reach
+    # the browser past viser, app.view_frames), each shot while the experimenter pauses the
+    # run (so the tip stands still at a known sample)
+    def paused_shot(name):
+        api(server.url, f"/api/x/subjects/{s['id']}/pause", {"reason": "screenshot"})
+        wait_js(page, "live && live.phase === 'paused'", timeout=15000)
+        page.wait_for_timeout(500)
+        t = page.evaluate("live.t")
+        img, _ = _scene_shot(page, tmp_path / name)
+        assert page.evaluate("live.t") == t
+        return img, t
+    out, t_out = paused_shot("out.png")
     page.evaluate("window.__pad.axes = [-0.6, 0, 0, 0]")
-    wait_js(page, "live && live.t > 4", timeout=60000)
+    api(server.url, f"/api/x/subjects/{s['id']}/resume", {})
+    wait_js(page, f"live && live.phase === 'running' && live.t > {t_out} + 1.5",
+            timeout=60000)
+    back, t_back = paused_shot("back.png")
+    direct = api(server.url, "/api/x/ticks")["view_frames_direct"] - direct0
     api(server.url, f"/api/x/subjects/{s['id']}/abort", {"reason": "test done"})
     ctx.close()
     store = _store(server)
@@ -220,6 +237,13 @@ def test_gamepad_stick_moves_the_tip_and_the_selector_switches(server, browser):
         assert d_m[k] > d_m[5] + 0.3 and d_m[-1] < d_m[k]
     finally:
         store.close()
+    # the tip drawn where the run had it (top view: 1 m ≈ 24 px; 8 px a metre asserted)
+    d_out, d_back = (d_m[min(len(d_m), round(t / 0.04)) - 1] for t in (t_out, t_back))
+    moved = np.hypot(*(pixels.centroid(out, "tip", erode=2)
+                       - pixels.centroid(back, "tip", erode=2)))
+    print(f"tip moved {moved:.1f} px for d_m {d_out:.2f} → {d_back:.2f} m")
+    assert d_out - d_back > 0.3 and moved > 8 * (d_out - d_back), (moved, d_out, d_back)
+    assert direct > 25 * (t_back - 2), direct    # the view's frames came the direct way
 
 
 def test_a_whole_session_shows_only_what_is_true_now(server, browser):
