@@ -29,6 +29,8 @@ class Settings:
     session_hours: float = 12.0       # an experimenter's login lasts this long
     worker: str | None = None         # this server's name among several on one PostgreSQL
                                       # study (``--worker``); None: the database's one server
+    freeze_survivors: bool = False    # the GC policy of app.gc_policy (``lisc serve``: on;
+                                      # off where the app shares a process, as in tests)
 
 
 def token_file(db: str) -> Path:

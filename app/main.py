@@ -121,10 +121,17 @@ def create_app(settings: Settings = Settings(), *, on_ready=lambda: None) -> Fas
         on_ready()
         sessions.gc.reset()
         sweeper = asyncio.get_running_loop().create_task(_sweep_abandoned(state))
+        freezing = None
+        if settings.freeze_survivors:
+            from .gc_policy import SurvivorFreezer
+            state.freezer = SurvivorFreezer(lambda: bool(sessions.snapshots))
+            freezing = asyncio.get_running_loop().create_task(state.freezer.run())
         try:
             yield
         finally:
             sweeper.cancel()
+            if freezing is not None:
+                freezing.cancel()
             # Bounded whatever the database or the viewer's clients do: a SIGTERM ends the
             # process in well under 2 s (runs: 0.6 s, writer: 0.6 s, viewer: 0.3 s).
             await sessions.shutdown(timeout=0.6)

@@ -36,6 +36,7 @@ class AppState:
     token: str
     limiter: AuthLimiter
     probes: Probes | None = None
+    freezer: object | None = None     # app.gc_policy.SurvivorFreezer, with freeze_survivors
     logins: ExperimenterSessions = dataclasses.field(default_factory=ExperimenterSessions)
     _studies: dict = dataclasses.field(default_factory=dict)
     _lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)

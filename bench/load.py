@@ -342,6 +342,7 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
         "gc_max_ms": 1e3 * s1.get("gc_max_s", 0.0),
         "gc_max_by_gen_ms": [round(1e3 * v, 1) for v in s1.get("gc_max_by_gen_s", [])],
         "gc_count_by_gen": s1.get("gc_count_by_gen"),
+        "gc_frozen": s1.get("gc_frozen"), "gc_freezes": s1.get("gc_freezes"),
         "gc_ms_per_s": 1e3 * (s1.get("gc_total_s", 0.0) - s0.get("gc_total_s", 0.0)) / window,
         "viewer_MB_s": sum(r["viewer_bytes"] for r in results) / 1e6 / max(window, 1e-9),
         # what a 3d view is for: its poses arriving, 25 a second (client side, in the window)

@@ -59,7 +59,7 @@ def cmd_serve(args) -> int:
                         viewer=not args.no_viewer, viewer_port=args.viewer_port,
                         countdown_s=args.countdown, state_every=args.state_every,
                         max_body=args.max_body, session_hours=args.session_hours,
-                        worker=args.worker)
+                        worker=args.worker, freeze_survivors=True)
     try:
         token = experimenter_token(settings, rotate=args.rotate_token)
     except (ValueError, OSError) as exc:

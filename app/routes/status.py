@@ -25,8 +25,11 @@ def health(_: ExperimenterDep, writer: WriterDep, sessions: SessionsDep):
 def ticks(_: ExperimenterDep, sessions: SessionsDep, state: StateDep):
     """Tick counts and the lateness histogram since the server started (for load tests:
     the difference of two snapshots is a window)."""
-    hub = state.viewer
+    import gc
+    hub, fz = state.viewer, state.freezer
     return {**sessions.stats.snapshot(), "gc_count": sessions.gc.count,
+            "gc_frozen": gc.get_freeze_count(), "gc_freezes": fz.freezes if fz else 0,
+            "gc_sweeps": fz.sweeps if fz else 0, "gc_swept": fz.swept if fz else 0,
             "view_frames_direct": hub.direct_frames if hub is not None else 0,
             "gc_total_s": sessions.gc.total_s, "gc_max_s": sessions.gc.max_s,
             "gc_max_by_gen_s": sessions.gc.max_by_gen,
