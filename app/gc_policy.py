@@ -39,6 +39,7 @@ class SurvivorFreezer:
         self.period_s = period_s
         self.max_frozen = max_frozen
         self._unswept = False       # frozen since the last sweep
+        self._live_periods = 0
         self.freezes = 0
         self.sweeps = 0
         self.swept = 0              # unreachable objects the sweeps found
@@ -46,9 +47,11 @@ class SurvivorFreezer:
     def step(self) -> None:
         """One period: freeze the survivors, or sweep the frozen heap."""
         live = self._live()
+        if live:
+            self._live_periods += 1
         # gc.get_freeze_count() walks the frozen heap (1.7 ms for 400,000 objects): once
         # a minute, not every period
-        full = live and self.freezes % self.CHECK_EVERY == self.CHECK_EVERY - 1 \
+        full = live and self._live_periods % self.CHECK_EVERY == 0 \
             and gc.get_freeze_count() >= self.max_frozen
         if live and not full:
             gc.freeze()
@@ -58,7 +61,6 @@ class SurvivorFreezer:
             if full:
                 log.warning("over %d objects frozen: collecting them while runs are live",
                             self.max_frozen)
-                self.freezes += 1
             self.sweep()
 
     def sweep(self) -> int:
