@@ -20,10 +20,15 @@ which a database is created per level and dropped after). The sessions go to the
 turn (what the proxy's hash does), or through nginx with ``--proxy``. Ticks, misses and the
 lateness histogram are summed over the workers; server CPU is all workers' (and nginx's).
 
+``--repeat R`` runs each level R times (with ``--order level``, interleaved with the other
+modes); a level passes if every repeat did. At the end it prints each mode's knee (the most
+sessions passed, every smaller level passed too) and the targets' ratios: lisc / bare-orjson
+(issue 23 §1) and N workers / 1 (§6).
+
 Run: .venv/bin/python bench/load.py [--duration 120] [--sessions 1,10,50,100,200,300]
          [--modes state,3d,bare-orjson,bare-json] [--procs 2] [--out bench-load.json]
          [--profile]   (py-spy, pip install -e '.[bench]': where the server's CPU goes)
-         [--workers 2 --db postgresql [--proxy]] [--order level]
+         [--workers 2 --db postgresql [--proxy]] [--order level] [--repeat 2]
 """
 from __future__ import annotations
 
@@ -141,7 +146,7 @@ class Database:
 
 
 def start_server(mode, tmp: Path, duration: float, db: str | None = None,
-                 worker: str | None = None):
+                 worker: str | None = None, cpu: int | None = None):
     port = free_port()
     log = tmp / f"server-{mode}{'-' + worker if worker else ''}.log"
     env = {**os.environ, "LISC_TOKEN": TOKEN}
@@ -162,7 +167,9 @@ def start_server(mode, tmp: Path, duration: float, db: str | None = None,
             args.append("--no-viewer")
         probe = f"http://127.0.0.1:{port}/login"
     fh = open(log, "w")
-    proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT)
+    pin = None if cpu is None else (lambda: os.sched_setaffinity(0, {cpu}))
+    proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT,
+                            preexec_fn=pin)
     wait_up(probe, proc, log)
     return proc, port, fh
 
@@ -220,13 +227,15 @@ def top_frames(raw: Path, n: int = 15) -> list:
 
 def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
               profile: bool = False, workers: int = 1, database: Database | None = None,
-              proxy: bool = False) -> dict:
+              proxy: bool = False, pin: bool = False) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix=f"lisc-load-{mode}-{n}-"))
     bare = mode.startswith("bare")
     db = database.new(tmp) if database is not None and not bare else None
     # on PostgreSQL the lisc servers are workers, one too (what it costs is measured)
     several = not bare and db is not None and db.startswith("postgresql")
-    servers = [start_server(mode, tmp, duration, db, f"w{i}" if several else None)
+    # --pin: server i on core i (mod the cores), as `taskset -c i lisc serve …` would
+    servers = [start_server(mode, tmp, duration, db, f"w{i}" if several else None,
+                            i % os.cpu_count() if pin else None)
                for i in range(workers if several else 1)]
     proc, port, fh = servers[0]
     ports = [p for _, p, _ in servers]
@@ -394,6 +403,10 @@ def main() -> None:
     ap.add_argument("--order", choices=["mode", "level"], default="mode",
                     help="mode: each mode's levels in turn; level: every mode at a level, "
                          "then the next level (the modes compared on the same minutes)")
+    ap.add_argument("--pin", action="store_true",
+                    help="pin server i to core i (mod the cores); the clients are not pinned")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run each level this many times (a level passes if every one did)")
     ap.add_argument("--out", default=None, help="append the results as JSON lines")
     ap.add_argument("--profile", action="store_true",
                     help="sample the server with py-spy during each window and print the "
@@ -425,28 +438,63 @@ def _levels(a, counts, database) -> None:
           f"Python {platform.python_version()}, window {a.duration:.0f} s per level, "
           f"{a.procs} client processes at nice {a.nice}", flush=True)
     levels = [int(v) for v in a.sessions.split(",")]
-    for workers in counts:
-        modes = [m for m in a.modes.split(",") if workers == 1 or not m.startswith("bare")]
-        # --order level: every mode at a level, then the next level. The machine's speed
-        # drifts over minutes; modes compared level by level see the same machine.
-        plan = [(m, n) for n in levels for m in modes] if a.order == "level" else \
-            [(m, n) for m in modes for n in levels]
-        fails = {m: 0 for m in modes}
-        for mode, n in plan:
-            if fails[mode] >= a.stop_after:
-                continue
-            r = run_level(mode, n, a.duration, a.procs, a.nice, a.profile,
-                          workers, database, a.proxy)
-            print(fmt(r), flush=True)
-            for own, incl, f in r.get("profile_top", []):
-                print(f"    {100 * own:5.1f} % own {100 * incl:5.1f} % incl  {f}")
-            if r.get("profile_error"):
-                print(f"    no profile: {r['profile_error']}")
-            if a.out:
-                with open(a.out, "a") as f:
-                    f.write(json.dumps(r) + "\n")
-            fails[mode] = 0 if r["pass"] else fails[mode] + 1
+    runs = [(w, m) for w in counts for m in a.modes.split(",") if w == 1 or not m.startswith("bare")]
+    # --order level: every mode (and worker count) at a level, then the next level. The
+    # machine's speed drifts over minutes; what is compared level by level sees one machine.
+    # --repeat: each level again, interleaved the same way; a level passes if every repeat did.
+    reps = range(a.repeat)
+    plan = [(w, m, n) for n in levels for _ in reps for w, m in runs] if a.order == "level" \
+        else [(w, m, n) for w, m in runs for n in levels for _ in reps]
+    fails = {run: 0 for run in runs}
+    passed: dict = {}
+    for workers, mode, n in plan:
+        if fails[workers, mode] >= a.stop_after:
+            continue
+        r = run_level(mode, n, a.duration, a.procs, a.nice, a.profile,
+                      workers, database, a.proxy, a.pin)
+        print(fmt(r), flush=True)
+        for own, incl, f in r.get("profile_top", []):
+            print(f"    {100 * own:5.1f} % own {100 * incl:5.1f} % incl  {f}")
+        if r.get("profile_error"):
+            print(f"    no profile: {r['profile_error']}")
+        if a.out:
+            with open(a.out, "a") as f:
+                f.write(json.dumps(r) + "\n")
+        passed.setdefault((workers, mode, n), []).append(r["pass"])
+        if len(passed[workers, mode, n]) == a.repeat:
+            fails[workers, mode] = 0 if all(passed[workers, mode, n]) else \
+                fails[workers, mode] + 1
+    for line in summary(passed, levels):
+        print(line)
 
+
+def knee(passed: dict, run: tuple, levels) -> int:
+    """The most sessions ``run`` passed at in every repeat, every smaller level passing too
+    (0: not even the first)."""
+    best = 0
+    for n in sorted(levels):
+        got = passed.get((*run, n))
+        if not got or not all(got):
+            break
+        best = n
+    return best
+
+
+def summary(passed: dict, levels) -> list[str]:
+    """The knees and the ratios the issue's targets are about (§1: lisc against the bare
+    server; §6: several workers against one)."""
+    runs = sorted({(w, m) for w, m, _ in passed})
+    out = ["# passes up to (every repeat): " + ", ".join(
+        f"{m}{'×' + str(w) if w > 1 else ''} {knee(passed, (w, m), levels)}" for w, m in runs)]
+    bare = knee(passed, (1, "bare-orjson"), levels) if (1, "bare-orjson") in runs else None
+    for w, m in runs:
+        k = knee(passed, (w, m), levels)
+        if bare and w == 1 and not m.startswith("bare"):
+            out.append(f"# {m} / bare-orjson: {k} / {bare} = {k / bare:.2f}")
+        one = knee(passed, (1, m), levels) if (1, m) in runs else None
+        if w > 1 and one:
+            out.append(f"# {m}, {w} workers / 1: {k} / {one} = {k / one:.2f}")
+    return out
 
 if __name__ == "__main__":
     main()

@@ -8,9 +8,12 @@ input-to-state latency is the time from sending input ``seq`` to receiving the f
 with ``ack == seq``. With ``viewer``, the session also opens viser's websocket with its key
 (as the subject page's embedded view does) and reads every frame.
 
+The clients share the server's cores, so what they cost is taken from the server: they use
+picows (the websocket frames in C, callbacks instead of a task per read) and orjson, and
+each session's 25 Hz input is a timer callback on the loop, not a task that sleeps.
 Only latencies inside the measuring window [t_start, t_end] (wall clock) are kept.
 
-Run: python bench/load_client.py SPEC.json OUT.json
+Run: python bench/load_client.py SPEC.json OUT.json   (pip install -e '.[bench]')
 """
 from __future__ import annotations
 
@@ -24,10 +27,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
-import websockets
 
 from controllers import PAPER_PARAMS, published_controller_set
 from study.simulation.virtual_subject import SubjectTraits, VirtualSubject
+
+DT = 0.04
 
 
 def viewer_hello() -> bytes:
@@ -38,6 +42,28 @@ def viewer_hello() -> bytes:
         "type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [0.0, 0.0, 60.0],
         "fov": 0.35, "near": 0.01, "far": 1000.0, "image_height": 720, "image_width": 1280,
         "look_at": [0.0, 0.0, 0.0], "up_direction": [0.0, 0.0, 1.0]})
+
+
+def _listener(on_frame, on_closed, errors: list):
+    """A picows listener calling ``on_frame(frame)`` for each data frame; what it raises is
+    kept in ``errors`` (the bench prints them) and ends the connection."""
+    from picows import WSListener, WSMsgType
+
+    class Listener(WSListener):
+        def on_ws_frame(self, transport, frame):
+            if frame.msg_type in (WSMsgType.TEXT, WSMsgType.BINARY):
+                try:
+                    on_frame(frame)
+                except Exception as exc:
+                    errors.append(repr(exc))
+                    transport.disconnect()
+            elif frame.msg_type == WSMsgType.CLOSE:
+                transport.send_close(frame.get_close_code())
+                transport.disconnect()
+
+        def on_ws_disconnected(self, transport):
+            on_closed()
+    return Listener
 
 
 class Session:
@@ -56,102 +82,132 @@ class Session:
         self.errors: list = []
         self.seq = 0
         self.reached_run = False
+        self.ws = None
+        self.viewers: list = []
+        self.done: asyncio.Future | None = None
 
     def in_window(self, now: float) -> bool:
         return self.spec["t_start"] <= now <= self.spec["t_end"]
 
     async def run(self) -> None:
+        import picows
         spec = self.spec
+        loop = asyncio.get_running_loop()
+        self.done = loop.create_future()
         try:
-            async with websockets.connect(self.target, max_size=2 ** 22, compression=None,
-                                          open_timeout=60, ping_interval=None) as ws:
-                if spec["mode"] == "lisc":
-                    await ws.send('{"type": "start"}')
-                tasks = [asyncio.create_task(self._send(ws))]
-                try:
-                    await asyncio.wait_for(self._recv(ws, tasks), spec["t_end"] + 5 - time.time())
-                except asyncio.TimeoutError:
-                    pass
-                for t in tasks:
-                    t.cancel()
+            self.ws, _ = await picows.ws_connect(
+                _listener(self._frame, self._closed, self.errors), self.target,
+                websocket_handshake_timeout=60, max_frame_size=2 ** 22)
+            if spec["mode"] == "lisc":
+                self._send_text(b'{"type": "start"}')
+            # subjects are not in phase
+            t0 = loop.time() + random.random() * DT
+            loop.call_at(t0, self._tick, t0, 1)
+            try:
+                await asyncio.wait_for(asyncio.shield(self.done),
+                                       spec["t_end"] + 5 - time.time())
+            except asyncio.TimeoutError:
+                pass
         except Exception as exc:  # report, don't hide: the bench prints these
             self.errors.append(repr(exc))
+        finally:
+            self._finish()
+            for w in [self.ws, *self.viewers]:
+                if w is not None and not w.is_disconnected:
+                    w.disconnect()
+
+    def _finish(self) -> None:
+        if self.done is not None and not self.done.done():
+            self.done.set_result(None)
+
+    def _closed(self) -> None:
+        self._finish()
+
+    def _send_text(self, data: bytes) -> None:
+        from picows import WSMsgType
+        if self.ws is not None and not self.ws.is_disconnected:
+            self.ws.send(WSMsgType.TEXT, data)
+
+    def _tick(self, t0: float, k: int) -> None:
+        """The 25 Hz input, drift-free: the k-th send is due at t0 + (k - 1) dt."""
+        if self.done.done():
+            return
+        import orjson
+        active = self.running or self.spec["mode"] != "lisc"
+        ax = self.vs.act(np.asarray(self.x, dtype=float), 0.0) if active else (0.0, 0.0)
+        self.seq += 1
+        self.sent[self.seq] = time.time()
+        self._send_text(orjson.dumps({"type": "input", "axes": [round(ax[0], 4),
+                                                                round(ax[1], 4)],
+                                      "seq": self.seq}))
+        asyncio.get_running_loop().call_at(t0 + k * DT, self._tick, t0, k + 1)
+
+    def _frame(self, frame) -> None:
+        import orjson
+        if not frame.fin:
+            self.errors.append("a fragmented message (the bench reads single frames)")
+            self._finish()
+            return
+        now = time.time()
+        m = orjson.loads(frame.get_payload_as_memoryview())
+        kind = m.get("type")
+        if kind == "state":
+            self.states += 1
+            self.x = m.get("x") or self.x
+            self.running = m.get("phase") == "running" and not m.get("practice", False)
+            if self.running:
+                self.reached_run = True
+            ack = m.get("ack")
+            if ack is not None:
+                t = self.sent.pop(ack, None)
+                if t is not None and self.in_window(t):
+                    self.lat.append(now - t)
+                if len(self.sent) > 100:  # superseded inputs are never acked
+                    for s in [s for s in self.sent if s < ack]:
+                        del self.sent[s]
+        elif kind == "step_changed":
+            if self.reached_run:
+                self._finish()                      # the measured run is over
+                return
+            self._send_text(b'{"type": "start"}')   # practice done: start the first run
+        elif kind == "viewer" and m.get("key"):
+            asyncio.get_running_loop().create_task(self._viewer(m["key"]))
+        elif kind in ("error", "refused"):
+            self.errors.append(m.get("message"))
+        if now > self.spec["t_end"]:
+            self._finish()
 
     async def _viewer(self, key: str) -> None:
+        import picows
         import viser
+        from picows import WSMsgType
 
         from app.view_frames import WORLD, FrameEncoder
         frames = FrameEncoder()
         # Through the app's own port (its relay to viser), with the page's Origin.
         base = self.target.split("/ws/")[0]
-        url = f"{base}/v/{key}"
         origin = "http://" + base.split("://", 1)[1]
+
+        def on_frame(frame) -> None:
+            self.viewer_frames += 1
+            self.viewer_bytes += frame.payload_size
+            now = time.time()
+            if not frame.fin:
+                self.errors.append("viewer: a fragmented message")
+            elif self.in_window(now) and frame.msg_type == WSMsgType.BINARY and any(
+                    m.get("name") == WORLD and m.get("type") == "SetPositionMessage"
+                    for m in frames.messages(frame.get_payload_as_bytes())):
+                self.viewer_poses += 1
         try:
-            async with websockets.connect(url, subprotocols=[f"viser-v{viser.__version__}"],
-                                          max_size=None, compression=None, open_timeout=60,
-                                          ping_interval=None, origin=origin) as vw:
-                await vw.send(viewer_hello())
-                async for frame in vw:
-                    self.viewer_frames += 1
-                    self.viewer_bytes += len(frame)
-                    now = time.time()
-                    if self.in_window(now) and isinstance(frame, bytes) and any(
-                            m.get("name") == WORLD and m.get("type") == "SetPositionMessage"
-                            for m in frames.messages(frame)):
-                        self.viewer_poses += 1
-                    if now > self.spec["t_end"] + 2:
-                        return
+            vw, _ = await picows.ws_connect(
+                _listener(on_frame, lambda: None, self.errors), f"{base}/v/{key}",
+                websocket_handshake_timeout=60, max_frame_size=2 ** 26,
+                extra_headers={"Origin": origin,
+                               "Sec-WebSocket-Protocol": f"viser-v{viser.__version__}"})
+            self.viewers.append(vw)
+            vw.send(WSMsgType.BINARY, viewer_hello())
         except Exception as exc:
             self.errors.append("viewer: " + repr(exc))
-
-    async def _recv(self, ws, tasks) -> None:
-        loads = json.loads
-        async for raw in ws:
-            now = time.time()
-            m = loads(raw)
-            kind = m.get("type")
-            if kind == "state":
-                self.states += 1
-                self.x = m.get("x") or self.x
-                self.running = m.get("phase") == "running" and not m.get("practice", False)
-                if self.running:
-                    self.reached_run = True
-                ack = m.get("ack")
-                if ack is not None:
-                    t = self.sent.pop(ack, None)
-                    if t is not None and self.in_window(t):
-                        self.lat.append(now - t)
-                    if len(self.sent) > 100:  # superseded inputs are never acked
-                        for s in [s for s in self.sent if s < ack]:
-                            del self.sent[s]
-            elif kind == "step_changed":
-                if self.reached_run:
-                    return                      # the measured run is over
-                await ws.send('{"type": "start"}')  # practice done: start the first run
-            elif kind == "viewer" and m.get("key"):
-                tasks.append(asyncio.create_task(self._viewer(m["key"])))
-            elif kind in ("error", "refused"):
-                self.errors.append(m.get("message"))
-            if now > self.spec["t_end"]:
-                return
-
-    async def _send(self, ws) -> None:
-        dt = 0.04
-        await asyncio.sleep(random.random() * dt)   # subjects are not in phase
-        t0 = time.perf_counter()
-        k = 0
-        while True:
-            k += 1
-            active = self.running or self.spec["mode"] != "lisc"
-            ax = self.vs.act(np.asarray(self.x, dtype=float), 0.0) if active else (0.0, 0.0)
-            self.seq += 1
-            self.sent[self.seq] = time.time()
-            await ws.send(json.dumps({"type": "input", "axes": [round(ax[0], 4),
-                                                                round(ax[1], 4)],
-                                      "seq": self.seq}))
-            delay = t0 + k * dt - time.perf_counter()
-            if delay > 0:
-                await asyncio.sleep(delay)
 
 
 async def amain(spec: dict) -> list:
@@ -172,11 +228,11 @@ async def amain(spec: dict) -> list:
 def main() -> None:
     spec = json.loads(Path(sys.argv[1]).read_text())
     try:
+        import picows  # noqa: F401
         import uvloop
-        res = uvloop.run(amain(spec))
-    except ImportError:
-        res = asyncio.run(amain(spec))
-    Path(sys.argv[2]).write_text(json.dumps(res))
+    except ImportError as exc:
+        sys.exit(f"bench/load_client.py needs the bench extra: pip install -e '.[bench]' ({exc})")
+    Path(sys.argv[2]).write_text(json.dumps(uvloop.run(amain(spec))))
 
 
 if __name__ == "__main__":

@@ -10,10 +10,12 @@ up to the switch interval after each of the loop's system calls (the server sets
 ``app/cli/serve.py``); ``--no-rows`` gives the same loop without the writer's work, the
 machine's own floor. ``--writer process`` (what ``lisc serve`` uses on SQLite) commits
 through a child process (:class:`study.storage.sqlite_process.SqliteProcess`), ``thread``
-in the writer's own thread, as before Dec 22.
+in the writer's own thread, as before Dec 22. ``--db postgresql`` commits into a throwaway
+cluster of Debian's PostgreSQL (tests/pgcluster.py, fsync on) by COPY from the writer's
+thread, as a ``lisc serve --db postgresql://…`` worker does.
 
 Run: .venv/bin/python bench/writer_lag.py [--sessions 150] [--seconds 12] [--repeat 3]
-         [--switch-interval 0.001] [--no-rows] [--writer process|thread]
+         [--switch-interval 0.001] [--no-rows] [--writer process|thread] [--db postgresql]
 """
 from __future__ import annotations
 
@@ -56,9 +58,9 @@ def study_with_runs(path: str, n: int) -> list[int]:
     return ids
 
 
-def one(n: int, seconds: float, rows: bool, writer: str = "process") -> dict:
+def one(n: int, seconds: float, rows: bool, writer: str = "process", cluster=None) -> dict:
     tmp = tempfile.mkdtemp(prefix="lisc-writer-lag-")
-    db = os.path.join(tmp, "lisc.db")
+    db = os.path.join(tmp, "lisc.db") if cluster is None else cluster.new_database()
     run_ids = study_with_runs(db, n)
     n_ticks = int(seconds / TICK_S) + 2
     rng = np.random.default_rng(1)
@@ -67,7 +69,8 @@ def one(n: int, seconds: float, rows: bool, writer: str = "process") -> dict:
         a = rng.random((n_ticks, len(st.SAMPLE_COLUMNS)))
         a[:, 0] = np.arange(n_ticks)
         samples[r] = a
-    w = SampleWriter(db, connect=SqliteProcess()) if writer == "process" else SampleWriter(db)
+    w = SampleWriter(db, connect=SqliteProcess()) if writer == "process" and cluster is None \
+        else SampleWriter(db)
     w.flush(30)     # the child started and the file open before the clock starts
     a, b = socket.socketpair()
     per_wake = int(round(TICK_S / WAKE_S))
@@ -112,7 +115,9 @@ def main() -> None:
                     help="sys.setswitchinterval, s (the server's: 0.001)")
     ap.add_argument("--no-rows", action="store_true", help="the loop alone, no rows submitted")
     ap.add_argument("--writer", choices=["process", "thread"], default="process",
-                    help="commit through a child process (the server's) or in the thread")
+                    help="SQLite: commit through a child process (the server's) or in the thread")
+    ap.add_argument("--db", choices=["sqlite", "postgresql"], default="sqlite",
+                    help="postgresql: a throwaway cluster, COPY from the writer's thread")
     a = ap.parse_args()
     if a.sessions < 1:
         ap.error("--sessions: expected at least 1")
@@ -120,12 +125,22 @@ def main() -> None:
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}; {a.sessions} sessions at 25 Hz "
           f"({'no rows' if a.no_rows else f'{25 * a.sessions} rows/s'}), {a.seconds:.0f} s, "
-          f"switch interval {1e3 * a.switch_interval:g} ms, writer: {a.writer}", flush=True)
-    for rep in range(a.repeat):
-        r = one(a.sessions, a.seconds, not a.no_rows, a.writer)
-        print(f"run {rep + 1}: loop lag p50 {r['p50']:.3f}  p99 {r['p99']:.3f}  p99.9 "
-              f"{r['p999']:.3f}  max {r['max']:.2f} ms; process CPU {r['cpu_pct']:.0f} %; "
-              f"{r['committed']} rows committed, flushed {r['flushed']}", flush=True)
+          f"switch interval {1e3 * a.switch_interval:g} ms, "
+          f"writer: {'PostgreSQL COPY, thread' if a.db == 'postgresql' else a.writer}",
+          flush=True)
+    cluster = None
+    if a.db == "postgresql":
+        from tests.pgcluster import PgCluster
+        cluster = PgCluster(durable=True).start()
+    try:
+        for rep in range(a.repeat):
+            r = one(a.sessions, a.seconds, not a.no_rows, a.writer, cluster)
+            print(f"run {rep + 1}: loop lag p50 {r['p50']:.3f}  p99 {r['p99']:.3f}  p99.9 "
+                  f"{r['p999']:.3f}  max {r['max']:.2f} ms; process CPU {r['cpu_pct']:.0f} %; "
+                  f"{r['committed']} rows committed, flushed {r['flushed']}", flush=True)
+    finally:
+        if cluster is not None:
+            cluster.stop()
 
 
 if __name__ == "__main__":

@@ -178,9 +178,7 @@ class Cluster:
                 self._post(self._on_renewed, kept)
         leases.publish_live(c, self.name, {sid: s for sid, s in self._states().items()
                                            if sid in self._held})
-        self.remote = {sid: s for sid, s in
-                       leases.read_live(c, max_age_s=self.LIVE_MAX_AGE_S).items()
-                       if s["worker"] != self.name}
+        self.remote = leases.read_live(c, max_age_s=self.LIVE_MAX_AGE_S, exclude=self.name)
         for cmd in leases.take_commands(c, self.name):
             self._post(self._on_command, *cmd)
 

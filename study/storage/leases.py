@@ -124,30 +124,33 @@ def lease_of(conn, subject_id: int) -> tuple[str, bool] | None:
 
 def publish_live(conn, worker: str, states: dict[int, dict]) -> None:
     """This worker's live state, one JSON object per subject it holds (replacing its rows).
-    One statement for all of them: it runs four times a second beside the 25 Hz loop, and
-    a statement per subject held the loop's GIL for milliseconds at 100 subjects."""
-    ids = [int(s) for s in states]
-    if ids:
+    It runs four times a second beside the 25 Hz loop, so the states go as one JSON
+    document dumped by orjson and unpacked by PostgreSQL (``json_each``): a statement per
+    subject held the loop's GIL for milliseconds at 100 subjects, and a ``text[]`` parameter
+    (psycopg's Python list dumper, a regex per element) took 12 ms a pass at 150."""
+    doc = orjson.dumps({int(s): st for s, st in states.items()},
+                       option=orjson.OPT_NON_STR_KEYS).decode()
+    if states:
         conn.execute(
             "INSERT INTO lisc_live (subject_id, worker, state, updated_at) "
-            "SELECT u.sid, ?, u.st, now() FROM unnest(?::bigint[], ?::text[]) AS u(sid, st) "
+            "SELECT u.key::bigint, ?, u.value::text, now() FROM json_each(?::json) AS u "
             "ON CONFLICT (subject_id) DO UPDATE SET worker = excluded.worker, "
-            "state = excluded.state, updated_at = now()",
-            (worker, ids, [orjson.dumps(states[i]).decode() for i in ids]))
-    conn.execute("DELETE FROM lisc_live WHERE worker = ? AND NOT (subject_id = ANY(?))",
-                 (worker, ids))
+            "state = excluded.state, updated_at = now()", (worker, doc))
+    conn.execute("DELETE FROM lisc_live WHERE worker = ? AND subject_id NOT IN "
+                 "(SELECT key::bigint FROM json_each(?::json))", (worker, doc))
 
 
-def read_live(conn, *, max_age_s: float) -> dict[int, dict]:
-    """Every worker's live state no older than ``max_age_s`` whose lease is live: subject id
-    -> its state, with ``worker`` and ``age_s`` added."""
+def read_live(conn, *, max_age_s: float, exclude: str | None = None) -> dict[int, dict]:
+    """Every worker's live state (but ``exclude``'s) no older than ``max_age_s`` whose
+    lease is live: subject id -> its state, with ``worker`` and ``age_s`` added."""
     rows = conn.execute(
         "SELECT v.subject_id, v.worker, v.state, "
         "EXTRACT(EPOCH FROM clock_timestamp() - v.updated_at) FROM lisc_live v "
         "JOIN lisc_leases l ON l.subject_id = v.subject_id AND l.worker = v.worker "
         "WHERE l.expires_at >= clock_timestamp() "
-        "AND v.updated_at >= clock_timestamp() - make_interval(secs => ?)",
-        (max_age_s,)).fetchall()
+        "AND v.updated_at >= clock_timestamp() - make_interval(secs => ?) "
+        "AND v.worker IS DISTINCT FROM ?",
+        (max_age_s, exclude)).fetchall()
     out = {}
     for sid, worker, state, age in rows:
         d = orjson.loads(state)

@@ -17,8 +17,11 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import itertools
 import re
+import struct
 
+import numpy as np
 import psycopg
 from psycopg import sql as _sql
 from psycopg_pool import ConnectionPool
@@ -237,29 +240,91 @@ _COLS = _sql.SQL(", ").join(_sql.Identifier(c) for c in ("run_id", *SAMPLE_COLUM
 _COPY = _sql.SQL("COPY {} ({}) FROM STDIN (FORMAT BINARY)").format(_sql.Identifier(_STAGE), _COLS)
 _MOVE = _sql.SQL("INSERT INTO samples ({cols}) SELECT {cols} FROM {stage} "
                  "ON CONFLICT DO NOTHING").format(cols=_COLS, stage=_sql.Identifier(_STAGE))
-_TYPES = ["int8", "int8"] + ["float8"] * (len(SAMPLE_COLUMNS) - 1)
+#: PostgreSQL's binary COPY framing (its manual, "COPY", "Binary Format")
+_SIGNATURE = b"PGCOPY\n\xff\r\n\x00" + b"\x00" * 8
+_TRAILER = b"\xff\xff"
+_NULL = b"\xff\xff\xff\xff"
+_NFLOAT = len(SAMPLE_COLUMNS) - 1
+#: A tuple without NULLs: the field count, run_id and k (int8), then every float8, each
+#: field after its 4-byte length, all big-endian and packed.
+_TUPLE = np.dtype([("n", ">i2"), ("l_run", ">i4"), ("run", ">i8"), ("l_k", ">i4"),
+                   ("k", ">i8"), ("f", [("l", ">i4"), ("v", ">f8")], (_NFLOAT,))])
+_HEAD = struct.Struct(">hiqiq")
+_FLOAT = struct.Struct(">id")
+
+
+def copy_chunks(batches, *, rows_per_chunk: int = 2048, arrays_per_chunk: int = 256):
+    """The binary COPY stream of sample rows ``[(run_id, rows), …]``, each row in
+    :data:`SAMPLE_COLUMNS` order, in pieces: the signature, the tuples of up to
+    ``rows_per_chunk`` rows (or ``arrays_per_chunk`` batches) at a time, the trailer. A NaN
+    or None goes in as NULL and -0.0 as 0.0 (as SQLite stores them).
+
+    The tuples are packed by numpy: psycopg's ``write_row`` took about 10 µs a row in
+    Python beside the server's 25 Hz loop. The pieces are small because a numpy call holds
+    the GIL until it returns: one call over a commit's thousands of one-row batches would
+    stop the loop for milliseconds; between pieces the loop gets its turn."""
+    yield _SIGNATURE
+    ids, arrays, n = [], [], 0
+    for run_id, rows in batches:
+        a = np.asarray(rows, dtype=np.float64)
+        if not a.size:
+            continue
+        if a.ndim == 1:
+            a = a[None, :]
+        ids.append(int(run_id))
+        arrays.append(a)
+        n += len(a)
+        if n >= rows_per_chunk or len(arrays) >= arrays_per_chunk:
+            yield _tuples(ids, arrays)
+            ids, arrays, n = [], [], 0
+    if arrays:
+        yield _tuples(ids, arrays)
+    yield _TRAILER
+
+
+def _tuples(ids: list, arrays: list) -> bytes:
+    """COPY tuples of the rows ``arrays[i]`` of the runs ``ids[i]``: those without a NULL
+    at once, then (rare) each row with one; their order does not matter to the table."""
+    a = np.concatenate(arrays) if len(arrays) > 1 else arrays[0]
+    if a.ndim != 2 or a.shape[1] != len(SAMPLE_COLUMNS):
+        raise ValueError(f"a sample row has {a.shape[-1]} values, "
+                         f"expected {len(SAMPLE_COLUMNS)}")
+    k = a[:, 0]
+    if not np.isfinite(k).all():
+        raise ValueError("a sample row without its tick index k")
+    run = np.repeat(np.asarray(ids, dtype=np.int64), [len(x) for x in arrays])
+    vals = a[:, 1:] + 0.0                     # -0.0 + 0.0 is 0.0
+    null = np.isnan(vals).any(axis=1)
+    full = ~null
+    t = np.empty(int(full.sum()), dtype=_TUPLE)
+    t["n"], t["l_run"], t["l_k"] = 1 + len(SAMPLE_COLUMNS), 8, 8
+    t["run"], t["k"] = run[full], k[full].astype(np.int64)
+    t["f"]["l"] = 8
+    t["f"]["v"] = vals[full]
+    if not null.any():
+        return t.tobytes()
+    parts = [t.tobytes()]
+    for i in np.flatnonzero(null):
+        parts.append(_HEAD.pack(1 + len(SAMPLE_COLUMNS), 8, int(run[i]), 8, int(k[i])))
+        parts.extend(_NULL if v != v else _FLOAT.pack(8, v) for v in vals[i].tolist())
+    return b"".join(parts)
 
 
 def pg_insert_samples(conn: PgConn, batches) -> None:
     """COPY sample rows, ``[(run_id, rows), …]`` with each row in :data:`SAMPLE_COLUMNS`
-    order, inside the caller's transaction: all of them in one COPY into a temporary table,
-    then into ``samples``, skipping rows already there."""
-    if not batches:
+    order, inside the caller's transaction: all of them in one COPY (:func:`copy_chunks`)
+    into a temporary table, then into ``samples``, skipping rows already there."""
+    chunks = copy_chunks(batches)
+    head = [next(chunks), next(chunks)]
+    if head[1] is _TRAILER:                   # no rows
         return
     raw = conn.raw
     raw.execute(_sql.SQL("CREATE TEMP TABLE IF NOT EXISTS {} (LIKE samples) "
                          "ON COMMIT DELETE ROWS").format(_sql.Identifier(_STAGE)))
     with raw.cursor().copy(_COPY) as cp:
-        cp.set_types(_TYPES)
-        for run_id, rows in batches:
-            rid = int(run_id)
-            # tolist() once: iterating a numpy row makes a scalar object per element.
-            listed = rows.tolist() if hasattr(rows, "tolist") else rows
-            for r in listed:
-                # A NaN goes in as NULL and -0.0 as 0.0 (``+ 0.0``), as SQLite stores them:
-                # the two backends then sort, export and hash alike.
-                cp.write_row((rid, int(r[0]),
-                              *[None if v is None or v != v else v + 0.0 for v in r[1:]]))
+        # each piece sent as it is packed: PostgreSQL parses one while the next is made
+        for chunk in itertools.chain(head, chunks):
+            cp.write(chunk)
     raw.execute(_MOVE)
     # Emptied now, not at commit: a transaction that stages several batches (a copy) must
     # not move the earlier ones again with each.

@@ -73,7 +73,18 @@ def test_live_states_are_shown_only_while_fresh_and_leased(conn):
     got = leases.read_live(conn, max_age_s=1.0)
     assert got[1]["phase"] == "running" and got[1]["worker"] == "a" and got[1]["age_s"] < 1
     assert got[2] == {"connected": True, "worker": "b", "age_s": got[2]["age_s"]}
-    leases.publish_live(conn, "a", {})                     # a's subject left it
+    assert set(leases.read_live(conn, max_age_s=1.0, exclude="a")) == {2}   # a's own: not
+    # Several at once, text that needs escaping in JSON and in SQL, one subject dropped: the
+    # states go as one JSON document and come back as they were.
+    odd = {"label": 'Set "A" \\ <b>\u00e9</b>\n\'; DROP', "k": [1, 2.5, None]}
+    for sid in (3, 4):
+        leases.acquire(conn, sid, "a", 5.0)
+    leases.publish_live(conn, "a", {1: odd, 3: {"k": 3}, 4: {"k": 4}})
+    leases.publish_live(conn, "a", {1: odd, 4: {"k": 5}})
+    got = leases.read_live(conn, max_age_s=1.0, exclude="b")
+    assert set(got) == {1, 4} and got[4]["k"] == 5
+    assert {k: got[1][k] for k in odd} == odd
+    leases.publish_live(conn, "a", {})                     # a's subjects left it
     assert set(leases.read_live(conn, max_age_s=1.0)) == {2}
     time.sleep(0.3)
     assert leases.read_live(conn, max_age_s=0.2) == {}      # stale: not shown

@@ -338,14 +338,26 @@ def test_interleaved_one_row_batches_of_several_runs_read_back_bit_for_bit(study
     want = {rid: _rows(0, m) * (1.0 + rid) for rid, m in n.items()}
     for rid in want:
         want[rid][:, 0] = np.arange(n[rid])
+    # A NaN and a None read back as NaN (NULL on PostgreSQL, whose COPY packs rows with a
+    # NULL apart from the rest), -0.0 as 0.0 and ±inf as themselves, on both stores.
+    first, last = want[runs[0].id], want[runs[2].id]
+    first[3, 5], first[4, 6], first[6, 7], last[7, 8] = np.nan, -0.0, np.inf, -np.inf
+    sent = {rid: rows.copy() for rid, rows in want.items()}
+    first[4, 6] = 0.0
     w = SampleWriter(store.db, flush_interval=60.0)   # one commit: the flush
     try:
         for k in range(max(n.values())):
             for rid in reversed(list(n)):
                 if k < n[rid]:
-                    w.submit(rid, want[rid][k: k + 1], copy=False)
+                    row = sent[rid][k: k + 1]
+                    if rid == runs[1].id:     # a row as a list, with a None in it
+                        row = [[*row[0, :9].tolist(), None, *row[0, 10:].tolist()]]
+                        want[rid][0, 9] = np.nan
+                    w.submit(rid, row, copy=False)
         assert w.flush() and w.status()["error"] is None
     finally:
         w.close()
     for rid, rows in want.items():
-        assert np.array_equal(st.get_samples(store=store, run_id=rid), rows)
+        got = st.get_samples(store=store, run_id=rid)
+        assert np.array_equal(got, rows, equal_nan=True), rid
+        assert not np.signbit(got[got == 0]).any()          # no -0.0 anywhere
