@@ -27,6 +27,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
+import orjson
 
 from controllers import PAPER_PARAMS, published_controller_set
 from study.simulation.virtual_subject import SubjectTraits, VirtualSubject
@@ -91,6 +92,7 @@ class Session:
 
     async def run(self) -> None:
         import picows
+        self._text_type = picows.WSMsgType.TEXT
         spec = self.spec
         loop = asyncio.get_running_loop()
         self.done = loop.create_future()
@@ -124,15 +126,13 @@ class Session:
         self._finish()
 
     def _send_text(self, data: bytes) -> None:
-        from picows import WSMsgType
         if self.ws is not None and not self.ws.is_disconnected:
-            self.ws.send(WSMsgType.TEXT, data)
+            self.ws.send(self._text_type, data)
 
     def _tick(self, t0: float, k: int) -> None:
         """The 25 Hz input, drift-free: the k-th send is due at t0 + (k - 1) dt."""
         if self.done.done():
             return
-        import orjson
         active = self.running or self.spec["mode"] != "lisc"
         ax = self.vs.act(np.asarray(self.x, dtype=float), 0.0) if active else (0.0, 0.0)
         self.seq += 1
@@ -143,7 +143,6 @@ class Session:
         asyncio.get_running_loop().call_at(t0 + k * DT, self._tick, t0, k + 1)
 
     def _frame(self, frame) -> None:
-        import orjson
         if not frame.fin:
             self.errors.append("a fragmented message (the bench reads single frames)")
             self._finish()

@@ -269,8 +269,6 @@ def copy_chunks(batches, *, rows_per_chunk: int = 2048, arrays_per_chunk: int = 
         a = np.asarray(rows, dtype=np.float64)
         if not a.size:
             continue
-        if a.ndim == 1:
-            a = a[None, :]
         ids.append(int(run_id))
         arrays.append(a)
         n += len(a)
