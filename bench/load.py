@@ -12,6 +12,9 @@ Per level: missed ticks (started > 1 period late, or skipped by a re-anchor), ti
 p50/p99/max (server side, every tick of every session in the window), input-to-state
 latency p50/p99 (client side, seq → ack), server CPU (all its threads; 100 % = one core) and
 the clients' CPU. A level passes with 0 missed ticks and p99 lateness < 5 ms.
+Beside the levels a probe times a fixed piece of work every 0.25 s (bench/host_speed.py):
+each window's probe median and its share of slow samples (> 1.5 x the run's fastest) are
+printed, since this VM's speed changes by 2x in phases of seconds.
 
 Several workers (issue 23 §6): ``--workers N --db postgresql`` runs the lisc modes on N
 ``lisc serve --worker`` processes sharing one PostgreSQL database (a throwaway durable
@@ -50,6 +53,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from app.scheduler import TickStats  # noqa: E402
+from bench.host_speed import SLOW, SpeedProbe, slow_share  # noqa: E402
 
 TOKEN = "load-bench-token-0123456789abcdef"
 CLK = os.sysconf("SC_CLK_TCK")
@@ -329,7 +333,7 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
     lat = np.concatenate([np.asarray(r["lat"]) for r in results]) if results else np.zeros(0)
     top = max(h) if h else None
     out = {
-        "mode": mode, "sessions": n, "window_s": round(window, 1),
+        "mode": mode, "sessions": n, "window_s": round(window, 1), "window_t": [w0, w0 + window],
         "workers": len(servers), "db": "sqlite" if db is None or not db.startswith(
             "postgresql") else "postgresql", "proxy": nginx is not None,
         "ticks": s1["ticks"] - s0["ticks"], "expected_ticks": int(round(n * 25 * window)),
@@ -387,6 +391,8 @@ def fmt(r: dict) -> str:
                f" ({r['gc_window_over_5ms']} > 5 ms)" if r['mode'] in ('state', '3d') else "")
             + (f"  poses/s/view {r['view_poses_per_s']:.1f} (direct {r['view_direct_per_s']:.1f})"
                if r['mode'] == '3d' else "")
+            + (f"  host probe p50 {r['host_probe_p50_ms']:.2f} ms, slow {100 * r['host_slow_share']:.0f} %"
+               if r.get("host_probe_p50_ms") is not None else "")
             + f"  {'PASS' if r['pass'] else 'fail'}"
             + (f"  errors {r['errors']}" if r['errors'] else ""))
 
@@ -447,11 +453,20 @@ def _levels(a, counts, database) -> None:
         else [(w, m, n) for w, m in runs for n in levels for _ in reps]
     fails = {run: 0 for run in runs}
     passed: dict = {}
+    results: list = []
+    # The host's speed beside the levels (bench/host_speed.py): on a VM whose speed changes
+    # by 2x in phases of seconds, a window's result depends on how much of it ran slow.
+    host = SpeedProbe()
+    host.start()
     for workers, mode, n in plan:
         if fails[workers, mode] >= a.stop_after:
             continue
         r = run_level(mode, n, a.duration, a.procs, a.nice, a.profile,
                       workers, database, a.proxy, a.pin)
+        x = host.window(*r["window_t"])
+        r["host_probe_p50_ms"] = 1e3 * float(np.median(x)) if x.size else None
+        r["host_slow_share"] = slow_share(x, host.fastest()) if x.size else float("nan")
+        results.append((r, x))
         print(fmt(r), flush=True)
         for own, incl, f in r.get("profile_top", []):
             print(f"    {100 * own:5.1f} % own {100 * incl:5.1f} % incl  {f}")
@@ -464,8 +479,22 @@ def _levels(a, counts, database) -> None:
         if len(passed[workers, mode, n]) == a.repeat:
             fails[workers, mode] = 0 if all(passed[workers, mode, n]) else \
                 fails[workers, mode] + 1
-    for line in summary(passed, levels):
+    host.stop()
+    for line in summary(passed, levels) + host_lines(results, host.fastest()):
         print(line)
+
+
+def host_lines(results: list, fastest: float | None) -> list[str]:
+    """Each window's slow share against the whole run's fastest probe (the shares printed
+    level by level used the fastest seen until then)."""
+    if fastest is None or not results:
+        return []
+    shares = [(r, slow_share(x, fastest)) for r, x in results]
+    mostly = sum(1 for _, v in shares if v > 0.5)
+    return [f"# host probe: fastest {1e3 * fastest:.2f} ms; windows more than half slow "
+            f"(> {SLOW:g} x fastest): {mostly} of {len(shares)}; slow share per window: "
+            + ", ".join(f"{r['mode']}{'x' + str(r['workers']) if r.get('workers', 1) > 1 else ''}"
+                        f" {r['sessions']} {100 * v:.0f} %" for r, v in shares)]
 
 
 def knee(passed: dict, run: tuple, levels) -> int:
