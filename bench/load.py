@@ -465,7 +465,7 @@ def _levels(a, counts, database) -> None:
                       workers, database, a.proxy, a.pin)
         x = host.window(*r["window_t"])
         r["host_probe_p50_ms"] = 1e3 * float(np.median(x)) if x.size else None
-        r["host_slow_share"] = slow_share(x, host.fastest()) if x.size else float("nan")
+        r["host_slow_share"] = slow_share(x, host.fastest())   # nan for no samples
         results.append((r, x))
         print(fmt(r), flush=True)
         for own, incl, f in r.get("profile_top", []):
