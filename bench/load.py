@@ -10,8 +10,10 @@ Modes, each against a fresh server process on this machine, the client processes
 
 Per level: missed ticks (started > 1 period late, or skipped by a re-anchor), tick lateness
 p50/p99/max (server side, every tick of every session in the window), input-to-state
-latency p50/p99 (client side, seq → ack), server CPU (all its threads; 100 % = one core) and
-the clients' CPU. A level passes with 0 missed ticks and p99 lateness < 5 ms.
+latency p50/p99 (client side, seq → ack), server CPU (all its threads; 100 % = one core),
+the clients' CPU and how long the server's event loop waited for a core (the clients run at
+nice 19 beside it). A level passes with 0 missed ticks, p99 lateness < 5 ms and at least 98 %
+of the ticks its sessions should have had.
 Beside the levels a probe times a fixed piece of work every 0.25 s (bench/host_speed.py):
 each window's probe median and its share of slow samples (> 1.5 x the run's fastest) are
 printed, since this VM's speed changes by 2x in phases of seconds.
@@ -84,6 +86,17 @@ def cpu_seconds(pid: int) -> float:
         except FileNotFoundError:
             pass
     return own + sum(cpu_seconds(k) for k in kids)
+
+
+def core_wait_seconds(pid: int) -> float | None:
+    """How long the process's main thread (a server's event loop) was ready to run but
+    waited for a core, in s (``/proc/PID/schedstat``'s second field); None where the
+    kernel does not keep it. It tells whether the clients on the same cores took the
+    server's time."""
+    try:
+        return int(Path(f"/proc/{pid}/schedstat").read_text().split()[1]) / 1e9
+    except (FileNotFoundError, IndexError, ValueError):
+        return None
 
 
 def http(url, body=None, token=TOKEN, timeout=30):
@@ -277,13 +290,15 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
                     "t_end": t_end, "stagger_s": stagger}
             sp, op = tmp / f"spec{j}.json", tmp / f"out{j}.json"
             sp.write_text(json.dumps(spec))
-            # The clients stand in for browsers on other machines: at a lower CPU priority
-            # they load the server without taking its core when the two cores are full.
+            # The clients stand in for browsers on other machines: at the lowest CPU
+            # priority they load the server without taking its core when the cores are full.
             clients.append((subprocess.Popen(["nice", "-n", str(nice), sys.executable,
                                               str(ROOT / "bench" / "load_client.py"),
                                               str(sp), str(op)], cwd=ROOT), op))
         time.sleep(max(0.0, t_start - time.time()))
         pids = [pr.pid for pr, _, _ in servers] + ([nginx.proc.pid] if nginx else [])
+        loops = [pr.pid for pr, _, _ in servers]
+        q0 = [core_wait_seconds(p) for p in loops]
         s0, c0 = ticks_sum(mode, ports), sum(cpu_seconds(p) for p in pids)
         cc0 = sum(cpu_seconds(c.pid) for c, _ in clients if c.poll() is None)
         w0 = time.time()
@@ -300,6 +315,7 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
                                    stdout=subprocess.DEVNULL, stderr=spy_log)
         time.sleep(max(0.0, t_end - time.time()))
         s1, c1 = ticks_sum(mode, ports), sum(cpu_seconds(p) for p in pids)
+        q1 = [core_wait_seconds(p) for p in loops]
         cc1 = sum(cpu_seconds(c.pid) for c, _ in clients if c.poll() is None)
         window = time.time() - w0
         results = []
@@ -335,7 +351,7 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
     out = {
         "mode": mode, "sessions": n, "window_s": round(window, 1), "window_t": [w0, w0 + window],
         "workers": len(servers), "db": "sqlite" if db is None or not db.startswith(
-            "postgresql") else "postgresql", "proxy": nginx is not None,
+            "postgresql") else "postgresql", "proxy": nginx is not None, "clients_nice": nice,
         "ticks": s1["ticks"] - s0["ticks"], "expected_ticks": int(round(n * 25 * window)),
         "missed": s1["missed"] - s0["missed"], "skipped": s1["skipped"] - s0["skipped"],
         "late_p50_ms": 1e3 * (TickStats.percentile(h, 0.50) or float("nan")),
@@ -345,6 +361,9 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
         "i2s_p99_ms": 1e3 * float(np.percentile(lat, 99)) if lat.size else float("nan"),
         "server_cpu_pct": 100 * (c1 - c0) / window,
         "clients_cpu_pct": 100 * (cc1 - cc0) / window,
+        # the servers' event loops' wait for a core, the mean over the workers
+        "loop_core_wait_pct": 100 * float(np.mean([b - a for a, b in zip(q0, q1)])) / window
+        if None not in q0 + q1 else None,
         "sessions_running": sum(1 for r in results if r["reached_run"] or
                                 mode.startswith("bare")),
         "errors": sorted({e for r in results for e in r["errors"]})[:5],
@@ -387,6 +406,8 @@ def fmt(r: dict) -> str:
             f" p99 {r['late_p99_ms']:6.2f} max {r['late_max_ms']:6.1f} ms  in→state p50"
             f" {r['i2s_p50_ms']:6.1f} p99 {r['i2s_p99_ms']:6.1f} ms  cpu srv"
             f" {r['server_cpu_pct']:4.0f}% cli {r['clients_cpu_pct']:4.0f}%"
+            + (f" loop waits for a core {r['loop_core_wait_pct']:.1f}%"
+               if r.get("loop_core_wait_pct") is not None else "")
             + (f" gc in window {r['gc_window_count']}, max {r['gc_window_max_ms']:.1f} ms"
                f" ({r['gc_window_over_5ms']} > 5 ms)" if r['mode'] in ('state', '3d') else "")
             + (f"  poses/s/view {r['view_poses_per_s']:.1f} (direct {r['view_direct_per_s']:.1f})"
@@ -403,7 +424,12 @@ def main() -> None:
     ap.add_argument("--sessions", default="1,10,50,100,200,300")
     ap.add_argument("--modes", default="state,3d,bare-orjson,bare-json")
     ap.add_argument("--procs", type=int, default=2, help="client processes per level")
-    ap.add_argument("--nice", type=int, default=10, help="the client processes' nice value")
+    # 19, not 10: at nice 10 a client still weighs 110 against a nice-0 server's 1,024 on a
+    # shared core, so when the two cores are full (two workers, their clients, PostgreSQL)
+    # the clients took the servers' time; at 19 (weight 15) the servers waited for a core
+    # 2 % of the time, 20 µs at a time (docs/benchmarks.md, 2026-12-24). A level whose
+    # clients fall behind still fails: its runs tick less than 98 % of their ticks.
+    ap.add_argument("--nice", type=int, default=19, help="the client processes' nice value")
     ap.add_argument("--stop-after", type=int, default=2,
                     help="stop a mode after this many failing levels in a row")
     ap.add_argument("--order", choices=["mode", "level"], default="mode",

@@ -1,0 +1,49 @@
+"""What the load benchmark reads of its servers besides their ticks (bench/load.py)."""
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from bench import load
+
+SPIN = "import time\nt = time.time() + 3\nwhile time.time() < t: pass\n"
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/schedstat"),
+                    reason="the kernel keeps no scheduler statistics")
+def test_core_wait_is_the_time_a_process_was_ready_but_had_no_core():
+    # two spinning processes on one core: each is ready all the time and runs about half
+    # of it (less if the suite's other processes share that core), so each waits for the
+    # core at least about half of the time, and never longer than the time itself
+    cpu = min(os.sched_getaffinity(0))
+    procs = [subprocess.Popen([sys.executable, "-c", SPIN]) for _ in range(2)]
+    try:
+        for p in procs:
+            os.sched_setaffinity(p.pid, {cpu})
+        time.sleep(0.3)
+        w0 = [load.core_wait_seconds(p.pid) for p in procs]
+        time.sleep(1.0)
+        w1 = [load.core_wait_seconds(p.pid) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+    waited = [b - a for a, b in zip(w0, w1)]
+    assert all(0.25 < w < 1.05 for w in waited), waited
+    # alone on its cores, this process hardly waits
+    a = load.core_wait_seconds(os.getpid())
+    time.sleep(0.2)
+    assert load.core_wait_seconds(os.getpid()) - a < 0.1
+    assert load.core_wait_seconds(2 ** 22 + 12345) is None     # no such process
+
+
+def test_a_level_s_line_says_how_long_the_loop_waited_for_a_core():
+    r = {"mode": "state", "sessions": 150, "workers": 1, "ticks": 1, "expected_ticks": 1,
+         "missed": 0, "skipped": 0, "late_p50_ms": 0.3, "late_p99_ms": 2.0,
+         "late_max_ms": 9.0, "i2s_p50_ms": 20.0, "i2s_p99_ms": 40.0, "server_cpu_pct": 50.0,
+         "clients_cpu_pct": 40.0, "gc_window_count": 0, "gc_window_max_ms": 0.0,
+         "gc_window_over_5ms": 0, "pass": True, "errors": [], "loop_core_wait_pct": 2.14}
+    assert "loop waits for a core 2.1%" in load.fmt(r)
+    assert "waits for a core" not in load.fmt({**r, "loop_core_wait_pct": None})
