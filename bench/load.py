@@ -11,8 +11,8 @@ Modes, each against a fresh server process on this machine, the client processes
 Per level: missed ticks (started > 1 period late, or skipped by a re-anchor), tick lateness
 p50/p99/max (server side, every tick of every session in the window), input-to-state
 latency p50/p99 (client side, seq → ack), server CPU (all its threads; 100 % = one core),
-the clients' CPU and how long the server's event loop waited for a core (the clients run at
-nice 19 beside it). A level passes with 0 missed ticks, p99 lateness < 5 ms and at least 98 %
+the clients' CPU and how long the server's event loop waited for a core (the clients run
+beside it, at nice 10). A level passes with 0 missed ticks, p99 lateness < 5 ms and at least 98 %
 of the ticks its sessions should have had.
 Beside the levels a probe times a fixed piece of work every 0.25 s (bench/host_speed.py):
 each window's probe median and its share of slow samples (> 1.5 x the run's fastest) are
@@ -290,8 +290,8 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
                     "t_end": t_end, "stagger_s": stagger}
             sp, op = tmp / f"spec{j}.json", tmp / f"out{j}.json"
             sp.write_text(json.dumps(spec))
-            # The clients stand in for browsers on other machines: at the lowest CPU
-            # priority they load the server without taking its core when the cores are full.
+            # The clients stand in for browsers on other machines: at a lower CPU priority
+            # they load the server without taking its core when the two cores are full.
             clients.append((subprocess.Popen(["nice", "-n", str(nice), sys.executable,
                                               str(ROOT / "bench" / "load_client.py"),
                                               str(sp), str(op)], cwd=ROOT), op))
@@ -424,12 +424,11 @@ def main() -> None:
     ap.add_argument("--sessions", default="1,10,50,100,200,300")
     ap.add_argument("--modes", default="state,3d,bare-orjson,bare-json")
     ap.add_argument("--procs", type=int, default=2, help="client processes per level")
-    # 19, not 10: at nice 10 a client still weighs 110 against a nice-0 server's 1,024 on a
-    # shared core, so when the two cores are full (two workers, their clients, PostgreSQL)
-    # the clients took the servers' time; at 19 (weight 15) the servers waited for a core
-    # 2 % of the time, 20 µs at a time (docs/benchmarks.md, 2026-12-24). A level whose
-    # clients fall behind still fails: its runs tick less than 98 % of their ticks.
-    ap.add_argument("--nice", type=int, default=19, help="the client processes' nice value")
+    # 10: the clients stand in for other machines, so they should take no server time. At
+    # 19 instead of 10, two workers' loops waited for a core 3.2-5.0 % of the time against
+    # 4.6-5.0 % (175 sessions, 2026-12-24): within the spread, so the earlier figures'
+    # setting stays. Each level's line prints that wait.
+    ap.add_argument("--nice", type=int, default=10, help="the client processes' nice value")
     ap.add_argument("--stop-after", type=int, default=2,
                     help="stop a mode after this many failing levels in a row")
     ap.add_argument("--order", choices=["mode", "level"], default="mode",
