@@ -12,8 +12,8 @@ Per level: missed ticks (started > 1 period late, or skipped by a re-anchor), ti
 p50/p99/max (server side, every tick of every session in the window), input-to-state
 latency p50/p99 (client side, seq → ack), server CPU (all its threads; 100 % = one core),
 the clients' CPU and how long the server's event loop waited for a core (the clients run
-beside it, at nice 10). A level passes with 0 missed ticks, p99 lateness < 5 ms and at least 98 %
-of the ticks its sessions should have had.
+beside it, by default at nice 10). A level passes with 0 missed ticks, p99 lateness < 5 ms
+and at least 98 % of the ticks its sessions should have had.
 Beside the levels a probe times a fixed piece of work every 0.25 s (bench/host_speed.py):
 each window's probe median and its share of slow samples (> 1.5 x the run's fastest) are
 printed, since this VM's speed changes by 2x in phases of seconds.
@@ -296,8 +296,8 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
                                               str(ROOT / "bench" / "load_client.py"),
                                               str(sp), str(op)], cwd=ROOT), op))
         time.sleep(max(0.0, t_start - time.time()))
-        pids = [pr.pid for pr, _, _ in servers] + ([nginx.proc.pid] if nginx else [])
         loops = [pr.pid for pr, _, _ in servers]
+        pids = loops + ([nginx.proc.pid] if nginx else [])
         q0 = [core_wait_seconds(p) for p in loops]
         s0, c0 = ticks_sum(mode, ports), sum(cpu_seconds(p) for p in pids)
         cc0 = sum(cpu_seconds(c.pid) for c, _ in clients if c.poll() is None)
