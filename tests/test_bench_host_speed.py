@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 from bench import host_speed as hs
-from bench import load
 
 
 def test_slow_share_counts_samples_past_the_threshold():
@@ -39,20 +38,3 @@ def test_the_probe_thread_samples_and_a_window_selects_by_time():
     later = p.window(t_mid, time.time())
     assert 0 < later.size < len(p.samples)
     assert p.fastest() == min(s for _, s in p.samples)
-
-
-def test_the_load_bench_prints_each_window_s_host_speed_and_the_run_s_summary():
-    r = {"mode": "state", "sessions": 150, "workers": 1, "ticks": 1, "expected_ticks": 1,
-         "missed": 0, "skipped": 0, "late_p50_ms": 0.3, "late_p99_ms": 2.0,
-         "late_max_ms": 9.0, "i2s_p50_ms": 20.0, "i2s_p99_ms": 40.0, "server_cpu_pct": 50.0,
-         "clients_cpu_pct": 40.0, "gc_window_count": 0, "gc_window_max_ms": 0.0,
-         "gc_window_over_5ms": 0, "pass": True, "errors": [],
-         "host_probe_p50_ms": 3.21, "host_slow_share": 0.75}
-    assert "host probe p50 3.21 ms, slow 75 %" in load.fmt(r)
-    # against the whole run's fastest sample: one window 2 of 3 slow, one none
-    lines = load.host_lines([(r, np.array([1e-3, 2e-3, 2e-3])),
-                             ({**r, "mode": "bare-orjson"}, np.array([1e-3, 1e-3]))], 1e-3)
-    assert "fastest 1.00 ms" in lines[0] and "more than half slow (> 1.5 x fastest): 1 of 2" \
-        in lines[0]
-    assert "state 150 67 %" in lines[0] and "bare-orjson 150 0 %" in lines[0]
-    assert load.host_lines([], None) == []

@@ -1,12 +1,21 @@
-"""What the load benchmark reads of its servers besides their ticks (bench/load.py)."""
+"""What the load benchmark reads of its servers besides their ticks, and what it prints
+(bench/load.py)."""
 import os
 import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from bench import load
+
+#: one level's result as ``run_level`` returns it, with what ``fmt`` prints
+LEVEL = {"mode": "state", "sessions": 150, "workers": 1, "ticks": 1, "expected_ticks": 1,
+         "missed": 0, "skipped": 0, "late_p50_ms": 0.3, "late_p99_ms": 2.0,
+         "late_max_ms": 9.0, "i2s_p50_ms": 20.0, "i2s_p99_ms": 40.0, "server_cpu_pct": 50.0,
+         "clients_cpu_pct": 40.0, "gc_window_count": 0, "gc_window_max_ms": 0.0,
+         "gc_window_over_5ms": 0, "pass": True, "errors": []}
 
 SPIN = "import time\nt = time.time() + 3\nwhile time.time() < t: pass\n"
 
@@ -40,10 +49,18 @@ def test_core_wait_is_the_time_a_process_was_ready_but_had_no_core():
 
 
 def test_a_level_s_line_says_how_long_the_loop_waited_for_a_core():
-    r = {"mode": "state", "sessions": 150, "workers": 1, "ticks": 1, "expected_ticks": 1,
-         "missed": 0, "skipped": 0, "late_p50_ms": 0.3, "late_p99_ms": 2.0,
-         "late_max_ms": 9.0, "i2s_p50_ms": 20.0, "i2s_p99_ms": 40.0, "server_cpu_pct": 50.0,
-         "clients_cpu_pct": 40.0, "gc_window_count": 0, "gc_window_max_ms": 0.0,
-         "gc_window_over_5ms": 0, "pass": True, "errors": [], "loop_core_wait_pct": 2.14}
+    r = {**LEVEL, "loop_core_wait_pct": 2.14}
     assert "loop waits for a core 2.1%" in load.fmt(r)
     assert "waits for a core" not in load.fmt({**r, "loop_core_wait_pct": None})
+
+
+def test_the_load_bench_prints_each_window_s_host_speed_and_the_run_s_summary():
+    r = {**LEVEL, "host_probe_p50_ms": 3.21, "host_slow_share": 0.75}
+    assert "host probe p50 3.21 ms, slow 75 %" in load.fmt(r)
+    # against the whole run's fastest sample: one window 2 of 3 slow, one none
+    lines = load.host_lines([(r, np.array([1e-3, 2e-3, 2e-3])),
+                             ({**r, "mode": "bare-orjson"}, np.array([1e-3, 1e-3]))], 1e-3)
+    assert "fastest 1.00 ms" in lines[0] and "more than half slow (> 1.5 x fastest): 1 of 2" \
+        in lines[0]
+    assert "state 150 67 %" in lines[0] and "bare-orjson 150 0 %" in lines[0]
+    assert load.host_lines([], None) == []
