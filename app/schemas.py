@@ -340,7 +340,8 @@ class TicksOut(_Out):
     gc_count_by_gen: list[int]
     gc_hist: dict[int, int]          # each collection's pause, binned as ``hist``
     view_frames_direct: int          # views' pose frames sent past viser (app.view_frames)
-    gc_frozen: int                   # objects in the permanent generation (app.gc_policy)
+    gc_frozen_at_most: int | None    # the freezer's bound on the frozen heap (app.gc_policy)
+    gc_frozen_counts: int            # the freezer's walks of the frozen heap (exact counts)
     gc_freezes: int                  # the survivors frozen while runs were live
     gc_sweeps: int                   # the frozen heap collected (no run live)
     gc_swept: int                    # unreachable objects those collections found

@@ -201,7 +201,8 @@ def ticks_sum(mode, ports) -> dict:
     """The workers' tick counters and lateness histograms, summed (gc figures: the worst)."""
     snaps = [ticks(mode, p) for p in ports]
     out = dict(snaps[0])
-    for k in ("ticks", "missed", "skipped", "gc_total_s", "view_frames_direct"):
+    for k in ("ticks", "missed", "skipped", "gc_total_s", "view_frames_direct",
+              "gc_frozen_counts"):
         if k in out:
             out[k] = sum(s.get(k, 0) for s in snaps)
     out["gc_max_s"] = max(s.get("gc_max_s", 0.0) for s in snaps)
@@ -374,7 +375,9 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
         "gc_max_ms": 1e3 * s1.get("gc_max_s", 0.0),
         "gc_max_by_gen_ms": [round(1e3 * v, 1) for v in s1.get("gc_max_by_gen_s", [])],
         "gc_count_by_gen": s1.get("gc_count_by_gen"),
-        "gc_frozen": s1.get("gc_frozen"), "gc_freezes": s1.get("gc_freezes"),
+        "gc_frozen_at_most": s1.get("gc_frozen_at_most"), "gc_freezes": s1.get("gc_freezes"),
+        # walks of the frozen heap in the window (each stops the loop for ~10 ms)
+        "gc_frozen_counts": s1.get("gc_frozen_counts", 0) - s0.get("gc_frozen_counts", 0),
         "gc_ms_per_s": 1e3 * (s1.get("gc_total_s", 0.0) - s0.get("gc_total_s", 0.0)) / window,
         "viewer_MB_s": sum(r["viewer_bytes"] for r in results) / 1e6 / max(window, 1e-9),
         # what a 3d view is for: its poses arriving, 25 a second (client side, in the window)

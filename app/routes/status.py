@@ -25,10 +25,12 @@ def health(_: ExperimenterDep, writer: WriterDep, sessions: SessionsDep):
 def ticks(_: ExperimenterDep, sessions: SessionsDep, state: StateDep):
     """Tick counts and the lateness histogram since the server started (for load tests:
     the difference of two snapshots is a window)."""
-    import gc
     hub, fz = state.viewer, state.freezer
+    # Not gc.get_freeze_count(): it walks the frozen heap with the GIL held (9–16 ms, a
+    # stall of every live run inside each load-test window that read it).
     return {**sessions.stats.snapshot(), "gc_count": sessions.gc.count,
-            "gc_frozen": gc.get_freeze_count(), "gc_freezes": fz.freezes if fz else 0,
+            "gc_frozen_at_most": fz.frozen_at_most if fz else None,
+            "gc_freezes": fz.freezes if fz else 0, "gc_frozen_counts": fz.counts if fz else 0,
             "gc_sweeps": fz.sweeps if fz else 0, "gc_swept": fz.swept if fz else 0,
             "view_frames_direct": hub.direct_frames if hub is not None else 0,
             "gc_total_s": sessions.gc.total_s, "gc_max_s": sessions.gc.max_s,

@@ -72,11 +72,53 @@ def test_a_full_collection_walks_only_what_is_younger_than_the_last_freeze(thawe
 
 
 def test_a_frozen_heap_past_its_bound_is_swept_while_runs_are_live(thawed, caplog):
-    fz = SurvivorFreezer(lambda: True, max_frozen=1)
-    fz.CHECK_EVERY = 2
+    fz = SurvivorFreezer(lambda: True, max_frozen=gc.get_freeze_count() + 1)
     cycle = _cycle()
-    fz.step()                              # frozen (the bound is looked at every 2nd period)
+    fz.step()                              # frozen: the bound is past max_frozen now
     assert cycle() is not None and fz.sweeps == 0
-    fz.step()                              # past the bound: swept although runs are live
+    fz.step()                              # counted, past it: swept although runs are live
     assert cycle() is None and fz.sweeps == 1
     assert "collecting them while runs are live" in caplog.text
+
+
+@pytest.fixture
+def walks(monkeypatch):
+    """The calls of gc.get_freeze_count (each walks the whole frozen heap, the GIL held)."""
+    calls = []
+    count = gc.get_freeze_count
+
+    def counted():
+        calls.append(1)
+        return count()
+    monkeypatch.setattr(gc, "get_freeze_count", counted)
+    return calls
+
+
+def test_while_runs_are_live_the_frozen_heap_is_not_walked_and_its_bound_holds(thawed, walks):
+    """The bound (the last count plus what each freeze moved) is never below the frozen
+    heap's size, also when frozen objects die; no period walks the heap under it."""
+    fz = SurvivorFreezer(lambda: True, max_frozen=10**9)
+    assert len(walks) == 1 and fz.counts == 1          # at start-up, before any run
+    kept = []
+    for i in range(30):
+        kept.append([[j] for j in range(1000)])         # a second's survivors
+        if i % 3 == 0:
+            kept.pop(0)                                 # frozen objects that die
+        fz.step()
+        assert fz.frozen_at_most >= gc.get_freeze_count()    # the test's own walk
+    assert fz.freezes == 30 and fz.counts == 1
+    assert len(walks) == 1 + 30                         # the test's own walks only
+
+
+def test_a_heap_over_the_bound_after_a_collection_raises_the_bound(thawed, walks, caplog):
+    """All live objects, none to sweep: without a new bound every period would walk the
+    heap and sweep it again."""
+    held = [[i] for i in range(20_000)]
+    gc.collect()
+    gc.freeze()
+    fz = SurvivorFreezer(lambda: True, max_frozen=1000)
+    assert fz.max_frozen >= 2 * 20_000 and "the bound is now" in caplog.text
+    for _ in range(5):
+        fz.step()
+    assert fz.counts == 1 and fz.sweeps == 0 and len(walks) == 1
+    del held

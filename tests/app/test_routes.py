@@ -62,6 +62,28 @@ def test_the_ticks_route_serves_the_gc_pauses_as_a_histogram(client):
     body = r.json()
     assert body["gc_count"] >= 1 and sum(body["gc_hist"].values()) == body["gc_count"]
 
+def test_the_ticks_route_never_walks_the_frozen_heap(tmp_path, monkeypatch):
+    """gc.get_freeze_count() walks the whole frozen heap with the GIL held: in the route it
+    stopped every live run for 9–16 ms inside each load-test window. The route gives the
+    freezer's bound instead."""
+    import gc
+    study = tmp_path / "study.toml"
+    study.write_text(STUDY)
+    app = create_app(Settings(db=str(tmp_path / "lisc.db"), study=str(study), viewer=False,
+                              token=TOKEN, freeze_survivors=True))
+    try:
+        with TestClient(app) as c:
+            calls = []
+            monkeypatch.setattr(gc, "get_freeze_count", lambda: calls.append(1) or 0)
+            r = c.get("/api/x/ticks", headers=AUTH)
+            assert r.status_code == 200, r.text
+            body = r.json()
+            assert calls == []
+            assert body["gc_frozen_at_most"] >= 0 and body["gc_frozen_counts"] == 1
+    finally:
+        gc.unfreeze()
+
+
 def test_an_override_replaces_the_authentication(app):
     """Routes take their parts as dependencies: overriding one changes the route."""
     app.dependency_overrides[require_experimenter] = lambda: None
