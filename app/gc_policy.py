@@ -74,8 +74,9 @@ class SurvivorFreezer:
     def step(self) -> None:
         """One period: freeze the survivors, or sweep the frozen heap."""
         live = self._live()
-        full = live and self.frozen_at_most >= self.max_frozen \
-            and self._count() >= self.max_frozen
+        full = False
+        if live and self.frozen_at_most >= self.max_frozen:
+            full = self._count() >= self.max_frozen     # the bound says it may be: count
         if live and not full:
             moved = len(gc.get_objects())   # every tracked object not yet frozen
             gc.freeze()

@@ -20,15 +20,19 @@ STUDY = 'name = "in-process"\nseed = 5\nfamiliarisation_s = 1.0\nrun_s = 1.0\n'
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
-@pytest.fixture
-def app(tmp_path):
+def _app(tmp_path, **settings):
     study = tmp_path / "study.toml"
     study.write_text(STUDY)
+    return create_app(Settings(db=str(tmp_path / "lisc.db"), study=str(study), viewer=False,
+                               token=TOKEN, **settings))
+
+
+@pytest.fixture
+def app(tmp_path):
     # A countdown as in a study: the page's input arrives before the first tick (without
     # one, a run's first sample could be stale, and 1 of a 1 s run's 25 is over the 2 %
     # that makes a trial run invalid).
-    return create_app(Settings(db=str(tmp_path / "lisc.db"), study=str(study), viewer=False,
-                               token=TOKEN, countdown_s=1.0, state_every=1))
+    return _app(tmp_path, countdown_s=1.0, state_every=1)
 
 
 @pytest.fixture
@@ -62,17 +66,14 @@ def test_the_ticks_route_serves_the_gc_pauses_as_a_histogram(client):
     body = r.json()
     assert body["gc_count"] >= 1 and sum(body["gc_hist"].values()) == body["gc_count"]
 
+
 def test_the_ticks_route_never_walks_the_frozen_heap(tmp_path, monkeypatch):
     """gc.get_freeze_count() walks the whole frozen heap with the GIL held: in the route it
     stopped every live run for 9–16 ms inside each load-test window. The route gives the
     freezer's bound instead."""
     import gc
-    study = tmp_path / "study.toml"
-    study.write_text(STUDY)
-    app = create_app(Settings(db=str(tmp_path / "lisc.db"), study=str(study), viewer=False,
-                              token=TOKEN, freeze_survivors=True))
     try:
-        with TestClient(app) as c:
+        with TestClient(_app(tmp_path, freeze_survivors=True)) as c:
             calls = []
             monkeypatch.setattr(gc, "get_freeze_count", lambda: calls.append(1) or 0)
             r = c.get("/api/x/ticks", headers=AUTH)
