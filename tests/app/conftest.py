@@ -152,6 +152,21 @@ class Server:
         self.log.close()
 
 
+@pytest.fixture
+def walks(monkeypatch):
+    """The calls of gc.get_freeze_count (each walks the whole frozen heap, the GIL held):
+    what the collector's policy and the ticks route must not do while runs are live."""
+    import gc
+    calls = []
+    count = gc.get_freeze_count
+
+    def counted():
+        calls.append(1)
+        return count()
+    monkeypatch.setattr(gc, "get_freeze_count", counted)
+    return calls
+
+
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     s = Server(tmp_path_factory.mktemp("srv"))

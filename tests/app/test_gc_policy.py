@@ -81,19 +81,6 @@ def test_a_frozen_heap_past_its_bound_is_swept_while_runs_are_live(thawed, caplo
     assert "collecting them while runs are live" in caplog.text
 
 
-@pytest.fixture
-def walks(monkeypatch):
-    """The calls of gc.get_freeze_count (each walks the whole frozen heap, the GIL held)."""
-    calls = []
-    count = gc.get_freeze_count
-
-    def counted():
-        calls.append(1)
-        return count()
-    monkeypatch.setattr(gc, "get_freeze_count", counted)
-    return calls
-
-
 def test_while_runs_are_live_the_frozen_heap_is_not_walked_and_its_bound_holds(thawed, walks):
     """The bound (the last count plus what each freeze moved) is never below the frozen
     heap's size, also when frozen objects die; no period walks the heap under it."""

@@ -67,19 +67,18 @@ def test_the_ticks_route_serves_the_gc_pauses_as_a_histogram(client):
     assert body["gc_count"] >= 1 and sum(body["gc_hist"].values()) == body["gc_count"]
 
 
-def test_the_ticks_route_never_walks_the_frozen_heap(tmp_path, monkeypatch):
+def test_the_ticks_route_never_walks_the_frozen_heap(tmp_path, walks):
     """gc.get_freeze_count() walks the whole frozen heap with the GIL held: in the route it
     stopped every live run for 9–16 ms inside each load-test window. The route gives the
     freezer's bound instead."""
     import gc
     try:
         with TestClient(_app(tmp_path, freeze_survivors=True)) as c:
-            calls = []
-            monkeypatch.setattr(gc, "get_freeze_count", lambda: calls.append(1) or 0)
+            before = len(walks)                 # the freezer's count at start-up
             r = c.get("/api/x/ticks", headers=AUTH)
             assert r.status_code == 200, r.text
             body = r.json()
-            assert calls == []
+            assert len(walks) == before
             assert body["gc_frozen_at_most"] >= 0 and body["gc_frozen_counts"] == 1
     finally:
         gc.unfreeze()
