@@ -14,6 +14,13 @@ latency p50/p99 (client side, seq → ack), server CPU (all its threads; 100 % =
 the clients' CPU and how long the server's event loop waited for a core (the clients run
 beside it, by default at nice 10). A level passes with 0 missed ticks, p99 lateness < 5 ms
 and at least 98 % of the ticks its sessions should have had.
+The clients' subjects (``--subject``): ``replay`` (the default) sends, from each session's
+25 Hz timer, the axes a virtual subject gave in an offline closed-loop drive (16 subjects'
+100 s drives, recorded once per run; each session its own subject and starting tick);
+``closed-loop`` runs a virtual subject per session on the states it is sent, as a person
+would. The server's work is the same (the same messages, rate and sequence numbers); the
+replay costs the clients 40 % less (150 sessions: 29-32 % of a core against 49-54 %), and
+the clients share the server's cores.
 Beside the levels a probe times a fixed piece of work every 0.25 s (bench/host_speed.py):
 each window's probe median and its share of slow samples (> 1.5 x the run's fastest) are
 printed, since this VM's speed changes by 2x in phases of seconds.
@@ -162,6 +169,26 @@ class Database:
                     c.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
+#: the recorded drives' subjects and length (--subject replay)
+DRIVES, DRIVE_S = 16, 100.0
+
+
+def record_drives(path: Path, subjects: int = DRIVES, seconds: float = DRIVE_S) -> Path:
+    """Save (subjects, ticks, 2): the axes of virtual subjects (the load client's seeds,
+    1000 + i) each driving the NC loop on the step course offline, as the client's
+    closed-loop subject models the loop (study.simulation.pilot.simulate_run)."""
+    from controllers import PAPER_PARAMS, published_controller_set
+    from controllers.loop import COLUMNS
+    from study.simulation.pilot import simulate_run
+    from study.simulation.virtual_subject import SubjectTraits
+    cs = published_controller_set()
+    cols = [COLUMNS.index("axis_0"), COLUMNS.index("axis_1")]
+    drives = [simulate_run("NC", "step", cs, PAPER_PARAMS, SubjectTraits(seed=1000 + i),
+                           duration=seconds).samples[:, cols] for i in range(subjects)]
+    np.save(path, np.stack(drives))
+    return path
+
+
 def start_server(mode, tmp: Path, duration: float, db: str | None = None,
                  worker: str | None = None, cpu: int | None = None):
     port = free_port()
@@ -245,7 +272,7 @@ def top_frames(raw: Path, n: int = 15) -> list:
 
 def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
               profile: bool = False, workers: int = 1, database: Database | None = None,
-              proxy: bool = False, pin: bool = False) -> dict:
+              proxy: bool = False, pin: bool = False, replay: Path | None = None) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix=f"lisc-load-{mode}-{n}-"))
     bare = mode.startswith("bare")
     db = database.new(tmp) if database is not None and not bare else None
@@ -288,7 +315,8 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
                 continue
             spec = {"mode": "bare" if mode.startswith("bare") else "lisc", "host": "127.0.0.1",
                     "ids": ids, "targets": [targets[i] for i in ids], "t_start": t_start,
-                    "t_end": t_end, "stagger_s": stagger}
+                    "t_end": t_end, "stagger_s": stagger,
+                    "replay": str(replay) if replay is not None else None}
             sp, op = tmp / f"spec{j}.json", tmp / f"out{j}.json"
             sp.write_text(json.dumps(spec))
             # The clients stand in for browsers on other machines: at a lower CPU priority
@@ -351,6 +379,8 @@ def run_level(mode: str, n: int, duration: float, procs: int, nice: int = 10,
     top = max(h) if h else None
     out = {
         "mode": mode, "sessions": n, "window_s": round(window, 1), "window_t": [w0, w0 + window],
+        "subject": "replay" if replay is not None else "closed-loop",
+        "dir": str(tmp),     # the level's server logs, specs and (SQLite) database
         "workers": len(servers), "db": "sqlite" if db is None or not db.startswith(
             "postgresql") else "postgresql", "proxy": nginx is not None, "clients_nice": nice,
         "ticks": s1["ticks"] - s0["ticks"], "expected_ticks": int(round(n * 25 * window)),
@@ -432,6 +462,9 @@ def main() -> None:
     # 4.6-5.0 % (175 sessions, 2026-12-24): within the spread, so the earlier figures'
     # setting stays. Each level's line prints that wait.
     ap.add_argument("--nice", type=int, default=10, help="the client processes' nice value")
+    ap.add_argument("--subject", choices=["replay", "closed-loop"], default="replay",
+                    help="the clients' subjects: recorded drives' axes (cheap), or a virtual "
+                         "subject per session on the states it is sent")
     ap.add_argument("--stop-after", type=int, default=2,
                     help="stop a mode after this many failing levels in a row")
     ap.add_argument("--order", choices=["mode", "level"], default="mode",
@@ -470,7 +503,10 @@ def main() -> None:
 def _levels(a, counts, database) -> None:
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}, window {a.duration:.0f} s per level, "
-          f"{a.procs} client processes at nice {a.nice}", flush=True)
+          f"{a.procs} client processes at nice {a.nice}, subjects: {a.subject}", flush=True)
+    replay = None
+    if a.subject == "replay":
+        replay = record_drives(Path(tempfile.mkdtemp(prefix="lisc-load-drives-")) / "axes.npy")
     levels = [int(v) for v in a.sessions.split(",")]
     runs = [(w, m) for w in counts for m in a.modes.split(",") if w == 1 or not m.startswith("bare")]
     # --order level: every mode (and worker count) at a level, then the next level. The
@@ -490,7 +526,7 @@ def _levels(a, counts, database) -> None:
         if fails[workers, mode] >= a.stop_after:
             continue
         r = run_level(mode, n, a.duration, a.procs, a.nice, a.profile,
-                      workers, database, a.proxy, a.pin)
+                      workers, database, a.proxy, a.pin, replay)
         x = host.window(*r["window_t"])
         r["host_probe_p50_ms"] = 1e3 * float(np.median(x)) if x.size else None
         r["host_slow_share"] = slow_share(x, host.fastest())   # nan for no samples

@@ -3,9 +3,11 @@ virtual subject at 25 Hz (see bench/load.py, which starts these).
 
 Per session: open the subject socket, start the practice run and then the first condition
 run (lisc) or just connect (bare), and from its own 25 Hz timer send the virtual subject's
-axes with a sequence number. Each state message echoes the last input applied (``ack``);
-input-to-state latency is the time from sending input ``seq`` to receiving the first state
-with ``ack == seq``. With ``viewer``, the session also opens viser's websocket with its key
+axes with a sequence number: closing the loop on the state it is sent, or (``replay`` in the
+spec, bench/load.py's default) replaying the axes of an offline drive of a virtual subject,
+which costs the clients 40 % less and the server the same (see bench/load.py). Each state
+message echoes the last input applied (``ack``); input-to-state latency is the time from
+sending input ``seq`` to receiving the first state with ``ack == seq``. With ``viewer``, the session also opens viser's websocket with its key
 (as the subject page's embedded view does) and reads every frame.
 
 The clients share the server's cores, so what they cost is taken from the server: they use
@@ -68,10 +70,14 @@ def _listener(on_frame, on_closed, errors: list):
 
 
 class Session:
-    def __init__(self, spec: dict, i: int, target: str, cs):
+    def __init__(self, spec: dict, i: int, target: str, cs, replay: list | None = None):
         self.spec, self.i, self.target = spec, i, target
         # The subject is blinded: it models the loop as the plain vehicle controller.
-        self.vs = VirtualSubject(SubjectTraits(seed=1000 + i), "NC", cs, PAPER_PARAMS)
+        self.vs = None if replay is not None else \
+            VirtualSubject(SubjectTraits(seed=1000 + i), "NC", cs, PAPER_PARAMS)
+        # one recorded drive's axes, each session from its own place in it
+        self.replay = replay
+        self.replay_k = (97 * i) % len(replay) if replay else 0
         self.x = [0.0, 0.0, 0.0, 0.0]
         self.running = False       # a condition run (not practice) is ticking
         self.sent: dict = {}
@@ -134,12 +140,17 @@ class Session:
         if self.done.done():
             return
         active = self.running or self.spec["mode"] != "lisc"
-        ax = self.vs.act(np.asarray(self.x, dtype=float), 0.0) if active else (0.0, 0.0)
+        if not active:
+            ax = (0.0, 0.0)
+        elif self.replay is not None:
+            ax = self.replay[self.replay_k]
+            self.replay_k = (self.replay_k + 1) % len(self.replay)
+        else:
+            ax = self.vs.act(np.asarray(self.x, dtype=float), 0.0)
+            ax = (round(ax[0], 4), round(ax[1], 4))
         self.seq += 1
         self.sent[self.seq] = time.time()
-        self._send_text(orjson.dumps({"type": "input", "axes": [round(ax[0], 4),
-                                                                round(ax[1], 4)],
-                                      "seq": self.seq}))
+        self._send_text(orjson.dumps({"type": "input", "axes": ax, "seq": self.seq}))
         asyncio.get_running_loop().call_at(t0 + k * DT, self._tick, t0, k + 1)
 
     def _frame(self, frame) -> None:
@@ -209,9 +220,20 @@ class Session:
             self.errors.append("viewer: " + repr(exc))
 
 
+def replay_axes(path: str) -> list:
+    """The drives bench/load.py recorded ((subjects, ticks, 2) in a .npy file), as lists of
+    axes tuples rounded as the closed-loop client sends them."""
+    table = np.load(path)
+    if table.ndim != 3 or table.shape[2] != 2 or not table.shape[0] or not table.shape[1]:
+        raise ValueError(f"replay: expected (subjects, ticks, 2) axes, got {table.shape}")
+    return [[tuple(a) for a in drive.round(4).tolist()] for drive in table]
+
+
 async def amain(spec: dict) -> list:
-    cs = published_controller_set()
-    sessions = [Session(spec, i, t, cs) for i, t in zip(spec["ids"], spec["targets"])]
+    drives = replay_axes(spec["replay"]) if spec.get("replay") else None
+    cs = None if drives else published_controller_set()
+    sessions = [Session(spec, i, t, cs, drives[i % len(drives)] if drives else None)
+                for i, t in zip(spec["ids"], spec["targets"])]
     # Connect gradually, as subjects arrive, rather than all in the same millisecond.
     tasks = []
     for s in sessions:

@@ -64,3 +64,53 @@ def test_the_load_bench_prints_each_window_s_host_speed_and_the_run_s_summary():
         in lines[0]
     assert "state 150 67 %" in lines[0] and "bare-orjson 150 0 %" in lines[0]
     assert load.host_lines([], None) == []
+
+
+def test_a_recorded_drive_is_each_subject_s_own_closed_loop_axes(tmp_path):
+    from bench.load_client import replay_axes
+    path = load.record_drives(tmp_path / "axes.npy", subjects=2, seconds=2.0)
+    table = np.load(path)
+    assert table.shape == (2, 50, 2)
+    # the subjects steer (not a table of zeros), within the axes' range, each their own way
+    assert np.abs(table).max() > 0.01 and np.abs(table).max() <= 1.0
+    assert not np.allclose(table[0], table[1])
+    drives = replay_axes(str(path))
+    assert drives[1][7] == tuple(np.round(table[1, 7], 4))
+    np.save(tmp_path / "flat.npy", np.zeros((50, 2)))
+    with pytest.raises(ValueError, match=r"replay: expected \(subjects, ticks, 2\)"):
+        replay_axes(str(tmp_path / "flat.npy"))
+
+
+@pytest.mark.e2e   # a real lisc server and the bench's client processes
+def test_the_server_records_the_replayed_axes_of_each_session_s_own_drive(tmp_path,
+                                                                          monkeypatch):
+    import sqlite3
+    import tempfile
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))   # the level's folder too
+    # two drives anyone can tell apart: one ramps its second axis, one holds both
+    table = np.zeros((2, 50, 2))
+    table[0, :, 0], table[0, :, 1] = 0.1234, np.arange(50) / 100
+    table[1, :, 0], table[1, :, 1] = -0.5, 0.25
+    np.save(tmp_path / "axes.npy", table)
+    r = load.run_level("state", 2, 2.0, 1, replay=tmp_path / "axes.npy")
+    assert r["subject"] == "replay" and r["sessions_running"] == 2 and not r["errors"]
+    with sqlite3.connect(os.path.join(r["dir"], "lisc.db")) as c:
+        rows = c.execute("SELECT s.code, r.kind, m.axis_0, m.axis_1 FROM samples m "
+                         "JOIN runs r ON r.id = m.run_id JOIN subjects s ON s.id = r.subject_id"
+                         " ORDER BY r.id, m.k").fetchall()
+    axes = {(code, kind): [] for code, kind, _, _ in rows}
+    for code, kind, a0, a1 in rows:
+        axes[code, kind].append((a0, a1))
+    # practice is driven with the hands at rest, as the closed-loop subject does
+    assert set(axes["L0000", "familiarisation"]) == set(axes["L0001", "familiarisation"]) \
+        == {(0.0, 0.0)}
+    for run in (axes["L0000", "trial"], axes["L0001", "trial"]):
+        # the run's first ticks come before its client has seen it running (a round trip)
+        rest = next(k for k, a in enumerate(run) if a != (0.0, 0.0))
+        assert rest <= 3 and len(run) - rest >= 40, (rest, len(run))
+        del run[:rest]
+    # then the drive's own axes, tick after tick (the server takes the latest input at each
+    # of its ticks, so a value may repeat or be passed over, not many)
+    ramp = {(0.1234, k / 100) for k in range(50)}
+    assert set(axes["L0000", "trial"]) <= ramp and len(set(axes["L0000", "trial"])) >= 40
+    assert set(axes["L0001", "trial"]) == {(-0.5, 0.25)}
