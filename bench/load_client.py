@@ -7,8 +7,9 @@ axes with a sequence number: closing the loop on the state it is sent, or (``rep
 spec, bench/load.py's default) replaying the axes of an offline drive of a virtual subject,
 which costs the clients 40 % less and the server the same (see bench/load.py). Each state
 message echoes the last input applied (``ack``); input-to-state latency is the time from
-sending input ``seq`` to receiving the first state with ``ack == seq``. With ``viewer``, the session also opens viser's websocket with its key
-(as the subject page's embedded view does) and reads every frame.
+sending input ``seq`` to receiving the first state with ``ack == seq``. With ``viewer``,
+the session also opens viser's websocket with its key (as the subject page's embedded view
+does) and reads every frame.
 
 The clients share the server's cores, so what they cost is taken from the server: they use
 picows (the websocket frames in C, callbacks instead of a task per read) and orjson, and

@@ -105,9 +105,10 @@ def test_the_server_records_the_replayed_axes_of_each_session_s_own_drive(tmp_pa
     assert set(axes["L0000", "familiarisation"]) == set(axes["L0001", "familiarisation"]) \
         == {(0.0, 0.0)}
     for run in (axes["L0000", "trial"], axes["L0001", "trial"]):
-        # the run's first ticks come before its client has seen it running (a round trip)
+        # the run's first ticks come before its client has seen it running (a round trip;
+        # 3 ticks on an idle machine, up to 12 allowed beside the suite's other tests)
         rest = next(k for k, a in enumerate(run) if a != (0.0, 0.0))
-        assert rest <= 3 and len(run) - rest >= 40, (rest, len(run))
+        assert rest <= 12 and len(run) - rest >= 40, (rest, len(run))
         del run[:rest]
     # then the drive's own axes, tick after tick (the server takes the latest input at each
     # of its ticks, so a value may repeat or be passed over, not many)
